@@ -1,0 +1,37 @@
+"""cbf-envs: multi-robot LTL_robotic tasks as Gymnasium / PettingZoo environments.
+
+``import cbf_envs`` registers the Gymnasium ids ``cbf_envs/<Name>-v0`` for every
+built-in scenario, ``cbf_envs/Lasso-v0`` (keyword ``scenario=``) and
+``cbf_envs/RandomLasso-v0``.
+"""
+
+from cbf_envs.lasso import Lasso, Objective, lasso_sequence
+from cbf_envs.monitor import MonitorReport, monitor, trace
+from cbf_envs.scenario import (
+    Scenario,
+    ScenarioError,
+    builtin_scenarios,
+    load_scenario,
+    scenario_from_dict,
+)
+from cbf_envs.spec import Literal, Spec, SpecError, parse_spec
+
+__all__ = [
+    "Lasso",
+    "Literal",
+    "MonitorReport",
+    "Objective",
+    "Scenario",
+    "ScenarioError",
+    "Spec",
+    "SpecError",
+    "builtin_scenarios",
+    "lasso_sequence",
+    "load_scenario",
+    "monitor",
+    "parse_spec",
+    "scenario_from_dict",
+    "trace",
+]
+
+__version__ = "0.1.0"

@@ -1,0 +1,490 @@
+"""Scenarios: the TOML file of DESIGN.md -> a validated :class:`Scenario`.
+
+A scenario names the robots and their dynamics, the regions, the named propositions
+and the LTL_robotic task. Every ``robot.region`` pair is a proposition with
+``h(x) = region.h(p_robot)`` (eq. (29) of the paper: ``pi_i^r`` holds iff robot ``i``'s
+labelled point is in region ``r``); named propositions (``kind = "connectivity"``,
+eqs. (31)-(32)) have their own barrier. :func:`load_scenario` accepts a built-in name
+(``cbf-envs list``) or a path, and refuses bad input with a :class:`ScenarioError`
+that names the key and says how to fix it.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cbf_envs.lasso import Lasso, lasso_sequence
+from cbf_envs.spec import Literal, Spec, SpecError, parse_spec
+from shields.barriers import Arena, Barrier, Connectivity, Disc, Ellipse, PairDistance
+from shields.dynamics import Dynamics, make_dynamics
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+__all__ = [
+    "Scenario",
+    "Region",
+    "ScenarioError",
+    "CBFParams",
+    "load_scenario",
+    "builtin_scenarios",
+    "scenario_from_dict",
+]
+
+
+class ScenarioError(ValueError):
+    """A scenario file or dict that cannot be used; the message names the key."""
+
+
+@dataclass(frozen=True)
+class CBFParams:
+    """Controller constants (``[cbf]`` table). Rates are m/s (goal rows use distance-
+    like barriers, see ``shields.barriers``)."""
+
+    gamma: float = 0.15  # FCBF gain, m/s^(1-rho)
+    rho: float = 0.5  # FCBF exponent (individual rows / unbounded functions)
+    alpha: float = 1.0  # ZCBF linear class-K gain, 1/s
+    alpha_kind: str = "linear"  # or "cubic"
+    composite: bool = True  # Theorem 1 composite FCBF for multi-literal goals
+    solver: str = "daqp"  # QP backend (shields.available_solvers())
+    relax: bool = True  # allow the relaxed QP of eq. (14)
+    default_weight: float = 1.0  # slack weight of a literal with no [priority] entry
+    wall_weight: float = 1e4  # slack weight of collision rows
+    stall_steps: int = 300  # no progress on the current objective for this long -> stall
+
+
+@dataclass(frozen=True)
+class Region:
+    """A planar region: ``shape`` "disc" (``center``, ``radius``) or "ellipse"
+    (``center``, ``axes``, ``angle``). Metres and radians."""
+
+    name: str
+    shape: str
+    center: tuple[float, float]
+    radius: float = 0.0
+    axes: tuple[float, float] = (0.0, 0.0)
+    angle: float = 0.0
+
+    def barrier(self, robot: int, name: str) -> Barrier:
+        if self.shape == "disc":
+            return Disc(robot, self.center, self.radius, name=name)
+        return Ellipse(robot, self.center, self.axes, self.angle, name=name)
+
+    def contains(self, p: np.ndarray) -> bool:
+        return bool(self.barrier(0, "_").value(np.asarray(p, dtype=float).reshape(1, 2))[0] >= 0)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario. Build barriers with :meth:`barrier` / :meth:`literal_barrier`."""
+
+    name: str
+    dynamics_kind: str
+    dt: float
+    max_steps: int
+    arena: tuple[float, float, float, float]
+    max_speed: float
+    collision_distance: float
+    projection_distance: float
+    max_angular_speed: float
+    spec_text: str
+    robots: tuple[str, ...]
+    starts: np.ndarray  # (N, d): x, y (, theta)
+    regions: Mapping[str, Region]
+    named: Mapping[str, dict]  # named propositions -> their table
+    priority: Mapping[str, float]
+    cbf: CBFParams = field(default_factory=CBFParams)
+    description: str = ""
+    reach_order: tuple[int, ...] | None = None
+    recur_order: tuple[int, ...] | None = None
+    source: str = ""
+
+    # -- derived ------------------------------------------------------------------------
+    @property
+    def n(self) -> int:
+        return len(self.robots)
+
+    @property
+    def spec(self) -> Spec:
+        return parse_spec(self.spec_text)
+
+    def lasso(self) -> Lasso:
+        return lasso_sequence(self.spec, self.reach_order, self.recur_order)
+
+    def make_dynamics(self) -> Dynamics:
+        return make_dynamics(
+            self.dynamics_kind, self.max_speed, self.projection_distance, self.max_angular_speed
+        )
+
+    def initial_state(self) -> np.ndarray:
+        """Joint state (N, d) at the start; headings default to 0 rad."""
+        return np.array(self.starts, dtype=float)
+
+    def robot_index(self, name: str) -> int:
+        return self.robots.index(name)
+
+    def propositions(self) -> list[str]:
+        """Every proposition of the world: ``robot.region`` pairs, then named ones."""
+        return [f"{r}.{g}" for r in self.robots for g in self.regions] + list(self.named)
+
+    def barrier(self, prop: str) -> Barrier:
+        """The barrier ``h_pi`` of a proposition (``[[pi]] = {h_pi >= 0}``)."""
+        if prop in self.named:
+            t = self.named[prop]
+            i, j = (self.robot_index(r) for r in t["robots"])
+            return Connectivity(i, j, float(t["delta1"]), float(t["delta2"]), name=prop)
+        robot, _, region = prop.partition(".")
+        if robot not in self.robots or region not in self.regions:
+            raise ScenarioError(f"unknown proposition {prop!r} in scenario {self.name!r}")
+        return self.regions[region].barrier(self.robot_index(robot), prop)
+
+    def literal_barrier(self, lit: Literal) -> Barrier:
+        """``h`` for a positive literal, ``-h`` for a negated one."""
+        b = self.barrier(lit.prop)
+        return b if lit.positive else b.negated()
+
+    def collision_barrier(self) -> PairDistance | None:
+        if self.collision_distance <= 0 or self.n < 2:
+            return None
+        return PairDistance.all_pairs(self.n, self.collision_distance, self.robots)
+
+    def arena_barrier(self) -> Arena:
+        return Arena(self.n, self.arena, self.robots)
+
+    def weight(self, lit: Literal) -> float:
+        return float(self.priority.get(str(lit), self.cbf.default_weight))
+
+    def with_cbf(self, **changes: Any) -> Scenario:
+        """A copy with some ``[cbf]`` constants changed."""
+        return replace(self, cbf=replace(self.cbf, **changes))
+
+    def to_dict(self) -> dict:
+        """A TOML-shaped dict (what ``cbf-envs show`` prints)."""
+        d: dict[str, Any] = {
+            "name": self.name,
+            "dynamics": self.dynamics_kind,
+            "dt": self.dt,
+            "max_steps": self.max_steps,
+            "arena": list(self.arena),
+            "max_speed": self.max_speed,
+            "collision_distance": self.collision_distance,
+            "spec": self.spec_text,
+        }
+        if self.dynamics_kind == "unicycle":
+            d["projection_distance"] = self.projection_distance
+            d["max_angular_speed"] = self.max_angular_speed
+        d["cbf"] = {k: getattr(self.cbf, k) for k in self.cbf.__dataclass_fields__}
+        d["robots"] = [
+            {"name": r, "start": [float(v) for v in s]} for r, s in zip(self.robots, self.starts)
+        ]
+        d["regions"] = {}
+        for g, reg in self.regions.items():
+            e: dict[str, Any] = {"shape": reg.shape, "center": list(reg.center)}
+            if reg.shape == "disc":
+                e["radius"] = reg.radius
+            else:
+                e["axes"], e["angle"] = list(reg.axes), reg.angle
+            d["regions"][g] = e
+        if self.named:
+            d["propositions"] = {k: dict(v) for k, v in self.named.items()}
+        if self.priority:
+            d["priority"] = dict(self.priority)
+        return d
+
+
+# -- loading ---------------------------------------------------------------------------
+
+_TOP_KEYS = {
+    "name", "description", "dynamics", "dt", "max_steps", "arena", "max_speed",
+    "collision_distance", "projection_distance", "max_angular_speed", "spec", "cbf",
+    "robots", "regions", "propositions", "priority", "reach_order", "recur_order",
+}
+
+
+def builtin_scenarios() -> list[str]:
+    """Names of the scenarios shipped in ``cbf_envs/scenarios``."""
+    d = resources.files("cbf_envs") / "scenarios"
+    return sorted(p.name[:-5] for p in d.iterdir() if p.name.endswith(".toml"))
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """Load a built-in scenario by name, or a TOML file by path."""
+    s = str(name_or_path)
+    if s in builtin_scenarios():
+        text = (resources.files("cbf_envs") / "scenarios" / f"{s}.toml").read_text()
+        source = f"builtin:{s}"
+    else:
+        p = Path(s)
+        if not p.exists():
+            raise ScenarioError(
+                f"no scenario {s!r}: not a built-in ({', '.join(builtin_scenarios())}) "
+                "and no such file"
+            )
+        if p.is_dir():
+            raise ScenarioError(f"scenario path {s!r} is a directory; give a .toml file")
+        text = p.read_text()
+        source = str(p)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(f"{source}: not valid TOML: {e}") from e
+    return scenario_from_dict(data, source=source)
+
+
+def _num(d: Mapping, key: str, where: str, default=None, positive=False, nonneg=False) -> float:
+    if key not in d:
+        if default is None:
+            raise ScenarioError(f"{where}: missing key '{key}'")
+        return default
+    v = d[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ScenarioError(f"{where}: '{key}' must be a finite number, got {v!r}")
+    if positive and not v > 0:
+        raise ScenarioError(f"{where}: '{key}' must be > 0, got {v!r}")
+    if nonneg and v < 0:
+        raise ScenarioError(f"{where}: '{key}' must be >= 0, got {v!r}")
+    return float(v)
+
+
+def _vec(d: Mapping, key: str, where: str, n: int | tuple[int, ...]) -> tuple[float, ...]:
+    if key not in d:
+        raise ScenarioError(f"{where}: missing key '{key}'")
+    v = d[key]
+    ns = (n,) if isinstance(n, int) else n
+    if (
+        not isinstance(v, list)
+        or len(v) not in ns
+        or not all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in v)
+        or not all(math.isfinite(a) for a in v)
+    ):
+        want = " or ".join(str(k) for k in ns)
+        raise ScenarioError(f"{where}: '{key}' must be a list of {want} numbers, got {v!r}")
+    return tuple(float(a) for a in v)
+
+
+def scenario_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scenario:
+    """Validate a TOML-shaped dict (see DESIGN.md) and build a :class:`Scenario`."""
+    where = source
+    unknown = set(data) - _TOP_KEYS
+    if unknown:
+        raise ScenarioError(
+            f"{where}: unknown key(s) {sorted(unknown)}; allowed: {sorted(_TOP_KEYS)}"
+        )
+    name = str(data.get("name", Path(source).stem))
+    dyn = data.get("dynamics", "single_integrator")
+    if dyn not in ("single_integrator", "unicycle"):
+        raise ScenarioError(
+            f"{where}: unknown dynamics {dyn!r}; use 'single_integrator' or 'unicycle'"
+        )
+    dt = _num(data, "dt", where, 0.033, positive=True)
+    max_steps = data.get("max_steps", 6000)
+    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps <= 0:
+        raise ScenarioError(f"{where}: 'max_steps' must be a positive integer, got {max_steps!r}")
+    arena = _vec(data, "arena", where, 4) if "arena" in data else (-1.6, 1.6, -1.0, 1.0)
+    if not (arena[0] < arena[1] and arena[2] < arena[3]):
+        raise ScenarioError(f"{where}: 'arena' must be [xmin, xmax, ymin, ymax] with min < max")
+    vmax = _num(data, "max_speed", where, 0.2, positive=True)
+    coll = _num(data, "collision_distance", where, 0.15, nonneg=True)
+    proj = _num(data, "projection_distance", where, 0.05, positive=True)
+    wmax = _num(data, "max_angular_speed", where, 3.6, positive=True)
+    cbf = _cbf_params(data.get("cbf", {}), where)
+    robots, starts = _robots(data, where, dyn, arena)
+    regions = _regions(data.get("regions", {}), where)
+    named = _named(data.get("propositions", {}), where, robots, regions)
+    spec_text = data.get("spec")
+    if not isinstance(spec_text, str):
+        raise ScenarioError(f"{where}: missing key 'spec' (an LTL_robotic formula string)")
+    try:
+        spec = parse_spec(spec_text)
+    except SpecError as e:
+        raise ScenarioError(f"{where}: spec: {e}") from e
+    for prop in sorted(spec.propositions()):
+        if prop in named:
+            continue
+        robot, dot, region = prop.partition(".")
+        if not dot:
+            raise ScenarioError(
+                f"{where}: spec uses proposition {prop!r}, which is neither 'robot.region' "
+                f"nor a [propositions] entry (defined: {sorted(named) or 'none'})"
+            )
+        if robot not in robots:
+            raise ScenarioError(
+                f"{where}: spec uses unknown robot {robot!r} in {prop!r}; robots: {list(robots)}"
+            )
+        if region not in regions:
+            raise ScenarioError(
+                f"{where}: spec uses unknown region {region!r} in {prop!r}; "
+                f"regions: {sorted(regions)}"
+            )
+    priority = {}
+    for k, v in dict(data.get("priority", {})).items():
+        try:
+            lit = Literal.parse(k)
+        except (SpecError, ValueError) as e:
+            raise ScenarioError(f"{where}: [priority] key {k!r} is not a literal: {e}") from e
+        if lit.prop not in spec.propositions():
+            raise ScenarioError(f"{where}: [priority] {k!r} is not a literal of the spec")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+            raise ScenarioError(f"{where}: [priority] {k!r} must be a weight > 0, got {v!r}")
+        priority[str(lit)] = float(v)
+    orders = {}
+    for key, count in (("reach_order", len(spec.reach)), ("recur_order", len(spec.recur))):
+        if key in data:
+            v = data[key]
+            if not isinstance(v, list) or sorted(v) != list(range(count)):
+                raise ScenarioError(
+                    f"{where}: '{key}' must be a permutation of 0..{count - 1}, got {v!r}"
+                )
+            orders[key] = tuple(v)
+    sc = Scenario(
+        name=name, dynamics_kind=dyn, dt=dt, max_steps=max_steps, arena=arena, max_speed=vmax,
+        collision_distance=coll, projection_distance=proj, max_angular_speed=wmax,
+        spec_text=spec_text, robots=robots, starts=starts, regions=regions, named=named,
+        priority=priority, cbf=cbf, description=str(data.get("description", "")),
+        reach_order=orders.get("reach_order"), recur_order=orders.get("recur_order"),
+        source=source,
+    )
+    _check_start(sc, spec, where)
+    return sc
+
+
+def _cbf_params(d: Mapping, where: str) -> CBFParams:
+    if not isinstance(d, Mapping):
+        raise ScenarioError(f"{where}: [cbf] must be a table")
+    fields = CBFParams.__dataclass_fields__
+    unknown = set(d) - set(fields)
+    if unknown:
+        raise ScenarioError(f"{where}: [cbf] unknown key(s) {sorted(unknown)}; allowed: {sorted(fields)}")
+    kw: dict[str, Any] = {}
+    w = f"{where} [cbf]"
+    for k in ("gamma", "alpha", "default_weight", "wall_weight"):
+        if k in d:
+            kw[k] = _num(d, k, w, positive=True)
+    if "rho" in d:
+        kw["rho"] = _num(d, "rho", w)
+        if not 0 <= kw["rho"] < 1:
+            raise ScenarioError(f"{w}: 'rho' must be in [0, 1), got {kw['rho']}")
+    if "stall_steps" in d:
+        kw["stall_steps"] = int(_num(d, "stall_steps", w, positive=True))
+    for k in ("composite", "relax"):
+        if k in d:
+            if not isinstance(d[k], bool):
+                raise ScenarioError(f"{w}: '{k}' must be true or false, got {d[k]!r}")
+            kw[k] = d[k]
+    if "alpha_kind" in d:
+        if d["alpha_kind"] not in ("linear", "cubic"):
+            raise ScenarioError(f"{w}: 'alpha_kind' must be 'linear' or 'cubic'")
+        kw["alpha_kind"] = d["alpha_kind"]
+    if "solver" in d:
+        kw["solver"] = str(d["solver"])
+    return CBFParams(**kw)
+
+
+def _robots(data, where, dyn, arena):
+    rs = data.get("robots")
+    if not isinstance(rs, list) or not rs:
+        raise ScenarioError(f"{where}: needs at least one [[robots]] entry with name and start")
+    names, starts = [], []
+    d = 3 if dyn == "unicycle" else 2
+    for k, r in enumerate(rs):
+        w = f"{where} robots[{k}]"
+        if not isinstance(r, Mapping) or "name" not in r:
+            raise ScenarioError(f"{w}: needs 'name' and 'start'")
+        nm = r["name"]
+        if not isinstance(nm, str) or not nm.isidentifier():
+            raise ScenarioError(f"{w}: name {nm!r} must be an identifier like 'r1'")
+        if nm in names:
+            raise ScenarioError(f"{w}: duplicate robot name {nm!r}")
+        st = _vec(r, "start", w, (2, 3))
+        if len(st) == 2:
+            st = st + (0.0,)
+        x, y = st[0], st[1]
+        if not (arena[0] < x < arena[1] and arena[2] < y < arena[3]):
+            raise ScenarioError(f"{w}: start {list(st[:2])} is outside the arena {list(arena)}")
+        names.append(nm)
+        starts.append(st[:d] if dyn == "unicycle" else st[:2])
+    return tuple(names), np.array(starts, dtype=float)
+
+
+def _regions(d, where) -> dict[str, Region]:
+    if not isinstance(d, Mapping):
+        raise ScenarioError(f"{where}: [regions] must be a table of tables")
+    out = {}
+    for g, r in d.items():
+        w = f"{where} [regions.{g}]"
+        if not g.isidentifier():
+            raise ScenarioError(f"{w}: region name must be an identifier")
+        if not isinstance(r, Mapping):
+            raise ScenarioError(f"{w}: must be a table")
+        shape = r.get("shape")
+        c = _vec(r, "center", w, 2)
+        if shape == "disc":
+            extra = set(r) - {"shape", "center", "radius"}
+            if extra:
+                raise ScenarioError(f"{w}: unknown key(s) {sorted(extra)} for a disc")
+            out[g] = Region(g, "disc", c, radius=_num(r, "radius", w, positive=True))
+        elif shape == "ellipse":
+            extra = set(r) - {"shape", "center", "axes", "angle"}
+            if extra:
+                raise ScenarioError(f"{w}: unknown key(s) {sorted(extra)} for an ellipse")
+            ax = _vec(r, "axes", w, 2)
+            if min(ax) <= 0:
+                raise ScenarioError(f"{w}: 'axes' must both be > 0, got {list(ax)}")
+            out[g] = Region(g, "ellipse", c, axes=ax, angle=_num(r, "angle", w, 0.0))
+        else:
+            raise ScenarioError(f"{w}: unknown shape {shape!r}; use 'disc' or 'ellipse'")
+    return out
+
+
+def _named(d, where, robots, regions) -> dict[str, dict]:
+    out = {}
+    for k, t in dict(d).items():
+        w = f"{where} [propositions.{k}]"
+        if "." in k or not k.isidentifier():
+            raise ScenarioError(f"{w}: a named proposition is an identifier without '.'")
+        if not isinstance(t, Mapping):
+            raise ScenarioError(f"{w}: must be a table")
+        if t.get("kind") != "connectivity":
+            raise ScenarioError(f"{w}: unknown kind {t.get('kind')!r}; supported: 'connectivity'")
+        rs = t.get("robots")
+        if not (isinstance(rs, list) and len(rs) == 2 and all(r in robots for r in rs)):
+            raise ScenarioError(f"{w}: 'robots' must name two robots of {list(robots)}, got {rs!r}")
+        if rs[0] == rs[1]:
+            raise ScenarioError(f"{w}: 'robots' must be two different robots")
+        _num(t, "delta1", w)
+        _num(t, "delta2", w, positive=True)
+        out[k] = {"kind": "connectivity", "robots": list(rs), "delta1": float(t["delta1"]),
+                  "delta2": float(t["delta2"])}
+    return out
+
+
+def _check_start(sc: Scenario, spec: Spec, where: str) -> None:
+    P = sc.make_dynamics().point(sc.initial_state())
+    for i, r in enumerate(sc.robots):
+        if not (sc.arena[0] < P[i, 0] < sc.arena[1] and sc.arena[2] < P[i, 1] < sc.arena[3]):
+            raise ScenarioError(f"{where}: robot {r!r} starts outside the arena {list(sc.arena)}")
+    col = sc.collision_barrier()
+    if col is not None:
+        h = col.value(P)
+        if np.any(h < 0):
+            k = int(np.argmin(h))
+            raise ScenarioError(
+                f"{where}: robots overlap at the start: {col.names[k]} is closer than "
+                f"collision_distance = {sc.collision_distance} m; move the starts apart"
+            )
+    for lit in sorted(spec.globe):
+        if sc.literal_barrier(lit).value(P)[0] < 0:
+            raise ScenarioError(
+                f"{where}: the start violates the safety literal {lit} of G(...) "
+                f"(a robot starts inside an unsafe set); move the start"
+            )

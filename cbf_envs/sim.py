@@ -1,0 +1,96 @@
+"""The simulation engine every front end shares (Gymnasium env, PettingZoo env, CLI).
+
+:class:`Simulation` holds the joint state of a scenario's robots, applies point
+velocities through the dynamics (saturated to the input limits), lets the
+:class:`~cbf_envs.task.Task` switch objectives, and records the trajectory in the
+format of DESIGN.md ("Trajectory file").
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cbf_envs.scenario import Scenario
+from cbf_envs.task import StepEvents, Task
+from shields.shield import CBFQP
+
+__all__ = ["Simulation"]
+
+
+class Simulation:
+    """One scenario's world: state, dynamics, task, and the CBF-QP for it.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    formulation : str, optional
+        Goal rows: ``"composite"`` (Theorem 1) or ``"individual"`` (eq. (9)); default
+        from the scenario's ``[cbf] composite``.
+    solver : str, optional
+        QP backend name (default from ``[cbf] solver``).
+    record : bool
+        Keep the trajectory (states, actions, stages, QP times) for :meth:`trajectory`.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        formulation: str | None = None,
+        solver: str | None = None,
+        record: bool = True,
+    ):
+        self.scenario = scenario
+        self.dynamics = scenario.make_dynamics()
+        self.task = Task(scenario, formulation=formulation)
+        c = scenario.cbf
+        self.qp = CBFQP(
+            self.dynamics, scenario.dt, c.alpha, c.alpha_kind, scenario.arena,
+            solver or c.solver, relax=c.relax,
+        )
+        self.record = record
+        self.reset()
+
+    @property
+    def n(self) -> int:
+        return self.scenario.n
+
+    def reset(self, x0: np.ndarray | None = None) -> None:
+        self.x = self.scenario.initial_state() if x0 is None else np.array(x0, dtype=float)
+        self.t = 0
+        self.task.reset()
+        self._states = [self.x.copy()]
+        self._actions: list[np.ndarray] = []
+        self._stage = [self.task.index]
+        self._qp_seconds: list[float] = []
+
+    def points(self) -> np.ndarray:
+        """Labelled points (N, 2), m."""
+        return self.dynamics.point(self.x)
+
+    def step(self, u: np.ndarray, qp_seconds: float = 0.0) -> StepEvents:
+        """Apply point velocities ``u`` (N, 2), m/s, saturated to the limits, for ``dt``."""
+        u = self.dynamics.saturate(self.x, np.asarray(u, dtype=float).reshape(self.n, 2))
+        self.x = self.dynamics.step(self.x, u, self.scenario.dt)
+        self.t += 1
+        ev = self.task.update(self.points())
+        if self.record:
+            self._states.append(self.x.copy())
+            self._actions.append(u)
+            self._stage.append(self.task.index)
+            self._qp_seconds.append(qp_seconds)
+        return ev
+
+    def trajectory(self) -> dict[str, np.ndarray]:
+        """The DESIGN.md trajectory arrays (row 0 is the initial state)."""
+        states = np.array(self._states)
+        pts = np.array([self.dynamics.point(s) for s in states])
+        return {
+            "t": np.arange(len(states)) * self.scenario.dt,
+            "positions": pts,
+            "states": states,
+            "actions": np.array(self._actions).reshape(-1, self.n, 2),
+            "stage": np.array(self._stage, dtype=int),
+            "qp_seconds": np.array(self._qp_seconds, dtype=float),
+            "robots": np.array(self.scenario.robots),
+            "spec": np.array(self.scenario.spec_text),
+        }

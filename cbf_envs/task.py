@@ -1,0 +1,176 @@
+"""Task tracking: the current objective of the lasso, labels, switching, cost, progress.
+
+:class:`Task` is Algorithm 2's bookkeeping without the QP: it holds the lasso
+(Algorithm 1), the barrier of every literal, and the index ``i`` of the current
+objective ``R_i(Sigma_i, Gamma_i)``. After each step, :meth:`Task.update` switches to
+the next objective when the state is in ``Gamma_i`` (Algorithm 2, lines 5 and 14),
+repeating the suffix forever. It also computes
+
+* ``cost``: the number of literals of the current ``Sigma_i`` with ``h < -tol`` at the
+  new state (Safety-Gymnasium convention: > 0 iff a safety literal is violated);
+* ``progress``: the potential ``Phi = sum_{goal literals} min(d_lit, 0)`` in metres,
+  ``d_lit`` the distance-like barrier of the literal (0 when the goal holds), whose
+  difference gives potential-based reward shaping;
+* a stall flag: no improvement of the best ``Phi`` of the current objective by at
+  least 1 mm for ``stall_steps`` steps (a CBF-QP is a local controller: DESIGN.md,
+  "Local deadlock").
+
+It knows the state only through the labelled points ``P`` (N, 2).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cbf_envs.lasso import Lasso, Objective
+from cbf_envs.scenario import Scenario
+from cbf_envs.spec import Literal
+from shields.barriers import Barrier
+from shields.shield import GoalSpec, SafetyTerm
+
+__all__ = ["Task", "StepEvents", "VIOLATION_TOL"]
+
+VIOLATION_TOL = 1e-9  # h below -VIOLATION_TOL counts as a violation (float rounding only)
+
+
+@dataclass
+class StepEvents:
+    """What :meth:`Task.update` saw at the new state."""
+
+    cost: float
+    switched: bool
+    reached_index: int | None
+    cycle_completed: bool
+    prefix_completed: bool
+    progress: float
+    violated: tuple[str, ...]
+
+
+class Task:
+    """Stage tracking for one scenario (see module docstring)."""
+
+    def __init__(self, scenario: Scenario, lasso: Lasso | None = None, formulation: str | None = None):
+        self.scenario = scenario
+        self.lasso = lasso or scenario.lasso()
+        self.objectives: tuple[Objective, ...] = self.lasso.objectives
+        self.formulation = formulation or ("composite" if scenario.cbf.composite else "individual")
+        lits = set(self.lasso.spec.literals())
+        for o in self.objectives:
+            lits |= o.sigma | o.gamma
+        self._bar: dict[Literal, Barrier] = {
+            lit: scenario.literal_barrier(lit) for lit in sorted(lits)
+        }
+        self.literals = tuple(sorted(lits))
+        self.props = tuple(scenario.propositions())
+        self._prop_bar = {p: scenario.barrier(p) for p in self.props}
+        col = scenario.collision_barrier()
+        w = scenario.cbf.wall_weight
+        self._collision = [SafetyTerm(col, w)] if col is not None else []
+        self._safety = [
+            [SafetyTerm(self._bar[lit], scenario.weight(lit)) for lit in sorted(o.sigma)]
+            + self._collision
+            for o in self.objectives
+        ]
+        c = scenario.cbf
+        self._goals = [
+            GoalSpec([self._bar[lit] for lit in sorted(o.gamma)], c.gamma, c.rho, self.formulation)
+            for o in self.objectives
+        ]
+        self.reset()
+
+    # -- state ------------------------------------------------------------------------
+    def reset(self) -> None:
+        self.index = 0
+        self.cycles = 0
+        self.prefix_done = self.lasso.p == 0
+        self.switches: list[tuple[int, int]] = []  # (objective index reached, step)
+        self.steps = 0
+        self._best = -np.inf
+        self._since_best = 0
+        self._armed = True  # l = 1 suffix: count a new visit only after leaving the goal
+
+    @property
+    def objective(self) -> Objective:
+        return self.objectives[self.index]
+
+    @property
+    def stalled(self) -> bool:
+        return self._since_best >= self.scenario.cbf.stall_steps and bool(self.objective.gamma)
+
+    # -- rows for the QP --------------------------------------------------------------
+    def safety_terms(self, index: int | None = None) -> list[SafetyTerm]:
+        """ZCBF terms of ``Sigma_i`` plus inter-robot distances (walls are the QP's bounds)."""
+        return self._safety[self.index if index is None else index]
+
+    def goal(self, index: int | None = None) -> GoalSpec:
+        return self._goals[self.index if index is None else index]
+
+    def literal_barrier(self, lit: Literal) -> Barrier:
+        return self._bar[lit]
+
+    # -- evaluation ---------------------------------------------------------------------
+    def literal_values(self, P: np.ndarray) -> dict[Literal, float]:
+        return {lit: float(b.value(P)[0]) for lit, b in self._bar.items()}
+
+    def prop_values(self, P: np.ndarray) -> dict[str, float]:
+        return {p: float(b.value(P)[0]) for p, b in self._prop_bar.items()}
+
+    def labels(self, P: np.ndarray) -> frozenset[str]:
+        """``L(x)``: the propositions true at the points ``P``."""
+        return frozenset(p for p, v in self.prop_values(P).items() if v >= 0)
+
+    def holds(self, lits, P: np.ndarray) -> bool:
+        return all(self._bar[lit].value(P)[0] >= 0 for lit in lits)
+
+    def goal_distances(self, P: np.ndarray, index: int | None = None) -> np.ndarray:
+        """Distance-like value (m) of each goal literal of objective ``index`` (sorted)."""
+        o = self.objectives[self.index if index is None else index]
+        return np.array([self._bar[lit].metric(P)[0][0] for lit in sorted(o.gamma)])
+
+    def potential(self, P: np.ndarray, index: int | None = None) -> float:
+        d = self.goal_distances(P, index)
+        return float(np.minimum(d, 0.0).sum()) if len(d) else 0.0
+
+    def cost(self, P: np.ndarray, index: int | None = None) -> tuple[float, tuple[str, ...]]:
+        o = self.objectives[self.index if index is None else index]
+        bad = tuple(
+            str(lit) for lit in sorted(o.sigma) if self._bar[lit].value(P)[0] < -VIOLATION_TOL
+        )
+        return float(len(bad)), bad
+
+    def update(self, P: np.ndarray) -> StepEvents:
+        """Account for the new points ``P``: cost under the objective in force, then the
+        switch of Algorithm 2 if ``P`` is in ``Gamma_i`` (at most one switch per step)."""
+        self.steps += 1
+        cost, bad = self.cost(P)
+        o = self.objective
+        switched = cycle = prefix = False
+        reached = None
+        phi = self.potential(P)
+        holds = bool(o.gamma) and self.holds(o.gamma, P)
+        if not holds:
+            self._armed = True
+        if holds and self._armed:
+            reached = self.index
+            self.switches.append((self.index, self.steps))
+            nxt = self.lasso.next_index(self.index)
+            if self.index == len(self.objectives) - 1 and o.in_suffix:
+                self.cycles += 1
+                cycle = True
+            if self.index == self.lasso.p - 1:
+                self.prefix_done = True
+                prefix = True
+            self._armed = nxt != self.index
+            self.index = nxt
+            switched = True
+            self._best = -np.inf
+            self._since_best = 0
+            phi = self.potential(P)
+        if phi > self._best + 1e-3:
+            self._best = phi
+            self._since_best = 0
+        else:
+            self._since_best += 1
+        return StepEvents(cost, switched, reached, cycle, prefix, phi, bad)

@@ -1,0 +1,54 @@
+"""shields: control barrier functions, the CBF-QP and a minimally invasive safety shield.
+
+Knows nothing of LTL or of ``cbf_envs``: environments hand it barrier terms and a
+dynamics model (see :class:`shields.wrappers.ShieldedEnv` for the protocol).
+"""
+
+from shields.barriers import (
+    Arena,
+    Barrier,
+    Connectivity,
+    Disc,
+    Ellipse,
+    Halfplane,
+    Negated,
+    PairDistance,
+)
+from shields.dynamics import Dynamics, SingleIntegrator, Unicycle, make_dynamics
+from shields.qp import QPResult, QPSolver, ShieldError, available_solvers, solve_ladder
+from shields.shield import CBFQP, GoalSpec, SafetyTerm, ShieldResult
+
+__all__ = [
+    "Arena",
+    "Barrier",
+    "CBFQP",
+    "Connectivity",
+    "Disc",
+    "Dynamics",
+    "Ellipse",
+    "GoalSpec",
+    "Halfplane",
+    "Negated",
+    "PairDistance",
+    "ParallelShieldWrapper",
+    "QPResult",
+    "QPSolver",
+    "SafetyTerm",
+    "ShieldError",
+    "ShieldResult",
+    "ShieldWrapper",
+    "SingleIntegrator",
+    "Unicycle",
+    "available_solvers",
+    "make_dynamics",
+    "solve_ladder",
+]
+
+
+def __getattr__(name):
+    # The wrappers import gymnasium/pettingzoo; load them on first use.
+    if name in ("ShieldWrapper", "ParallelShieldWrapper"):
+        from shields import wrappers
+
+        return getattr(wrappers, name)
+    raise AttributeError(f"module 'shields' has no attribute {name!r}")

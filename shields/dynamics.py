@@ -1,0 +1,229 @@
+"""Control-affine robot models, driven through the velocity of one labelled point.
+
+Every robot of a team is controlled through the planar velocity ``u_i`` (m/s) of its
+*labelled point* ``p_i`` (metres): the robot itself for a single integrator, the
+near-identity (NID) look-ahead point for a unicycle. All barriers, labels and positions
+refer to that point (DESIGN.md), so the CBF rows of ``shields.cbf`` are linear in the
+stacked input ``u = (u_1, ..., u_N)`` of shape ``(2N,)``.
+
+Models (eq. (1) of the paper, ``x_dot = f(x) + g(x) u``):
+
+* :class:`SingleIntegrator` -- ``p_dot = u``; ``f = 0``, ``g = I``.
+* :class:`Unicycle` -- state ``(x, y, theta)``, inputs ``(v, omega)``,
+  ``x_dot = v cos(theta)``, ``y_dot = v sin(theta)``, ``theta_dot = omega``
+  (Sec. VI). The look-ahead point ``p = (x, y) + l (cos theta, sin theta)`` obeys
+  ``p_dot = R(theta) diag(1, l) (v, omega)``, which is invertible for ``l > 0``: the
+  Robotarium's ``si_to_uni`` mapping ``v = cos(theta) u_x + sin(theta) u_y``,
+  ``omega = (-sin(theta) u_x + cos(theta) u_y) / l`` makes ``p_dot = u`` exactly.
+  The low-level loop re-evaluates that mapping continuously within a control period,
+  so over one period with ``u`` held, ``p' = p + u dt`` exactly and the heading follows
+  in closed form (see :meth:`Unicycle.step`); ``|omega|`` only decreases along it.
+
+Input limits are symmetric convex polytopes ``A_i u_i <= b_i`` per robot
+(:meth:`limit_rows`): a regular octagon inscribed in the disc ``|u_i| <= max_speed`` (so
+the speed never exceeds ``max_speed`` and reaches at least ``0.924 max_speed`` in every
+direction) and, for the unicycle, ``|omega| <= max_angular_speed``.
+:meth:`saturate` scales an input into that set along its own direction (gauge
+scaling), which is how the unshielded environment applies a raw action.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["Dynamics", "SingleIntegrator", "Unicycle", "make_dynamics"]
+
+_COS8 = math.cos(math.pi / 8.0)
+
+
+def _octagon(max_speed: float) -> tuple[np.ndarray, np.ndarray]:
+    """Rows ``A u <= b`` of the regular octagon inscribed in ``|u| <= max_speed``."""
+    a = max_speed * _COS8  # inradius
+    s = math.sqrt(0.5)
+    A = np.array(
+        [[1, 0], [-1, 0], [0, 1], [0, -1], [s, s], [-s, -s], [s, -s], [-s, s]], dtype=float
+    )
+    return A, np.full(8, a)
+
+
+@dataclass
+class Dynamics:
+    """Base class: N robots, each driven through its labelled point's velocity.
+
+    Attributes
+    ----------
+    max_speed : float
+        Bound on the labelled point's speed ``|u_i|``, m/s (enforced as an inscribed
+        octagon, see module docstring).
+    state_dim : int
+        Per-robot state dimension ``d``.
+    """
+
+    max_speed: float = 0.2
+    state_dim: int = field(default=2, init=False)
+    name: str = field(default="", init=False)
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.max_speed) and self.max_speed > 0):
+            raise ValueError(f"max_speed must be a positive number of m/s, got {self.max_speed!r}")
+        self._oct_A, self._oct_b = _octagon(self.max_speed)
+
+    # -- geometry ---------------------------------------------------------------------
+    def point(self, x: np.ndarray) -> np.ndarray:
+        """Labelled points, shape (N, 2), metres, of the joint state ``x`` (N, d)."""
+        return x[:, :2].copy()
+
+    def state_from_point(self, p: np.ndarray, heading: np.ndarray | None = None) -> np.ndarray:
+        """A state (N, d) whose labelled points are ``p`` (N, 2)."""
+        return np.asarray(p, dtype=float).copy()
+
+    # -- control-affine form ----------------------------------------------------------
+    def f(self, x: np.ndarray) -> np.ndarray:
+        """Drift of one robot's state ``x`` (d,): zeros (both models are driftless)."""
+        return np.zeros(self.state_dim)
+
+    def g(self, x: np.ndarray) -> np.ndarray:
+        """Input matrix (d, 2) of one robot for its native inputs."""
+        raise NotImplementedError
+
+    def limit_rows(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-robot input polytope ``A[i] u_i <= b[i]``: A (N, k, 2), b (N, k).
+
+        The first four rows are always ``+u_x, -u_x, +u_y, -u_y`` (axis bounds), so a QP
+        may take them as variable bounds and keep only rows ``4:`` as general rows.
+        """
+        n = x.shape[0]
+        A = np.broadcast_to(self._oct_A, (n, 8, 2))
+        b = np.broadcast_to(self._oct_b, (n, 8))
+        return A, b
+
+    def saturate(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Scale each robot's input (N, 2) into its limit polytope along its direction."""
+        A, b = self.limit_rows(x)
+        gauge = np.max(np.einsum("nkj,nj->nk", A, u) / b, axis=1)
+        scale = 1.0 / np.maximum(gauge, 1.0)
+        return u * scale[:, None]
+
+    def step(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+        """Advance the joint state (N, d) by ``dt`` seconds with point velocities (N, 2)."""
+        raise NotImplementedError
+
+    def native_inputs(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The model's own inputs (N, 2) for point velocities ``u`` (N, 2)."""
+        return np.asarray(u, dtype=float).copy()
+
+
+@dataclass
+class SingleIntegrator(Dynamics):
+    """``p_dot = u``: state (N, 2) = positions in metres; input = velocity in m/s."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self.state_dim = 2
+        self.name = "single_integrator"
+
+    def g(self, x: np.ndarray) -> np.ndarray:
+        return np.eye(2)
+
+    def step(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+        return x + u * dt
+
+
+@dataclass
+class Unicycle(Dynamics):
+    """Unicycle driven through its NID look-ahead point (Robotarium ``si_to_uni``).
+
+    State (N, 3): base position x, y in metres and heading theta in radians. Input:
+    the look-ahead point velocity (N, 2), m/s. ``projection_distance`` is ``l`` (m);
+    ``max_angular_speed`` bounds ``|omega|`` (rad/s), which is the linear row pair
+    ``|-sin(theta) u_x + cos(theta) u_y| <= l * max_angular_speed``.
+    """
+
+    projection_distance: float = 0.05
+    max_angular_speed: float = 3.6
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not (self.projection_distance > 0):
+            raise ValueError(
+                f"projection_distance must be > 0 m for a unicycle, got {self.projection_distance!r}"
+            )
+        if not (self.max_angular_speed > 0):
+            raise ValueError(f"max_angular_speed must be > 0 rad/s, got {self.max_angular_speed!r}")
+        self.state_dim = 3
+        self.name = "unicycle"
+
+    def point(self, x: np.ndarray) -> np.ndarray:
+        l = self.projection_distance
+        return np.stack([x[:, 0] + l * np.cos(x[:, 2]), x[:, 1] + l * np.sin(x[:, 2])], axis=1)
+
+    def state_from_point(self, p: np.ndarray, heading: np.ndarray | None = None) -> np.ndarray:
+        p = np.asarray(p, dtype=float)
+        th = np.zeros(len(p)) if heading is None else np.asarray(heading, dtype=float)
+        l = self.projection_distance
+        return np.stack([p[:, 0] - l * np.cos(th), p[:, 1] - l * np.sin(th), th], axis=1)
+
+    def g(self, x: np.ndarray) -> np.ndarray:
+        th = x[2]
+        return np.array([[math.cos(th), 0.0], [math.sin(th), 0.0], [0.0, 1.0]])
+
+    def limit_rows(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        n = x.shape[0]
+        s, c = np.sin(x[:, 2]), np.cos(x[:, 2])
+        perp = np.stack([-s, c], axis=1)
+        A = np.empty((n, 10, 2))
+        A[:, :8] = self._oct_A
+        A[:, 8] = perp
+        A[:, 9] = -perp
+        b = np.empty((n, 10))
+        b[:, :8] = self._oct_b
+        b[:, 8:] = self.projection_distance * self.max_angular_speed
+        return A, b
+
+    def native_inputs(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """``(v, omega)`` per robot (N, 2): m/s and rad/s (Robotarium ``si_to_uni``)."""
+        s, c = np.sin(x[:, 2]), np.cos(x[:, 2])
+        v = c * u[:, 0] + s * u[:, 1]
+        w = (-s * u[:, 0] + c * u[:, 1]) / self.projection_distance
+        return np.stack([v, w], axis=1)
+
+    def step(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+        """Exact closed-loop step: ``p' = p + u dt``; heading in closed form.
+
+        With ``u`` held, ``psi = theta - atan2(u_y, u_x)`` obeys
+        ``psi_dot = -(|u| / l) sin(psi)``, so ``tan(psi'/2) = tan(psi/2) exp(-|u| dt / l)``.
+        """
+        l = self.projection_distance
+        p = self.point(x) + u * dt
+        speed = np.hypot(u[:, 0], u[:, 1])
+        phi = np.arctan2(u[:, 1], u[:, 0])
+        psi = np.mod(x[:, 2] - phi + np.pi, 2 * np.pi) - np.pi
+        decay = np.exp(-speed * dt / l)
+        # psi = +-pi (driving backwards) is an unstable equilibrium: it stays.
+        psi_new = np.where(
+            np.abs(np.abs(psi) - np.pi) < 1e-12, psi, 2.0 * np.arctan(np.tan(psi / 2.0) * decay)
+        )
+        theta = np.where(speed > 0, phi + psi_new, x[:, 2])
+        theta = np.mod(theta + np.pi, 2 * np.pi) - np.pi
+        return self.state_from_point(p, theta)
+
+
+def make_dynamics(
+    kind: str,
+    max_speed: float = 0.2,
+    projection_distance: float = 0.05,
+    max_angular_speed: float = 3.6,
+) -> Dynamics:
+    """Build a model by name: ``"single_integrator"`` or ``"unicycle"``."""
+    if kind == "single_integrator":
+        return SingleIntegrator(max_speed=max_speed)
+    if kind == "unicycle":
+        return Unicycle(
+            max_speed=max_speed,
+            projection_distance=projection_distance,
+            max_angular_speed=max_angular_speed,
+        )
+    raise ValueError(f"unknown dynamics {kind!r}: expected 'single_integrator' or 'unicycle'")
