@@ -35,3 +35,7 @@ __all__ = [
 ]
 
 __version__ = "0.1.0"
+
+from cbf_envs.registration import env_id, register_envs  # noqa: E402
+
+register_envs()

@@ -17,7 +17,11 @@ Models (eq. (1) of the paper, ``x_dot = f(x) + g(x) u``):
   ``omega = (-sin(theta) u_x + cos(theta) u_y) / l`` makes ``p_dot = u`` exactly.
   The low-level loop re-evaluates that mapping continuously within a control period,
   so over one period with ``u`` held, ``p' = p + u dt`` exactly and the heading follows
-  in closed form (see :meth:`Unicycle.step`); ``|omega|`` only decreases along it.
+  in closed form (see :meth:`Unicycle.step`). Along it ``omega = -(|u|/l) sin(psi)``
+  with ``|psi|`` (heading minus the direction of ``u``) decaying, so ``|omega|`` only
+  decreases while ``|psi| <= pi/2``; a robot that starts facing away from ``u`` turns
+  through ``|psi| = pi/2``, where ``|omega|`` peaks at ``|u|/l`` within the period (the
+  ``|omega|`` limit below holds at the sample instants).
 
 Input limits are symmetric convex polytopes ``A_i u_i <= b_i`` per robot
 (:meth:`limit_rows`): a regular octagon inscribed in the disc ``|u_i| <= max_speed`` (so

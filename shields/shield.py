@@ -127,6 +127,9 @@ class CBFQP:
         Add the discrete-time margin (see :func:`shields.cbf.discrete_margin`).
     intervention_tol : float
         ``||u - u_nom||`` (m/s) above which the shield counts as having intervened.
+    tighten : float
+        Extra margin (``dh/dt`` units) on every ZCBF row, so that rounding of the
+        applied action (a float32 action space) cannot push an active row below zero.
     """
 
     def __init__(
@@ -140,6 +143,7 @@ class CBFQP:
         relax: bool = True,
         discrete: bool = True,
         intervention_tol: float = 1e-6,
+        tighten: float = 1e-6,
     ):
         if not dt > 0:
             raise ValueError(f"dt must be > 0 s, got {dt!r}")
@@ -155,6 +159,7 @@ class CBFQP:
         self.relax = relax
         self.discrete = discrete
         self.intervention_tol = intervention_tol
+        self.tighten = float(tighten)
         self._pattern: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
 
     # -- public -------------------------------------------------------------------------
@@ -269,7 +274,7 @@ class CBFQP:
                 discrete_margin(bar.curvature, bar.robots_per_row, dyn.max_speed, self.dt)
                 if self.discrete
                 else 0.0
-            )
+            ) + self.tighten
             G, hq = zcbf_rows(h, J.reshape(bar.k, m), self.alpha, self.alpha_kind, margin=margin)
             Gs.append(G)
             hs.append(hq)

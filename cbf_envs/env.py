@@ -1,0 +1,261 @@
+"""The Gymnasium environment: a team of robots and an LTL_robotic task as a lasso."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from cbf_envs.observation import ObservationBuilder
+from cbf_envs.scenario import Scenario, load_scenario
+from cbf_envs.sim import Simulation
+from shields.shield import CBFQP, GoalSpec, SafetyTerm
+
+__all__ = ["LassoEnv"]
+
+
+class LassoEnv(gym.Env):
+    """## Description
+
+    A team of mobile robots (single integrators or unicycles driven through their
+    near-identity look-ahead point) must satisfy an LTL_robotic task (Definition 2 of
+    Srinivasan & Coogan), e.g. the case study of eq. (30). Algorithm 1 turns the task
+    into a lasso ``(R_1 ... R_p)(R_{p+1} ... R_{p+l})^omega`` of constrained
+    reachability objectives ``R_i(Sigma_i, Gamma_i)``: reach ``Gamma_i`` while staying
+    in ``Sigma_i``. The env tracks the current objective and switches when the robots'
+    labelled points are in ``Gamma_i`` (Algorithm 2); the suffix repeats forever.
+    All robots act through one joint action. The paper's controller is
+    ``agents.LassoQPPolicy``; ``shields.ShieldWrapper`` makes any policy safe.
+
+    ## Action Space
+
+    ``Box(-1, 1, (2N,), float32)``: per robot ``i``, entries ``2i, 2i+1`` are the
+    normalised velocity of its labelled point. The velocity applied is
+    ``u_i = max_speed * a_i`` (m/s), scaled along its direction into the input limits:
+    a regular octagon inscribed in ``|u_i| <= max_speed`` and, for unicycles,
+    ``|omega| <= max_angular_speed`` (``omega`` from the Robotarium ``si_to_uni``
+    mapping). A non-finite entry raises ``ValueError`` naming it; the state is kept.
+
+    | index      | meaning                               | unit       |
+    |------------|---------------------------------------|------------|
+    | 2i         | x-velocity of robot i / max_speed     | 1          |
+    | 2i + 1     | y-velocity of robot i / max_speed     | 1          |
+
+    ## Observation Space
+
+    ``Box(float32)`` of the blocks documented in :mod:`cbf_envs.observation`:
+    robot states, every region relative to every robot with its distance-like barrier
+    value, named propositions (connectivity), the current objective (``goal`` and
+    ``safety`` flags per proposition, ``stage`` one-hot) and progress (prefix done,
+    cycles, potential). **The entries that define the current objective** are
+    ``observation[env.obs_builder.objective_slice()]`` (goal flags, safety flags,
+    stage one-hot); they change exactly when ``info["stage"]`` changes.
+
+    ## Rewards
+
+    ``r = bonus * [objective reached] + shaping * (discount * Phi(s') - Phi(s))
+    - cost_weight * cost``. ``Phi`` is minus the summed distance (m) of the goal literals
+    of the current objective from holding (potential-based shaping, Ng et al. 1999:
+    it leaves the optimal policy unchanged for discount ``discount``); ``cost`` is
+    ``info["cost"]``. Defaults: ``bonus=10``, ``shaping=10``, ``discount=0.99``,
+    ``cost_weight=1``.
+
+    ## Starting State
+
+    The scenario's starts (``[[robots]] start``); no noise, so every episode of a fixed
+    scenario starts alike (``cbf_envs/RandomLasso-v0`` draws a new map per seed).
+
+    ## Episode End
+
+    The lasso never ends: episodes are truncated by the registry's
+    ``max_episode_steps`` (the scenario's ``max_steps``). ``terminated`` is True only
+    with ``terminate_on_violation=True`` and ``cost > 0``.
+
+    ## Info
+
+    ``cost`` (float: number of literals of the current ``Sigma_i`` with ``h < 0`` after
+    the step), ``stage`` (int), ``objective`` (str), ``prefix_done`` (bool), ``cycles``
+    (int), ``reached`` (bool: an objective was reached this step), ``violated`` (names),
+    ``collision`` (bool: two robots closer than ``collision_distance``), ``stalled``
+    (bool: no progress for ``stall_steps``). ``shields.ShieldWrapper`` adds ``shield``.
+
+    ## Arguments
+
+    ``scenario`` (built-in name, TOML path or :class:`Scenario`), ``render_mode``
+    (``"rgb_array"`` or ``"human"``), ``formulation`` (``"composite"`` or
+    ``"individual"``, for the Algorithm 2 baseline and the optional reach rows of the
+    shield), ``terminate_on_violation``, ``bonus``, ``shaping``, ``discount``,
+    ``cost_weight``, ``render_size``.
+
+    ## Version History
+
+    * v0: initial release.
+    """
+
+    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 30}
+
+    def __init__(
+        self,
+        scenario: str | Path | Scenario = "surveillance",
+        render_mode: str | None = None,
+        formulation: str | None = None,
+        terminate_on_violation: bool = False,
+        bonus: float = 10.0,
+        shaping: float = 10.0,
+        discount: float = 0.99,
+        cost_weight: float = 1.0,
+        render_size: tuple[int, int] = (640, 400),
+        n_stages: int | None = None,
+    ):
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode must be one of {self.metadata['render_modes']} or None, "
+                f"got {render_mode!r}"
+            )
+        self.render_mode = render_mode
+        self.formulation = formulation
+        self.terminate_on_violation = bool(terminate_on_violation)
+        self.bonus, self.shaping = float(bonus), float(shaping)
+        self.discount, self.cost_weight = float(discount), float(cost_weight)
+        self.render_size = render_size
+        self._n_stages = n_stages
+        self._renderer = None
+        self._set_scenario(scenario if isinstance(scenario, Scenario) else load_scenario(scenario))
+
+    # -- construction -----------------------------------------------------------------
+    def _set_scenario(self, sc: Scenario) -> None:
+        self.scenario = sc
+        self.sim = Simulation(sc, formulation=self.formulation, record=False)
+        self.obs_builder = ObservationBuilder(self.sim.task, self._n_stages)
+        lo, hi = self.obs_builder.bounds()
+        self._obs_lo, self._obs_hi = lo, hi
+        if not hasattr(self, "observation_space") or self.observation_space.shape != lo.shape:
+            self.observation_space = spaces.Box(lo, hi, dtype=np.float32)
+            self.action_space = spaces.Box(-1.0, 1.0, (2 * sc.n,), dtype=np.float32)
+        self._history: list[np.ndarray] = []
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # -- the shield protocol (shields.wrappers) ---------------------------------------
+    @property
+    def shield_qp(self) -> CBFQP:
+        return self.sim.qp
+
+    def shield_state(self) -> np.ndarray:
+        return self.sim.x
+
+    def shield_terms(self) -> list[SafetyTerm]:
+        """ZCBF terms of the current ``Sigma_i`` plus inter-robot distances."""
+        return self.sim.task.safety_terms()
+
+    def shield_goal(self) -> GoalSpec:
+        return self.sim.task.goal()
+
+    def velocity_from_action(self, action: np.ndarray) -> np.ndarray:
+        """The point velocities (N, 2), m/s, that the raw env applies for ``action``:
+        clipped to [-1, 1], times ``max_speed``, scaled into the input limits.
+        Non-finite entries stay non-finite (the shield replaces them)."""
+        a = np.asarray(action, dtype=float).reshape(self.scenario.n, 2)
+        if not np.all(np.isfinite(a)):
+            return a * self.scenario.max_speed
+        u = np.clip(a, -1.0, 1.0) * self.scenario.max_speed
+        return self.sim.dynamics.saturate(self.sim.x, u)
+
+    def action_from_velocity(self, u: np.ndarray) -> np.ndarray:
+        """The normalised action (2N,) float32 that applies velocities ``u`` (N, 2)."""
+        a = np.asarray(u, dtype=float).reshape(-1) / self.scenario.max_speed
+        return np.clip(a, -1.0, 1.0).astype(np.float32)
+
+    # -- gymnasium API ------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        self.sim.reset()
+        self._history = [self.sim.points()]
+        return self._obs(), self._info(0.0, (), False)
+
+    def step(self, action):
+        a = np.asarray(action, dtype=float).reshape(-1)
+        if a.shape != self.action_space.shape:
+            raise ValueError(
+                f"action must have shape {self.action_space.shape}, got {np.shape(action)}"
+            )
+        bad = np.flatnonzero(~np.isfinite(a))
+        if len(bad):
+            raise ValueError(
+                f"non-finite action entries at indices {bad.tolist()} (values "
+                f"{a[bad].tolist()}); the state was not changed"
+            )
+        task = self.sim.task
+        phi0 = task.potential(self.sim.points())
+        ev = self.sim.step(self.velocity_from_action(a))
+        self._keep_inside()
+        P = self.sim.points()
+        phi1 = task.potential(P)
+        reward = (
+            self.bonus * float(ev.switched)
+            + self.shaping * (self.discount * phi1 - phi0)
+            - self.cost_weight * ev.cost
+        )
+        self._history.append(P)
+        if len(self._history) > 2000:
+            del self._history[:1000]
+        terminated = self.terminate_on_violation and ev.cost > 0
+        if self.render_mode == "human":
+            self.render()
+        return self._obs(), float(reward), bool(terminated), False, self._info(
+            ev.cost, ev.violated, ev.switched
+        )
+
+    def _keep_inside(self) -> None:
+        """The arena is a physical wall: a labelled point never leaves it."""
+        P = self.sim.points()
+        xmin, xmax, ymin, ymax = self.scenario.arena
+        Q = np.column_stack([np.clip(P[:, 0], xmin, xmax), np.clip(P[:, 1], ymin, ymax)])
+        if np.any(Q != P):
+            heading = self.sim.x[:, 2] if self.sim.x.shape[1] == 3 else None
+            self.sim.x = self.sim.dynamics.state_from_point(Q, heading)
+
+    def _obs(self) -> np.ndarray:
+        o = self.obs_builder.encode(self.sim.x, self.sim.points())
+        return np.clip(o, self._obs_lo, self._obs_hi)
+
+    def _info(self, cost: float, violated, reached: bool) -> dict[str, Any]:
+        t = self.sim.task
+        info = {
+            "cost": float(cost),
+            "stage": int(t.index),
+            "objective": str(t.objective),
+            "prefix_done": bool(t.prefix_done),
+            "cycles": int(t.cycles),
+            "reached": bool(reached),
+            "violated": tuple(violated),
+            "stalled": bool(t.stalled),
+        }
+        col = self.scenario.collision_barrier()
+        info["collision"] = bool(col is not None and np.any(col.value(self.sim.points()) < -1e-9))
+        return info
+
+    def render(self):
+        if self.render_mode is None:
+            gym.logger.warn("render() called without render_mode; pass render_mode='rgb_array'")
+            return None
+        if self._renderer is None:
+            from cbf_envs.render import Renderer
+
+            self._renderer = Renderer(self.scenario, size=self.render_size)
+        frame = self._renderer.frame(
+            self.sim.x, self._history[-300:], self.sim.task.index, self.sim.task
+        )
+        if self.render_mode == "human":
+            self._renderer.show(frame)
+            return None
+        return frame
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None

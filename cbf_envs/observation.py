@@ -1,0 +1,190 @@
+"""Observation encoding shared by the Gymnasium and the PettingZoo environments.
+
+The observation is a float32 vector built from the labelled points, headings and the
+task tracker: enough for a policy to solve every objective without privileged access.
+Blocks (``N`` robots, ``R`` regions, ``Q`` named propositions, ``M = N R + Q``
+propositions in :meth:`Scenario.propositions` order, ``K`` objectives):
+
+=============  =======  =================================================  ==========
+block          size     entries                                            units
+=============  =======  =================================================  ==========
+``robots``     N*s      per robot: x, y (and cos theta, sin theta: unicycle) m, 1
+``regions``    N*R*3    per robot and region: c_x - p_x, c_y - p_y, d       m
+``named``      Q        distance-like value of each named proposition       m
+``goal``       M        +1 / -1 / 0: literal p / !p of Gamma_i / absent      1
+``safety``     M        +1 / -1 / 0: literal p / !p of Sigma_i / absent      1
+``stage``      K        one-hot index i of the current objective R_{i+1}    1
+``progress``   3        prefix done (0/1), cycles / (1 + cycles), Phi (m)   1, 1, m
+=============  =======  =================================================  ==========
+
+``d`` is the distance-like barrier of ``robot.region`` (metres, > 0 inside). The
+current objective is defined by the ``goal``, ``safety`` and ``stage`` blocks; they
+change exactly when the stage changes. ``Phi`` is the shaping potential of
+:class:`cbf_envs.task.Task` (minus the total remaining distance to the goal literals).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from cbf_envs.task import Task
+
+__all__ = ["ObservationBuilder"]
+
+
+class ObservationBuilder:
+    """Encode the world and the task as fixed-layout float32 vectors.
+
+    Parameters
+    ----------
+    task : Task
+    n_stages : int, optional
+        Size ``K`` of the one-hot stage block (default: the lasso's length). Random maps
+        fix it to their largest lasso so the space does not change between maps.
+    """
+
+    def __init__(self, task: Task, n_stages: int | None = None):
+        sc = task.scenario
+        self.task = task
+        self.n = sc.n
+        self.unicycle = sc.dynamics_kind == "unicycle"
+        self.s = 4 if self.unicycle else 2
+        self.regions = list(sc.regions)
+        self.region_xy = np.array([sc.regions[g].center for g in self.regions]).reshape(-1, 2)
+        self.region_bar = [[sc.barrier(f"{r}.{g}") for g in self.regions] for r in sc.robots]
+        self.named = list(sc.named)
+        self.named_bar = [sc.barrier(q) for q in self.named]
+        self.props = sc.propositions()
+        self.K = n_stages or len(task.objectives)
+        if len(task.objectives) > self.K:
+            raise ValueError(f"lasso has {len(task.objectives)} objectives > n_stages={self.K}")
+        self._flags = [self._objective_flags(i) for i in range(len(task.objectives))]
+        xmin, xmax, ymin, ymax = sc.arena
+        self.diag = float(math.hypot(xmax - xmin, ymax - ymin))
+        self.extent = float(max(abs(xmin), abs(xmax), abs(ymin), abs(ymax)))
+        self.size = (
+            self.n * self.s + self.n * len(self.regions) * 3 + len(self.named)
+            + 2 * len(self.props) + self.K + 3
+        )
+
+    def _objective_flags(self, i: int) -> np.ndarray:
+        o = self.task.objectives[i]
+        idx = {p: k for k, p in enumerate(self.props)}
+        g = np.zeros(len(self.props))
+        s = np.zeros(len(self.props))
+        for lit in o.gamma:
+            g[idx[lit.prop]] = 1.0 if lit.positive else -1.0
+        for lit in o.sigma:
+            s[idx[lit.prop]] = 1.0 if lit.positive else -1.0
+        return np.concatenate([g, s])
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Finite ``low``/``high`` of the Box (positions are kept inside the arena)."""
+        lo, hi = [], []
+        big = self.diag + self.extent  # distance-like values are bounded by the arena
+        for _ in range(self.n):
+            lo += [-self.extent, -self.extent] + ([-1.0, -1.0] if self.unicycle else [])
+            hi += [self.extent, self.extent] + ([1.0, 1.0] if self.unicycle else [])
+        k = self.n * len(self.regions) * 3 + len(self.named)
+        lo += [-big] * k
+        hi += [big] * k
+        k = 2 * len(self.props)
+        lo += [-1.0] * k + [0.0] * self.K + [0.0, 0.0, -big * max(1, len(self.props))]
+        hi += [1.0] * k + [1.0] * self.K + [1.0, 1.0, 0.0]
+        return np.array(lo, dtype=np.float32), np.array(hi, dtype=np.float32)
+
+    def layout(self) -> dict[str, slice]:
+        """Slices of each block in the joint vector."""
+        out, k = {}, 0
+        for name, size in (
+            ("robots", self.n * self.s),
+            ("regions", self.n * len(self.regions) * 3),
+            ("named", len(self.named)),
+            ("goal", len(self.props)),
+            ("safety", len(self.props)),
+            ("stage", self.K),
+            ("progress", 3),
+        ):
+            out[name] = slice(k, k + size)
+            k += size
+        return out
+
+    def objective_slice(self) -> slice:
+        """Entries that define the current objective (goal, safety and stage blocks)."""
+        lay = self.layout()
+        return slice(lay["goal"].start, lay["stage"].stop)
+
+    def encode(self, x: np.ndarray, P: np.ndarray) -> np.ndarray:
+        """Joint observation for state ``x`` (N, d) with labelled points ``P`` (N, 2)."""
+        t = self.task
+        parts = [self._robots(x, P).reshape(-1)]
+        parts.append(self._regions(P).reshape(-1))
+        parts.append(self._named(P))
+        parts.append(self._flags[t.index])
+        stage = np.zeros(self.K)
+        stage[t.index] = 1.0
+        parts.append(stage)
+        parts.append(
+            np.array([float(t.prefix_done), t.cycles / (1.0 + t.cycles), t.potential(P)])
+        )
+        return np.concatenate(parts).astype(np.float32)
+
+    def _robots(self, x, P) -> np.ndarray:
+        if self.unicycle:
+            return np.column_stack([P, np.cos(x[:, 2]), np.sin(x[:, 2])])
+        return P
+
+    def _regions(self, P) -> np.ndarray:
+        out = np.empty((self.n, len(self.regions), 3))
+        out[:, :, :2] = self.region_xy[None, :, :] - P[:, None, :]
+        for i in range(self.n):
+            for j, b in enumerate(self.region_bar[i]):
+                out[i, j, 2] = b.metric(P)[0][0]
+        return out
+
+    def _named(self, P) -> np.ndarray:
+        return np.array([b.metric(P)[0][0] for b in self.named_bar])
+
+    def encode_agent(self, i: int, x: np.ndarray, P: np.ndarray) -> np.ndarray:
+        """Agent ``i``'s view (PettingZoo): own state, its regions, the others relative to
+        it, named propositions, the shared objective, its part in it, and progress.
+
+        Layout: own ``s`` | regions ``R*3`` | others ``(N-1)*2`` (p_j - p_i, m) |
+        named ``Q`` | goal ``M`` | safety ``M`` | mine ``M`` (1 where the proposition is
+        about agent i) | stage ``K`` | progress ``3``.
+        """
+        full = self.encode(x, P)
+        lay = self.layout()
+        own = full[lay["robots"]].reshape(self.n, self.s)[i]
+        reg = full[lay["regions"]].reshape(self.n, -1)[i]
+        others = (np.delete(P, i, axis=0) - P[i]).reshape(-1)
+        name = self.task.scenario.robots[i]
+        mine = np.array(
+            [1.0 if p.split(".")[0] == name and "." in p else 0.0 for p in self.props]
+        )
+        for q, t in self.task.scenario.named.items():
+            if name in t["robots"]:
+                mine[self.props.index(q)] = 1.0
+        return np.concatenate(
+            [own, reg, others, full[lay["named"]], full[lay["goal"]], full[lay["safety"]],
+             mine, full[lay["stage"]], full[lay["progress"]]]
+        ).astype(np.float32)
+
+    def agent_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        lo, hi = self.bounds()
+        lay = self.layout()
+        big = self.diag + self.extent
+        s, R, M = self.s, len(self.regions), len(self.props)
+        parts_lo = [lo[lay["robots"]][:s], lo[lay["regions"]][: R * 3],
+                    np.full((self.n - 1) * 2, -self.diag), lo[lay["named"]],
+                    lo[lay["goal"]], lo[lay["safety"]], np.zeros(M), lo[lay["stage"]],
+                    lo[lay["progress"]]]
+        parts_hi = [hi[lay["robots"]][:s], hi[lay["regions"]][: R * 3],
+                    np.full((self.n - 1) * 2, self.diag), hi[lay["named"]],
+                    hi[lay["goal"]], hi[lay["safety"]], np.ones(M), hi[lay["stage"]],
+                    hi[lay["progress"]]]
+        del big
+        return (np.concatenate(parts_lo).astype(np.float32),
+                np.concatenate(parts_hi).astype(np.float32))

@@ -1,0 +1,45 @@
+"""Gymnasium registration of every built-in scenario, ``Lasso-v0`` and ``RandomLasso-v0``."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+from gymnasium.wrappers import TimeLimit
+
+from cbf_envs.scenario import builtin_scenarios, load_scenario
+
+__all__ = ["register_envs", "env_id", "make_lasso"]
+
+
+def env_id(scenario: str) -> str:
+    """``"surveillance"`` -> ``"cbf_envs/Surveillance-v0"``."""
+    return "cbf_envs/" + "".join(p.capitalize() for p in scenario.replace("-", "_").split("_")) + "-v0"
+
+
+def make_lasso(scenario="surveillance", max_episode_steps: int | None = None, **kwargs):
+    """Entry point of ``cbf_envs/Lasso-v0``: a :class:`LassoEnv` truncated at the
+    scenario's ``max_steps`` (or ``max_episode_steps``)."""
+    from cbf_envs.env import LassoEnv
+
+    env = LassoEnv(scenario=scenario, **kwargs)
+    return TimeLimit(env, max_episode_steps or env.scenario.max_steps)
+
+
+def register_envs() -> None:
+    for name in builtin_scenarios():
+        i = env_id(name)
+        if i in gym.registry:
+            continue
+        gym.register(
+            id=i,
+            entry_point="cbf_envs.env:LassoEnv",
+            kwargs={"scenario": name},
+            max_episode_steps=load_scenario(name).max_steps,
+        )
+    if "cbf_envs/Lasso-v0" not in gym.registry:
+        gym.register(id="cbf_envs/Lasso-v0", entry_point="cbf_envs.registration:make_lasso")
+    if "cbf_envs/RandomLasso-v0" not in gym.registry:
+        gym.register(
+            id="cbf_envs/RandomLasso-v0",
+            entry_point="cbf_envs.random_maps:RandomLassoEnv",
+            max_episode_steps=3000,
+        )

@@ -1,0 +1,548 @@
+"""Rendering: ``rgb_array`` frames for the environments and the ``--plot`` figure of a run.
+
+Headless by construction: everything is drawn on a :class:`matplotlib.figure.Figure` with
+its own :class:`~matplotlib.backends.backend_agg.FigureCanvasAgg`; pyplot (and its global
+figure manager) is never imported, so ``MPLBACKEND`` and ``DISPLAY`` do not matter.
+
+* :class:`Renderer` draws one frame of a world: the arena, every region (light fill and
+  its name), the regions of the current objective's ``Sigma_i`` that a robot must avoid
+  (hatched red) or stay in (dashed blue), the goal regions of ``Gamma_i`` (thick green
+  outline, with the robots that must reach them), connectivity propositions (a dashed
+  line between their robots, green when ``h >= 0``, red otherwise), the robots at their
+  labelled points (heading ticks for unicycles), their recent trails, and a line naming
+  the objective. The static part is rendered once per objective and cached; a frame
+  restores it and redraws only the moving artists (blitting).
+* :func:`plot_run` writes the figure of a whole run in the manner of the paper's Fig. 3:
+  the map with the trajectories, beside the barrier values ``h(t)`` of the safety
+  literals of ``G(...)`` and the objective index over time.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Circle, Ellipse, Patch, Rectangle
+
+from cbf_envs.lasso import Lasso
+from cbf_envs.scenario import Region, Scenario
+from cbf_envs.spec import Literal
+from cbf_envs.task import Task
+
+__all__ = ["Renderer", "plot_run", "ROBOT_COLORS"]
+
+# Okabe-Ito, colour-blind safe; red and green are kept for unsafe / goal.
+ROBOT_COLORS = (
+    "#0072B2", "#E69F00", "#CC79A7", "#56B4E9", "#D55E00", "#000000", "#F0E442", "#999999",
+)
+_INK = "#222222"
+_REGION_FACE = "#e9ecef"
+_REGION_EDGE = "#9aa0a6"
+_UNSAFE_FACE = "#fbe3e1"
+_UNSAFE_EDGE = "#c62828"
+_GOAL_FACE = "#e3f4e5"
+_GOAL_EDGE = "#2e7d32"
+_KEEP_EDGE = "#1565c0"
+_OK = "#2e7d32"
+_BAD = "#c62828"
+_LABEL_BOX = {"boxstyle": "round,pad=0.2", "fc": "white", "ec": "none", "alpha": 0.7}
+
+
+def _robot_color(i: int) -> str:
+    return ROBOT_COLORS[i % len(ROBOT_COLORS)]
+
+
+def _region_patch(region: Region, **kw) -> Circle | Ellipse:
+    """A matplotlib patch of a region (angle converted from radians to degrees)."""
+    if region.shape == "disc":
+        return Circle(region.center, region.radius, **kw)
+    a, b = region.axes
+    return Ellipse(region.center, 2 * a, 2 * b, angle=float(np.degrees(region.angle)), **kw)
+
+
+def _label_positions(regions: Mapping[str, Region]) -> dict[str, tuple[float, float]]:
+    """Where each region's name goes: its centre, unless the region holds another
+    region's centre (nested or overlapping regions); then towards its far side.
+    """
+    out = {}
+    for g, reg in regions.items():
+        c = np.asarray(reg.center, dtype=float)
+        inside = [
+            np.asarray(o.center, dtype=float)
+            for h, o in regions.items()
+            if h != g and reg.contains(o.center)
+        ]
+        if inside:
+            away = c - np.mean(inside, axis=0)
+            nrm = np.linalg.norm(away)
+            away = away / nrm if nrm > 1e-9 else np.array([0.0, 1.0])
+            ext = reg.radius if reg.shape == "disc" else max(reg.axes)
+            c = c + 0.65 * ext * away
+        out[g] = (float(c[0]), float(c[1]))
+    return out
+
+
+def _literal_regions(lits: Iterable[Literal]) -> dict[str, list[str]]:
+    """Region name -> robots of the ``robot.region`` literals in ``lits``."""
+    out: dict[str, list[str]] = {}
+    for lit in sorted(lits):
+        if lit.region is not None:
+            out.setdefault(lit.region, []).append(lit.robot)
+    return out
+
+
+def _style_region(patch, unsafe: bool, goal: bool, keep: bool) -> None:
+    face, edge, lw, ls, hatch = _REGION_FACE, _REGION_EDGE, 1.0, "-", None
+    if unsafe:
+        face, edge, lw, hatch = _UNSAFE_FACE, _UNSAFE_EDGE, 1.2, "////"
+    if keep:
+        edge, lw, ls = _KEEP_EDGE, 1.6, "--"
+    if goal:
+        face = _GOAL_FACE if not unsafe else face
+        edge, lw, ls = _GOAL_EDGE, 2.6, "-"
+    patch.set_facecolor(face)
+    patch.set_edgecolor(edge)
+    patch.set_linewidth(lw)
+    patch.set_linestyle(ls)
+    patch.set_hatch(hatch)
+
+
+def _arena_axes(ax, scenario: Scenario, pad: float = 0.04) -> None:
+    x0, x1, y0, y1 = scenario.arena
+    ax.set_xlim(x0 - pad, x1 + pad)
+    ax.set_ylim(y0 - pad, y1 + pad)
+    ax.set_aspect("equal", adjustable="box")
+    ax.add_patch(
+        Rectangle((x0, y0), x1 - x0, y1 - y0, facecolor="white", edgecolor=_INK, lw=1.2, zorder=0)
+    )
+
+
+class Renderer:
+    """Frames of a scenario's world for ``render()`` (``rgb_array``) and ``human`` mode.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The world to draw (arena, regions, named propositions, dynamics).
+    size : tuple of int
+        ``(width, height)`` of a frame in pixels.
+    trail : int
+        How many of the most recent points of ``points_history`` each robot's trail shows.
+
+    The figure is built once; :meth:`frame` moves the robots, trails and connectivity
+    lines and re-renders only those over a cached background (one per objective).
+    :meth:`close` releases the figure (and a ``human`` window, if one was opened).
+    """
+
+    _DPI = 100
+
+    def __init__(
+        self, scenario: Scenario, size: tuple[int, int] = (640, 400), trail: int = 300
+    ):
+        w, h = (int(v) for v in size)
+        if w < 64 or h < 64:
+            raise ValueError(f"render size must be at least (64, 64) pixels, got {tuple(size)!r}")
+        if int(trail) < 0:
+            raise ValueError(f"trail must be >= 0 points, got {trail!r}")
+        self.scenario = scenario
+        self.size = (w, h)
+        self.trail = int(trail)
+        self._dynamics = scenario.make_dynamics()
+        self._unicycle = scenario.dynamics_kind == "unicycle"
+        self._named = {p: scenario.barrier(p) for p in scenario.named}
+        self._warned: set[str] = set()
+        self._window = None  # pygame surface once shown; False after a refusal
+        self._clock = None
+        self._build()
+
+    # -- construction ---------------------------------------------------------------------
+    def _build(self) -> None:
+        w, h = self.size
+        fig = Figure(figsize=(w / self._DPI, h / self._DPI), dpi=self._DPI, facecolor="white")
+        self._canvas = FigureCanvasAgg(fig)
+        self._fig = fig
+        top = 1.0 - 24.0 / h  # a 24 px strip for the objective line
+        ax = fig.add_axes((0.005, 0.005, 0.99, top - 0.01))
+        ax.set_axis_off()
+        _arena_axes(ax, self.scenario)
+        self._ax = ax
+        sc = self.scenario
+        span = min(sc.arena[1] - sc.arena[0], sc.arena[3] - sc.arena[2])
+        self._body = max(0.5 * sc.collision_distance, 0.025 * span)
+        self._patches: dict[str, Circle | Ellipse] = {}
+        self._labels = {}
+        pos = _label_positions(sc.regions)
+        for g, reg in sc.regions.items():
+            p = _region_patch(reg, zorder=1)
+            _style_region(p, False, False, False)
+            ax.add_patch(p)
+            self._patches[g] = p
+            self._labels[g] = ax.text(
+                *pos[g], g, ha="center", va="center", fontsize=9, color="#555555", zorder=2,
+                bbox=_LABEL_BOX,
+            )
+        anim = {"animated": True}
+        self._trails = []
+        self._bodies = []
+        self._heads = []
+        self._names = []
+        for i, r in enumerate(sc.robots):
+            c = _robot_color(i)
+            (tr,) = ax.plot([], [], color=c, lw=1.4, alpha=0.75, zorder=3, **anim)
+            body = Circle((0, 0), self._body, facecolor=c, edgecolor=_INK, lw=0.8, zorder=5,
+                          **anim)
+            ax.add_patch(body)
+            (hd,) = ax.plot([], [], color=_INK, lw=1.8, solid_capstyle="round", zorder=6, **anim)
+            nm = ax.text(0, 0, r, fontsize=8, color=_INK, ha="left", va="bottom", zorder=7,
+                         **anim)
+            self._trails.append(tr)
+            self._bodies.append(body)
+            self._heads.append(hd)
+            self._names.append(nm)
+        self._conn = {}
+        for p in self._named:
+            (ln,) = ax.plot([], [], ls=(0, (4, 3)), lw=1.6, color=_OK, zorder=4, **anim)
+            tx = ax.text(0, 0, "", fontsize=7, ha="center", va="center", zorder=7,
+                         bbox={"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none",
+                               "alpha": 0.8}, **anim)
+            self._conn[p] = (ln, tx)
+        self._title = fig.text(0.01, 1.0 - 12.0 / h, "", ha="left", va="center", fontsize=10,
+                               color=_INK, **anim)
+        self._clock_text = fig.text(0.99, 1.0 - 12.0 / h, "", ha="right", va="center",
+                                    fontsize=9, color="#555555", **anim)
+        self._animated = (
+            self._trails + self._conn_artists() + self._bodies + self._heads + self._names
+        )
+        self._backgrounds: dict[int, object] = {}
+        self._closed = False
+
+    def _conn_artists(self) -> list:
+        return [a for pair in self._conn.values() for a in pair]
+
+    def _background(self, task: Task, stage: int):
+        bg = self._backgrounds.get(stage)
+        if bg is not None:
+            return bg
+        o = task.objectives[stage]
+        unsafe = _literal_regions(lit for lit in o.sigma if not lit.positive)
+        keep = _literal_regions(lit for lit in o.sigma if lit.positive)
+        goal = _literal_regions(lit for lit in o.gamma if lit.positive)
+        for g, p in self._patches.items():
+            _style_region(p, g in unsafe, g in goal, g in keep)
+            lab = self._labels[g]
+            if g in goal:
+                lab.set_text(f"{g} \u2190 {', '.join(goal[g])}")
+                lab.set_color(_GOAL_EDGE)
+                lab.set_fontweight("bold")
+            else:
+                lab.set_text(g)
+                lab.set_color(_UNSAFE_EDGE if g in unsafe else "#555555")
+                lab.set_fontweight("normal")
+        self._canvas.draw()
+        bg = self._canvas.copy_from_bbox(self._fig.bbox)
+        self._backgrounds[stage] = bg
+        return bg
+
+    # -- frames -------------------------------------------------------------------------
+    def frame(
+        self,
+        states: np.ndarray,
+        points_history: Sequence[np.ndarray] | np.ndarray,
+        stage: int,
+        task: Task,
+    ) -> np.ndarray:
+        """Draw one frame.
+
+        Parameters
+        ----------
+        states : ndarray
+            Joint state, shape (N, d): x, y in m (and heading theta in rad for unicycles).
+        points_history : sequence of ndarray
+            Recent labelled points, each (N, 2) in m, oldest first (an array (K, N, 2) too);
+            the last ``trail`` of them are drawn.
+        stage : int
+            Index of the current objective in ``task.objectives``.
+        task : Task
+            The task tracker (objectives, cycle count, step count).
+
+        Returns
+        -------
+        ndarray
+            The image, shape (H, W, 3), uint8.
+        """
+        if self._closed:
+            raise RuntimeError("Renderer.frame() called after close()")
+        sc = self.scenario
+        x = np.asarray(states, dtype=float).reshape(sc.n, -1)
+        if not 0 <= stage < len(task.objectives):
+            raise ValueError(f"stage {stage} out of range 0..{len(task.objectives) - 1}")
+        P = self._dynamics.point(x)
+        hist = np.asarray(points_history[-self.trail:] if self.trail else [], dtype=float)
+        hist = hist.reshape(-1, sc.n, 2)
+        for i in range(sc.n):
+            pi = P[i]
+            if len(hist):
+                tr = np.vstack([hist[:, i], pi[None]])
+                self._trails[i].set_data(tr[:, 0], tr[:, 1])
+            else:
+                self._trails[i].set_data([], [])
+            self._bodies[i].set_center((pi[0], pi[1]))
+            if self._unicycle:
+                th = x[i, 2]
+                tip = pi + 1.9 * self._body * np.array([np.cos(th), np.sin(th)])
+                self._heads[i].set_data([pi[0], tip[0]], [pi[1], tip[1]])
+            self._names[i].set_position((pi[0] + 0.8 * self._body, pi[1] + 0.8 * self._body))
+        for p, (ln, tx) in self._conn.items():
+            b = self._named[p]
+            hv = float(b.value(P)[0])
+            a, c = P[b.i], P[b.j]
+            col = _OK if hv >= 0 else _BAD
+            ln.set_data([a[0], c[0]], [a[1], c[1]])
+            ln.set_color(col)
+            m = 0.5 * (a + c)
+            tx.set_position((m[0], m[1]))
+            tx.set_text(f"{p} {hv:+.2f}")
+            tx.set_color(col)
+        o = task.objectives[stage]
+        if not o.in_suffix:
+            where = "prefix"
+        elif o.gamma:
+            where = f"cycle {task.cycles + 1}"
+        else:
+            where = "hold"
+        self._title.set_text(f"{o.name}: Gamma = {o.goal_text}  ({where})")
+        self._clock_text.set_text(f"t = {task.steps * sc.dt:.1f} s")
+
+        bg = self._background(task, stage)
+        self._canvas.restore_region(bg)
+        for a in self._animated:
+            self._ax.draw_artist(a)
+        self._fig.draw_artist(self._title)
+        self._fig.draw_artist(self._clock_text)
+        img = np.asarray(self._canvas.buffer_rgba())[:, :, :3]
+        return np.ascontiguousarray(img[: self.size[1], : self.size[0]])
+
+    def pixel(self, x: float, y: float) -> tuple[int, int]:
+        """``(row, column)`` of the frame pixel at the arena point ``(x, y)``, m."""
+        if self._closed:
+            raise RuntimeError("Renderer.pixel() called after close()")
+        if not self._backgrounds:
+            self._ax.apply_aspect()
+        u, v = self._ax.transData.transform((x, y))
+        return int(self.size[1] - v), int(u)
+
+    # -- human mode ---------------------------------------------------------------------
+    def _warn_once(self, msg: str) -> None:
+        if msg not in self._warned:
+            self._warned.add(msg)
+            from gymnasium import logger
+
+            logger.warn(msg)
+
+    def show(self, frame: np.ndarray, fps: float | None = None) -> None:
+        """Show a frame in a window (``human`` render mode) with pygame.
+
+        Without pygame, or on Linux without ``DISPLAY``/``WAYLAND_DISPLAY``, it warns once
+        through ``gymnasium.logger`` and does nothing; it never raises for that.
+        """
+        if self._window is False:
+            return
+        try:
+            import pygame
+        except ImportError:
+            self._warn_once(
+                "render_mode='human' needs pygame (pip install pygame); frames are not shown. "
+                "Use render_mode='rgb_array' for images."
+            )
+            self._window = False
+            return
+        if sys.platform.startswith("linux") and not (
+            os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+        ):
+            self._warn_once(
+                "render_mode='human': no display (DISPLAY is not set); frames are not shown. "
+                "Use render_mode='rgb_array' for images."
+            )
+            self._window = False
+            return
+        img = np.asarray(frame, dtype=np.uint8)
+        if self._window is None:
+            try:
+                pygame.init()
+                pygame.display.init()
+                self._window = pygame.display.set_mode((img.shape[1], img.shape[0]))
+                pygame.display.set_caption(f"cbf-envs: {self.scenario.name}")
+                self._clock = pygame.time.Clock()
+            except pygame.error as e:
+                self._warn_once(f"render_mode='human': cannot open a window ({e}); not shown")
+                self._window = False
+                return
+        surf = pygame.surfarray.make_surface(np.transpose(img, (1, 0, 2)))
+        self._window.blit(surf, (0, 0))
+        pygame.event.pump()
+        pygame.display.flip()
+        if fps:
+            self._clock.tick(fps)
+
+    def close(self) -> None:
+        """Release the figure and any window; :meth:`frame` refuses afterwards."""
+        if self._closed:
+            return
+        self._closed = True
+        self._backgrounds.clear()
+        self._fig.clear()
+        self._fig = None
+        self._canvas = None
+        if self._window not in (None, False):
+            import pygame
+
+            pygame.display.quit()
+        self._window = None
+
+
+# -- the figure of a run -------------------------------------------------------------------
+
+
+def _literal_series(scenario: Scenario, positions: np.ndarray, lits: Iterable[Literal]):
+    out = {}
+    for lit in lits:
+        b = scenario.literal_barrier(lit)
+        out[str(lit)] = np.array([b.value(P)[0] for P in positions], dtype=float)
+    return out
+
+
+def plot_run(
+    scenario: Scenario,
+    traj: Mapping[str, np.ndarray],
+    task_values: Mapping[str, np.ndarray] | None,
+    path: str | os.PathLike,
+    lasso: Lasso | None = None,
+) -> Path:
+    """Write the figure of a run (PNG, Agg): map with trajectories, barriers over time.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The world the run was made in.
+    traj : mapping
+        The arrays of :meth:`cbf_envs.sim.Simulation.trajectory` (or a loaded ``.npz``):
+        ``t`` (T,) in s, ``positions`` (T, N, 2) in m, ``stage`` (T,); others are unused.
+    task_values : mapping of str to ndarray, optional
+        Literal text (e.g. ``"conn"``, ``"!r1.O"``) -> its ``h`` over time, shape (T,).
+        ``None`` computes ``h`` for the safety literals of the spec's ``G(...)`` from the
+        positions.
+    path : str or PathLike
+        Output file (PNG).
+    lasso : Lasso, optional
+        Names the objectives on the stage axis; default ``scenario.lasso()``.
+
+    Returns
+    -------
+    Path
+        ``path``.
+    """
+    pos = np.asarray(traj["positions"], dtype=float)
+    if pos.ndim != 3 or pos.shape[1:] != (scenario.n, 2):
+        raise ValueError(
+            f"traj['positions'] must have shape (T, {scenario.n}, 2), got {pos.shape}"
+        )
+    T = len(pos)
+    t = np.asarray(traj["t"], dtype=float)[:T] if "t" in traj else np.arange(T) * scenario.dt
+    stage = np.asarray(traj["stage"], dtype=int)[:T] if "stage" in traj else None
+    spec = scenario.spec
+    if task_values is None:
+        values = _literal_series(scenario, pos, sorted(spec.globe))
+    else:
+        values = {str(k): np.asarray(v, dtype=float)[:T] for k, v in task_values.items()}
+    lasso = lasso or scenario.lasso()
+
+    rows = len(values) + (stage is not None)
+    fig = Figure(figsize=(13.0, max(4.8, 1.25 * rows + 1.0)), dpi=120, layout="constrained")
+    FigureCanvasAgg(fig)
+    gs = fig.add_gridspec(max(rows, 1), 2, width_ratios=(1.5, 1.0))
+    ax = fig.add_subplot(gs[:, 0])
+    _arena_axes(ax, scenario)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.tick_params(labelsize=8)
+
+    # the map: unsafe regions of G(...), goal regions of any objective
+    unsafe = _literal_regions(lit for lit in spec.globe if not lit.positive)
+    keep = _literal_regions(lit for lit in spec.globe | spec.persist if lit.positive)
+    goals: dict[str, list[str]] = {}
+    for o in lasso.objectives:
+        for g, rs in _literal_regions(lit for lit in o.gamma if lit.positive).items():
+            goals.setdefault(g, [])
+            goals[g] += [r for r in rs if r not in goals[g]]
+    labels = _label_positions(scenario.regions)
+    for g, reg in scenario.regions.items():
+        p = _region_patch(reg, zorder=1)
+        _style_region(p, g in unsafe, g in goals, g in keep)
+        ax.add_patch(p)
+        col = _GOAL_EDGE if g in goals else (_UNSAFE_EDGE if g in unsafe else "#555555")
+        ax.text(*labels[g], g, ha="center", va="center", fontsize=11, color=col,
+                fontweight="bold" if g in goals else "normal", zorder=2, bbox=_LABEL_BOX)
+    handles = []
+    for i, r in enumerate(scenario.robots):
+        c = _robot_color(i)
+        ax.plot(pos[:, i, 0], pos[:, i, 1], color=c, lw=1.6, zorder=3)
+        ax.plot(*pos[0, i], "o", ms=8, mfc="white", mec=c, mew=2.0, zorder=5)
+        ax.plot(*pos[-1, i], "s", ms=7, mfc=c, mec=_INK, mew=0.8, zorder=5)
+        handles.append(Line2D([], [], color=c, lw=2, label=r))
+    handles += [
+        Line2D([], [], ls="", marker="o", ms=7, mfc="white", mec=_INK, label="start"),
+        Line2D([], [], ls="", marker="s", ms=6, mfc="#888888", mec=_INK, label="end"),
+    ]
+    if unsafe:
+        handles.append(Patch(fc=_UNSAFE_FACE, ec=_UNSAFE_EDGE, hatch="////", label="unsafe"))
+    if goals:
+        handles.append(Patch(fc=_GOAL_FACE, ec=_GOAL_EDGE, lw=2, label="goal"))
+    ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.09),
+              ncol=min(len(handles), 8), fontsize=8, frameon=False)
+    ax.set_title(f"{scenario.name}: {spec}", fontsize=9, loc="left", wrap=True)
+
+    # the right column: h(t) per safety literal, then the stage
+    switches = t[1:][np.diff(stage) != 0] if stage is not None and T > 1 else np.array([])
+    axes = []
+    for k, (name, h) in enumerate(values.items()):
+        a = fig.add_subplot(gs[k, 1], sharex=axes[0] if axes else None)
+        a.axhline(0.0, color=_BAD, lw=0.9, ls="--")
+        a.plot(t[: len(h)], h, color=_INK, lw=1.3)
+        lo = min(float(np.nanmin(h)) if len(h) else 0.0, 0.0)
+        if lo < 0:
+            a.axhspan(lo * 1.1, 0.0, color=_BAD, alpha=0.08, lw=0)
+        for s in switches:
+            a.axvline(s, color="#bbbbbb", lw=0.7, zorder=0)
+        a.set_ylabel(f"h[{name}]", fontsize=8)
+        a.tick_params(labelsize=7, labelbottom=False)
+        a.grid(alpha=0.25, lw=0.5)
+        axes.append(a)
+    if stage is not None:
+        a = fig.add_subplot(gs[rows - 1, 1], sharex=axes[0] if axes else None)
+        a.step(t, stage, where="post", color=_GOAL_EDGE, lw=1.5)
+        n_obj = len(lasso.objectives)
+        a.set_yticks(range(n_obj))
+        a.set_yticklabels(
+            [f"{o.name}: {o.goal_text}" for o in lasso.objectives], fontsize=7
+        )
+        a.set_ylim(-0.5, n_obj - 0.5)
+        a.set_ylabel("objective", fontsize=8)
+        a.tick_params(labelsize=7)
+        a.grid(alpha=0.25, lw=0.5)
+        axes.append(a)
+    if axes:
+        axes[-1].tick_params(labelbottom=True)
+        axes[-1].set_xlabel("t (s)", fontsize=8)
+        axes[0].set_title("barrier values h(t) (safe: h >= 0) and current objective",
+                          fontsize=9, loc="left")
+        axes[0].set_xlim(t[0], t[-1] if T > 1 else t[0] + scenario.dt)
+    out = Path(path)
+    fig.savefig(out, dpi=120, format="png", facecolor="white")
+    fig.clear()
+    return out

@@ -1,0 +1,141 @@
+"""Shield wrappers: every action that reaches the robots has passed the CBF-QP.
+
+The minimally invasive shield solves ``min ||u - u_nom||^2`` subject to the ZCBF rows
+of the current safety set, inter-robot distances, arena walls and input limits
+(:class:`shields.shield.CBFQP`), with the ladder hard -> relaxed (eq. (14)) ->
+braking. The wrapped environment provides the *shield protocol* on its ``unwrapped``
+object (``cbf_envs`` envs do):
+
+* ``shield_qp`` -- the :class:`~shields.shield.CBFQP` of its dynamics and arena;
+* ``shield_state()`` -- the joint state (N, d);
+* ``shield_terms()`` -- the ZCBF terms in force (list of :class:`SafetyTerm`);
+* ``shield_goal()`` -- the current goal rows (only with ``include_reach=True``);
+* ``velocity_from_action(a)`` / ``action_from_velocity(u)`` -- the action mapping.
+
+``info["shield"]`` holds ``intervened``, ``correction_norm`` (m/s), ``slack`` (largest
+relaxation; > 0 means a safety row **was relaxed**: the step is not certified safe),
+``slacks`` (per relaxed row), ``fallback``, ``rung``, ``solve_seconds``,
+``build_seconds`` and ``pre_filter_cost`` (the unshielded action would have left a
+safe set in this step).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+__all__ = ["ShieldWrapper", "ParallelShieldWrapper"]
+
+_PROTOCOL = (
+    "shield_qp", "shield_state", "shield_terms", "shield_goal",
+    "velocity_from_action", "action_from_velocity",
+)
+
+
+def _check_protocol(base: Any, who: str) -> None:
+    missing = [m for m in _PROTOCOL if not hasattr(base, m)]
+    if missing:
+        raise TypeError(
+            f"{who} needs an environment that implements the shield protocol; "
+            f"{type(base).__name__} lacks {missing} (see shields.wrappers docstring)"
+        )
+
+
+class _Core:
+    """The shared step logic of both wrappers."""
+
+    def __init__(self, base, include_reach: bool, correction_penalty: float):
+        if correction_penalty < 0:
+            raise ValueError(f"correction_penalty must be >= 0, got {correction_penalty!r}")
+        self.base = base
+        self.include_reach = bool(include_reach)
+        self.correction_penalty = float(correction_penalty)
+
+    def filter(self, action: np.ndarray) -> tuple[np.ndarray, dict]:
+        b = self.base
+        x = b.shield_state()
+        terms = b.shield_terms()
+        u_nom = b.velocity_from_action(action)
+        goal = b.shield_goal() if self.include_reach else None
+        pre = b.shield_qp.would_violate(x, u_nom, terms)
+        res = b.shield_qp.project(x, u_nom, terms, goal)
+        info = res.info()
+        info["pre_filter_cost"] = bool(pre)
+        return b.action_from_velocity(res.u), info
+
+
+class ShieldWrapper(gym.Wrapper):
+    """Gymnasium shield: ``step(a)`` applies the CBF-QP projection of ``a``.
+
+    Parameters
+    ----------
+    env : gymnasium.Env
+        An env implementing the shield protocol (any ``cbf_envs`` env).
+    include_reach : bool
+        Also impose the current objective's FCBF goal rows (off by default: a pure
+        safety filter).
+    correction_penalty : float
+        Subtract ``correction_penalty * ||u - u_nom||`` (m/s) from the reward (0: off).
+    """
+
+    def __init__(self, env: gym.Env, include_reach: bool = False, correction_penalty: float = 0.0):
+        super().__init__(env)
+        _check_protocol(env.unwrapped, "ShieldWrapper")
+        self._core = _Core(env.unwrapped, include_reach, correction_penalty)
+
+    def step(self, action):
+        safe, sinfo = self._core.filter(np.asarray(action, dtype=float))
+        obs, reward, terminated, truncated, info = self.env.step(safe)
+        info["shield"] = sinfo
+        reward = float(reward) - self._core.correction_penalty * sinfo["correction_norm"]
+        return obs, reward, terminated, truncated, info
+
+
+class ParallelShieldWrapper:
+    """PettingZoo shield for a ``ParallelEnv``: the joint action of all agents passes
+    one CBF-QP (coupled rows such as connectivity and collisions need the joint
+    problem), then each agent receives its part. Same options as :class:`ShieldWrapper`.
+    """
+
+    def __init__(self, env, include_reach: bool = False, correction_penalty: float = 0.0):
+        self.env = env
+        base = getattr(env, "unwrapped", env)
+        _check_protocol(base, "ParallelShieldWrapper")
+        self._core = _Core(base, include_reach, correction_penalty)
+
+    def __getattr__(self, name):
+        if name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(self.env, name)
+
+    @property
+    def unwrapped(self):
+        return getattr(self.env, "unwrapped", self.env)
+
+    def reset(self, seed=None, options=None):
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, actions: dict):
+        base = self._core.base
+        joint = base.joint_action(actions)
+        safe, sinfo = self._core.filter(joint)
+        obs, rewards, terms, truncs, infos = self.env.step(base.split_action(safe))
+        pen = self._core.correction_penalty * sinfo["correction_norm"]
+        for a in infos:
+            infos[a]["shield"] = dict(sinfo)
+        rewards = {a: float(r) - pen for a, r in rewards.items()}
+        return obs, rewards, terms, truncs, infos
+
+    def observation_space(self, agent):
+        return self.env.observation_space(agent)
+
+    def action_space(self, agent):
+        return self.env.action_space(agent)
+
+    def render(self):
+        return self.env.render()
+
+    def close(self):
+        return self.env.close()
