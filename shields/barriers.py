@@ -86,8 +86,9 @@ class Barrier:
     def metric(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Distance-like values (k,) in metres and Jacobians (k, N, 2) for FCBF rows.
 
-        The default divides ``h`` by the gradient norm at a unit scale (exact for linear
-        terms); subclasses give exact distance-like functions.
+        The default divides ``h`` and ``J`` by the gradient norm, which is exact only for
+        linear terms (constant gradient); every nonlinear subclass overrides it with an
+        exact distance-like function and its Jacobian.
         """
         h, J = self.evaluate(P)
         g = np.sqrt(np.einsum("kij,kij->k", J, J))
@@ -303,6 +304,16 @@ class PairDistance(Barrier):
         J[self._rows, self.pairs[:, 0]] = 2.0 * d
         J[self._rows, self.pairs[:, 1]] = -2.0 * d
         return np.einsum("ij,ij->i", d, d) - self.distance**2, J
+
+    def metric(self, P):
+        """``|p_i - p_j| - d`` (m) per pair, with its exact Jacobian."""
+        d = P[self.pairs[:, 0]] - P[self.pairs[:, 1]]
+        n = np.hypot(d[:, 0], d[:, 1])
+        e = d / np.maximum(n, 1e-12)[:, None]
+        J = np.zeros((len(self.pairs),) + P.shape)
+        J[self._rows, self.pairs[:, 0]] = e
+        J[self._rows, self.pairs[:, 1]] = -e
+        return n - self.distance, J
 
 
 class Halfplane(Barrier):

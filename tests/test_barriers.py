@@ -150,16 +150,27 @@ def test_barrier_curvature_bounds_second_order_drop(name):
         assert np.all(term.value(P + D) >= bound - 1e-12)
 
 
-@pytest.mark.parametrize("name", ["disc", "ellipse", "ellipse_neg_angle", "connectivity",
-                                  "!pair_distance", "!connectivity"])
-def test_barrier_curvature_bound_is_tight(name):
-    """The bound is the largest eigenvalue of -Hessian (a smaller one would fail)."""
+CURVED = [n for n in IDS if ALL[n].curvature.max() > 0]
+TIGHT = {"disc", "ellipse", "ellipse_neg_angle", "connectivity", "!pair_distance"}
+
+
+@pytest.mark.parametrize("name", CURVED)
+def test_barrier_curvature_bounds_largest_neg_hessian_eigenvalue(name):
+    """``curvature`` bounds eig(-Hessian h) from above, and equals it where it is tight."""
     term = ALL[name]
     rng = np.random.default_rng(4)
-    P = random_points(rng)
-    for r in range(term.k):
-        lam = max_neg_hessian_eig(lambda Q: term.value(Q)[r], P)
-        assert lam == pytest.approx(term.curvature[r], rel=1e-4)
+    for _ in range(3):
+        P = random_points(rng)
+        for r in range(term.k):
+            lam = max_neg_hessian_eig(lambda Q: term.value(Q)[r], P)
+            assert lam <= term.curvature[r] + 1e-4
+            if name in TIGHT:
+                assert lam == pytest.approx(term.curvature[r], rel=1e-4)
+
+
+def test_barrier_curvature_zero_only_for_convex_terms():
+    assert set(CURVED) == {"disc", "ellipse", "ellipse_neg_angle", "connectivity",
+                           "!connectivity", "!pair_distance"}
 
 
 @pytest.mark.parametrize("name", sorted(TERMS))

@@ -1,0 +1,376 @@
+"""The ``cbf-envs`` command: list | show | check | run | train | evaluate | bench.
+
+``S`` is a built-in scenario name (``cbf-envs list``) or a path to a TOML file. Bad
+input exits with status 2 and one line on stderr, never a traceback (set
+``CBF_ENVS_DEBUG=1`` to see the traceback of a ``ValueError``/``OSError``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["main", "run_scenario"]
+
+
+class UsageError(Exception):
+    """Bad input: printed as one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one clear line, exit 2 (argparse prints usage + error)
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def _scenario(s: str):
+    from cbf_envs.scenario import load_scenario
+
+    return load_scenario(s)
+
+
+# -- list / show / check ----------------------------------------------------------------
+def cmd_list(args) -> int:
+    from cbf_envs import builtin_scenarios, env_id
+
+    for name in builtin_scenarios():
+        sc = _scenario(name)
+        print(f"{name:14s} {env_id(name):30s} {sc.n} x {sc.dynamics_kind:17s} {sc.description}")
+    print(f"{'random':14s} {'cbf_envs/RandomLasso-v0':30s} a new checked map per reset(seed)")
+    return 0
+
+
+def _toml(d: dict, prefix: str = "") -> list[str]:
+    out, tables = [], []
+    for k, v in d.items():
+        if isinstance(v, dict):
+            tables.append((k, v))
+        elif isinstance(v, list) and v and isinstance(v[0], dict):
+            tables.append((k, v))
+        else:
+            out.append(f"{_key(k)} = {json.dumps(v)}")
+    for k, v in tables:
+        name = f"{prefix}{_key(k)}"
+        if isinstance(v, list):
+            for item in v:
+                out += ["", f"[[{name}]]"] + _toml(item, name + ".")
+        elif all(isinstance(x, dict) for x in v.values()) and v:
+            for k2, v2 in v.items():
+                out += ["", f"[{name}.{_key(k2)}]"] + _toml(v2, f"{name}.{k2}.")
+        else:
+            out += ["", f"[{name}]"] + _toml(v, name + ".")
+    return out
+
+
+def _key(k: str) -> str:
+    return k if k.replace("_", "").isalnum() else json.dumps(k)
+
+
+def cmd_show(args) -> int:
+    sc = _scenario(args.scenario)
+    print("\n".join(_toml(sc.to_dict())))
+    print()
+    print("# " + sc.lasso().describe().replace("\n", "\n# "))
+    return 0
+
+
+def cmd_check(args) -> int:
+    sc = _scenario(args.scenario)
+    lasso = sc.lasso()
+    print(f"ok: {sc.name}: {sc.n} robots ({sc.dynamics_kind}), {len(sc.regions)} regions, "
+          f"spec parses, starts are safe")
+    print(lasso.describe())
+    if args.baseline:
+        from cbf_envs.random_maps import baseline_solves
+
+        ok, why = baseline_solves(sc, args.steps or sc.max_steps)
+        print(f"baseline (Algorithm 2): {'solves the task' if ok else 'FAILS'}: {why}")
+        return 0 if ok else 1
+    return 0
+
+
+# -- run ----------------------------------------------------------------------------------
+def _load_model(path: str):
+    cfg = Path(path).with_name("config.json")
+    algo = "ppo"
+    if cfg.exists():
+        algo = json.loads(cfg.read_text()).get("algo", "ppo")
+    try:
+        import stable_baselines3 as sb3
+    except ImportError as e:
+        raise UsageError("a MODEL.zip policy needs the train extra: pip install -e '.[train]'") from e
+    cls = {"ppo": sb3.PPO, "sac": sb3.SAC}.get(algo, sb3.PPO)
+    return cls.load(path, device="cpu")
+
+
+def run_scenario(
+    scenario: str,
+    policy: str = "baseline",
+    shield: bool = False,
+    steps: int | None = None,
+    seed: int = 0,
+    formulation: str | None = None,
+    solver: str | None = None,
+) -> dict:
+    """Run one episode; return the trajectory, the monitor report and run statistics."""
+    from agents.policies import make_policy
+    from cbf_envs.env import LassoEnv
+    from cbf_envs.monitor import monitor
+    from shields.wrappers import ShieldWrapper
+
+    sc = _scenario(scenario)
+    if solver:
+        sc = sc.with_cbf(solver=solver)
+    base = LassoEnv(sc, formulation=formulation)
+    base.sim.record = True
+    env = ShieldWrapper(base) if shield else base
+    if policy.endswith(".zip"):
+        if not Path(policy).exists():
+            raise UsageError(f"no model file {policy!r}")
+        model = _load_model(policy)
+        if model.observation_space.shape != base.observation_space.shape:
+            raise UsageError(
+                f"model {policy} expects observations of shape {model.observation_space.shape}, "
+                f"scenario {sc.name} gives {base.observation_space.shape}"
+            )
+        pol = model
+    else:
+        pol = make_policy(policy, env, seed)
+    obs, info = env.reset(seed=seed)
+    n_steps = steps or sc.max_steps
+    rungs: dict[str, int] = {}
+    shield_rungs: dict[str, int] = {}
+    qp_s: list[float] = []
+    interventions = 0
+    cost = 0.0
+    collisions = 0
+    stalled_at = None
+    t0 = time.perf_counter()
+    for _ in range(n_steps):
+        action, _ = pol.predict(obs, deterministic=True)
+        secs = 0.0
+        ctl = getattr(pol, "controller", None)
+        if ctl is not None and ctl.last is not None:
+            rungs[ctl.last.rung] = rungs.get(ctl.last.rung, 0) + 1
+            secs += ctl.last.solve_seconds
+        obs, _r, terminated, truncated, info = env.step(action)
+        cost += info["cost"]
+        collisions += int(info["collision"])
+        if info["stalled"] and stalled_at is None:
+            stalled_at = base.sim.t
+        if "shield" in info:
+            s = info["shield"]
+            shield_rungs[s["rung"]] = shield_rungs.get(s["rung"], 0) + 1
+            interventions += int(s["intervened"])
+            secs += s["solve_seconds"]
+        qp_s.append(secs)
+        if terminated or truncated:
+            break
+    wall = time.perf_counter() - t0
+    traj = base.sim.trajectory()
+    traj["qp_seconds"] = np.array(qp_s)
+    P = traj["positions"]
+    values = {
+        p: np.array([sc.barrier(p).value(P[k])[0] for k in range(len(P))])
+        for p in sorted(sc.spec.propositions())
+    }
+    report = monitor(base.sim.task.lasso, values, traj["stage"])
+    env.close()
+    return {
+        "scenario": sc, "traj": traj, "values": values, "report": report, "rungs": rungs,
+        "shield_rungs": shield_rungs, "interventions": interventions, "cost": cost,
+        "collisions": collisions, "stalled_at": stalled_at, "wall": wall, "policy": policy,
+        "shield": shield, "lasso": base.sim.task.lasso, "formulation": base.sim.task.formulation,
+    }
+
+
+def _summary(res: dict) -> list[str]:
+    sc, rep, lasso = res["scenario"], res["report"], res["lasso"]
+    traj = res["traj"]
+    dt = sc.dt
+    lines = [
+        f"scenario {sc.name}: policy {res['policy']}{' + shield' if res['shield'] else ''}, "
+        f"{rep.steps} steps ({rep.steps * dt:.1f} s simulated, {res['wall']:.1f} s wall), "
+        f"goal rows: {res['formulation']}",
+        f"lasso {lasso}:",
+    ]
+    firsts: dict[int, list[int]] = {}
+    for idx, row in rep.objectives_reached:
+        firsts.setdefault(idx, []).append(row)
+    for o in lasso.objectives:
+        when = firsts.get(o.index, [])
+        at = ", ".join(f"{r} ({r * dt:.1f} s)" for r in when[:4]) + (" ..." if len(when) > 4 else "")
+        lines.append(f"  {o}  reached at step {at}" if when else f"  {o}  not reached")
+    lines.append(
+        "prefix: " + (f"done at step {rep.prefix_done_step}" if rep.prefix_done_step is not None
+                      else "NOT done")
+        + f"; suffix cycles completed: {rep.cycles}"
+    )
+    if lasso.spec.persist:
+        lines.append(f"persistence: {'held' if rep.persistence_held else 'NOT held'} since reached")
+    lines.append("min h of each safety literal (>= 0 is safe):")
+    for lit, r in sorted(rep.safety.items()):
+        mh = "n/a" if not np.isfinite(r.min_h) else f"{r.min_h:+.4g}"
+        viol = f"  VIOLATED for {r.violated_steps} steps" if r.violated_steps else ""
+        lines.append(f"  {lit:12s} {mh}{viol}")
+    lines.append(f"total cost {res['cost']:g}; collisions {res['collisions']} steps")
+    if res["rungs"]:
+        lines.append("Algorithm 2 QP rungs: " + ", ".join(f"{k} {v}" for k, v in res["rungs"].items()))
+    if res["shield_rungs"]:
+        n = sum(res["shield_rungs"].values())
+        lines.append(
+            "shield rungs: " + ", ".join(f"{k} {v}" for k, v in res["shield_rungs"].items())
+            + f"; intervened in {res['interventions']} of {n} steps"
+        )
+    q = traj["qp_seconds"][traj["qp_seconds"] > 0] * 1e6
+    if len(q):
+        lines.append(f"QP solve time: median {np.median(q):.1f} us, p99 {np.percentile(q, 99):.1f} us")
+    if res["stalled_at"] is not None:
+        lines.append(f"STALL: no progress on the current objective from step {res['stalled_at']} "
+                     "(local deadlock of the CBF-QP)")
+    return lines
+
+
+def cmd_run(args) -> int:
+    res = run_scenario(args.scenario, args.policy, args.shield, args.steps, args.seed,
+                       args.formulation, args.solver)
+    print("\n".join(_summary(res)))
+    if args.save:
+        np.savez(args.save, **res["traj"])
+        print(f"saved trajectory to {args.save}")
+    if args.plot:
+        from cbf_envs.render import plot_run
+
+        plot_run(res["scenario"], res["traj"], None, args.plot, res["lasso"])
+        print(f"saved plot to {args.plot}")
+    if args.json:
+        out = {"report": res["report"].to_dict(), "rungs": res["rungs"],
+               "shield_rungs": res["shield_rungs"], "cost": res["cost"]}
+        Path(args.json).write_text(json.dumps(out, indent=2))
+    return 0
+
+
+# -- train / evaluate / bench -------------------------------------------------------------
+def cmd_train(args) -> int:
+    try:
+        from agents.train import train
+    except ImportError as e:
+        raise UsageError(f"training needs the train extra (pip install -e '.[train]'): {e}") from e
+    out = train(
+        args.scenario, algo=args.algo, shield=args.shield, timesteps=args.timesteps,
+        n_envs=args.n_envs, vec=args.vec, seed=args.seed, out=args.out, mode=args.mode,
+        progress=not args.no_progress,
+    )
+    print(f"trained model in {out}")
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from agents.evaluate import evaluate, format_table
+
+    res = evaluate(args.scenario, args.policy, args.shield, episodes=args.episodes, seed=args.seed,
+                   max_steps=args.steps)
+    if args.json:
+        text = json.dumps(res, indent=2, default=float)
+        if args.json == "-":
+            print(text)
+        else:
+            Path(args.json).write_text(text)
+            print(format_table([res]))
+            print(f"wrote {args.json}")
+    else:
+        print(format_table([res]))
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from agents import bench
+
+    argv = (["--json"] if args.json else []) + (["--quick"] if args.quick else [])
+    return int(bench.main(argv) or 0)
+
+
+# -- entry point --------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="cbf-envs", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    sub.add_parser("list", help="built-in scenarios and their Gymnasium ids")
+    s = sub.add_parser("show", help="print a scenario with every default and its lasso")
+    s.add_argument("scenario")
+    s = sub.add_parser("check", help="validate a scenario (and optionally run the baseline)")
+    s.add_argument("scenario")
+    s.add_argument("--baseline", action="store_true", help="also run Algorithm 2 on it")
+    s.add_argument("--steps", type=int, default=None)
+    s = sub.add_parser("run", help="run one episode and print its summary")
+    s.add_argument("scenario")
+    s.add_argument("--policy", default="baseline",
+                   help="baseline | random | zero | adversarial | MODEL.zip")
+    s.add_argument("--shield", action="store_true", help="pass every action through the CBF-QP")
+    s.add_argument("--steps", type=int, default=None, help="default: the scenario's max_steps")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--formulation", choices=["composite", "individual"], default=None)
+    s.add_argument("--solver", default=None, help="QP backend (default: the scenario's)")
+    s.add_argument("--save", metavar="RUN.npz", default=None)
+    s.add_argument("--plot", metavar="RUN.png", default=None)
+    s.add_argument("--json", metavar="FILE", default=None, help="write the report as JSON")
+    s = sub.add_parser("train", help="train an SB3 agent (PPO or SAC)")
+    s.add_argument("scenario", help="a scenario, or 'random' for RandomLasso")
+    s.add_argument("--algo", choices=["ppo", "sac"], default="ppo")
+    g = s.add_mutually_exclusive_group()
+    g.add_argument("--shield", dest="shield", action="store_true", default=True)
+    g.add_argument("--no-shield", dest="shield", action="store_false")
+    s.add_argument("--timesteps", type=int, default=200_000)
+    s.add_argument("--n-envs", type=int, default=4)
+    s.add_argument("--vec", choices=["dummy", "subproc"], default="dummy")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--out", default=None)
+    s.add_argument("--mode", choices=["joint", "shared"], default="joint",
+                   help="joint: one policy for the joint action; shared: parameter sharing")
+    s.add_argument("--no-progress", action="store_true")
+    s = sub.add_parser("evaluate", help="evaluate a policy over seeded episodes")
+    s.add_argument("scenario")
+    s.add_argument("--policy", default="baseline")
+    s.add_argument("--shield", action="store_true")
+    s.add_argument("--episodes", type=int, default=10)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--steps", type=int, default=None)
+    s.add_argument("--json", metavar="FILE", nargs="?", const="-", default=None)
+    s = sub.add_parser("bench", help="measure the shield, the controller and the solvers")
+    s.add_argument("--json", action="store_true")
+    s.add_argument("--quick", action="store_true")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from cbf_envs.scenario import ScenarioError
+    from cbf_envs.spec import SpecError
+
+    cmds = {"list": cmd_list, "show": cmd_show, "check": cmd_check, "run": cmd_run,
+            "train": cmd_train, "evaluate": cmd_evaluate, "bench": cmd_bench}
+    try:
+        args = build_parser().parse_args(argv)
+        return cmds[args.command](args)
+    except UsageError as e:
+        print(str(e), file=sys.stderr)
+        return 2
+    except (ScenarioError, SpecError) as e:
+        print(f"cbf-envs: {str(e).splitlines()[0]}", file=sys.stderr)
+        return 2
+    except (ValueError, FileNotFoundError, OSError) as e:
+        if os.environ.get("CBF_ENVS_DEBUG"):
+            raise
+        print(f"cbf-envs: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else e}",
+              file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("cbf-envs: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
