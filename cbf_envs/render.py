@@ -348,11 +348,14 @@ class Renderer:
     def show(self, frame: np.ndarray, fps: float | None = None) -> None:
         """Show a frame in a window (``human`` render mode) with pygame.
 
-        Without pygame, or on Linux without ``DISPLAY``/``WAYLAND_DISPLAY``, it warns once
+        Headless, set ``SDL_VIDEODRIVER=dummy`` (as Gymnasium's own pygame envs need) to
+        draw to an off-screen window. Without pygame, or on Linux without
+        ``DISPLAY``/``WAYLAND_DISPLAY``/a dummy SDL driver, it warns once
         through ``gymnasium.logger`` and does nothing; it never raises for that.
         """
         if self._window is False:
             return
+        os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
         try:
             import pygame
         except ImportError:
@@ -363,7 +366,9 @@ class Renderer:
             self._window = False
             return
         if sys.platform.startswith("linux") and not (
-            os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+            os.environ.get("DISPLAY")
+            or os.environ.get("WAYLAND_DISPLAY")
+            or os.environ.get("SDL_VIDEODRIVER") in ("dummy", "offscreen")
         ):
             self._warn_once(
                 "render_mode='human': no display (DISPLAY is not set); frames are not shown. "
@@ -374,8 +379,7 @@ class Renderer:
         img = np.asarray(frame, dtype=np.uint8)
         if self._window is None:
             try:
-                pygame.init()
-                pygame.display.init()
+                pygame.display.init()  # not pygame.init(): no audio device needed
                 self._window = pygame.display.set_mode((img.shape[1], img.shape[0]))
                 pygame.display.set_caption(f"cbf-envs: {self.scenario.name}")
                 self._clock = pygame.time.Clock()

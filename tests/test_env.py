@@ -1,0 +1,214 @@
+"""The Gymnasium env: checkers over the whole registry, seeding, actions, observation."""
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+import cbf_envs
+from cbf_envs.env import LassoEnv
+
+IDS = sorted(i for i in gym.registry if i.startswith("cbf_envs/"))
+FAST_KW = {"cbf_envs/RandomLasso-v0": {"check_steps": 1500}}
+
+
+def test_registry_has_every_builtin_and_the_generic_ids():
+    expected = {cbf_envs.env_id(n) for n in cbf_envs.builtin_scenarios()}
+    expected |= {"cbf_envs/Lasso-v0", "cbf_envs/RandomLasso-v0"}
+    assert expected <= set(IDS)
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_env_passes_gymnasium_and_sb3_checkers_without_warnings(env_id):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        env = gym.make(env_id, **FAST_KW.get(env_id, {}))
+        check_env(env.unwrapped)
+        sb3_check_env(env.unwrapped, warn=True)
+        env.close()
+    messages = [str(w.message) for w in caught]
+    assert messages == []
+
+
+@pytest.mark.parametrize("env_id", ["cbf_envs/Surveillance-v0", "cbf_envs/Corridor-v0"])
+def test_env_same_seed_same_trajectory(env_id):
+    def rollout(seed):
+        env = gym.make(env_id)
+        obs, _ = env.reset(seed=seed)
+        env.action_space.seed(seed)
+        out = [obs]
+        for _ in range(60):
+            obs, r, *_ = env.step(env.action_space.sample())
+            out.append(obs)
+            out.append(np.array([r], dtype=np.float32))
+        return np.concatenate(out)
+
+    assert np.array_equal(rollout(3), rollout(3))
+    assert not np.array_equal(rollout(3), rollout(4))
+
+
+def test_random_lasso_same_seed_same_map_and_different_seeds_differ():
+    env = gym.make("cbf_envs/RandomLasso-v0", check=False)
+    o1, i1 = env.reset(seed=11)
+    o2, i2 = env.reset(seed=11)
+    o3, i3 = env.reset(seed=12)
+    assert np.array_equal(o1, o2) and i1["spec"] == i2["spec"]
+    assert not np.array_equal(o1, o3)
+
+
+def test_random_lasso_checked_map_is_solved_by_the_baseline():
+    from agents.lasso_qp import LassoQPPolicy
+
+    env = gym.make("cbf_envs/RandomLasso-v0")
+    obs, info = env.reset(seed=5)
+    assert info["map_check"].startswith("solved")
+    pol = LassoQPPolicy(env)
+    done = False
+    for _ in range(2500):
+        a, _ = pol.predict(obs)
+        obs, _, _, _, info = env.step(a)
+        assert info["cost"] == 0
+        if info["prefix_done"] and (info["cycles"] >= 1 or not any(
+                o.gamma for o in env.unwrapped.sim.task.lasso.suffix)):
+            done = True
+            break
+    assert done
+
+
+def test_env_non_finite_action_raises_and_keeps_state():
+    env = LassoEnv("surveillance")
+    env.reset(seed=0)
+    env.step(np.full(6, 0.5, dtype=np.float32))
+    x = env.sim.x.copy()
+    t = env.sim.t
+    bad = np.zeros(6, dtype=np.float32)
+    bad[3] = np.nan
+    bad[4] = np.inf
+    with pytest.raises(ValueError, match=r"non-finite action entries at indices \[3, 4\]"):
+        env.step(bad)
+    assert np.array_equal(env.sim.x, x) and env.sim.t == t
+
+
+def test_env_wrong_action_shape_raises():
+    env = LassoEnv("corridor")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"action must have shape \(4,\)"):
+        env.step(np.zeros(3, dtype=np.float32))
+
+
+def test_env_action_maps_to_physical_velocity_within_limits():
+    env = LassoEnv("surveillance")
+    env.reset(seed=0)
+    u = env.velocity_from_action(np.ones(6))
+    assert np.all(np.linalg.norm(u, axis=1) <= env.scenario.max_speed + 1e-12)
+    a = env.action_from_velocity(u)
+    assert np.allclose(env.velocity_from_action(a), u, atol=1e-7)
+
+
+def test_env_objective_entries_change_exactly_when_stage_changes():
+    from agents.lasso_qp import LassoQPPolicy
+
+    env = LassoEnv("surveillance")
+    sl = env.obs_builder.objective_slice()
+    obs, info = env.reset(seed=0)
+    pol = LassoQPPolicy(env)
+    prev_obs, prev_stage = obs[sl].copy(), info["stage"]
+    changes = 0
+    for _ in range(2600):
+        a, _ = pol.predict(obs)
+        obs, _, _, _, info = env.step(a)
+        stage_changed = info["stage"] != prev_stage
+        entries_changed = not np.array_equal(obs[sl], prev_obs)
+        assert stage_changed == entries_changed
+        assert stage_changed == info["reached"]
+        changes += stage_changed
+        prev_obs, prev_stage = obs[sl].copy(), info["stage"]
+    assert changes >= 4  # R1 -> R2 -> R3 -> R4 -> R5
+
+
+def test_env_goal_flags_encode_the_current_gamma():
+    env = LassoEnv("surveillance")
+    obs, info = env.reset(seed=0)
+    lay = env.obs_builder.layout()
+    props = env.scenario.propositions()
+    goal = obs[lay["goal"]]
+    assert goal[props.index("r3.A")] == 1.0 and np.count_nonzero(goal) == 1
+    safety = obs[lay["safety"]]
+    assert safety[props.index("conn")] == 1.0 and safety[props.index("r1.O")] == -1.0
+
+
+def test_env_reward_bonus_on_reaching_an_objective():
+    from agents.lasso_qp import LassoQPPolicy
+
+    env = LassoEnv("surveillance", shaping=0.0)
+    obs, _ = env.reset(seed=0)
+    pol = LassoQPPolicy(env)
+    for _ in range(400):
+        a, _ = pol.predict(obs)
+        obs, r, _, _, info = env.step(a)
+        if info["reached"]:
+            assert r == pytest.approx(env.bonus)
+            break
+        assert r == 0.0
+    else:
+        pytest.fail("R1 never reached")
+
+
+def test_env_shaping_is_potential_based():
+    env = LassoEnv("corridor", bonus=0.0, cost_weight=0.0, discount=0.9, shaping=2.0)
+    env.reset(seed=0)
+    task = env.sim.task
+    phi0 = task.potential(env.sim.points())
+    _, r, *_ = env.step(np.array([1, 0, 1, 0], dtype=np.float32))
+    phi1 = task.potential(env.sim.points())
+    assert r == pytest.approx(2.0 * (0.9 * phi1 - phi0))
+
+
+def test_env_terminate_on_violation_option():
+    from agents.policies import AdversarialPolicy
+
+    env = LassoEnv("surveillance", terminate_on_violation=True)
+    obs, _ = env.reset(seed=0)
+    pol = AdversarialPolicy(env)
+    for _ in range(3000):
+        obs, _, terminated, truncated, info = env.step(pol.predict(obs)[0])
+        if info["cost"] > 0:
+            assert terminated
+            break
+        assert not terminated
+    else:
+        pytest.fail("the adversary never violated a safety literal")
+
+
+def test_env_rgb_array_render_shape_and_changes_between_steps():
+    env = gym.make("cbf_envs/Surveillance-v0", render_mode="rgb_array")
+    env.reset(seed=0)
+    f0 = env.render()
+    for _ in range(20):
+        env.step(np.ones(6, dtype=np.float32))
+    f1 = env.render()
+    assert f0.shape == (400, 640, 3) and f0.dtype == np.uint8
+    assert not np.array_equal(f0, f1)
+    env.close()
+
+
+def test_env_bad_render_mode_raises():
+    with pytest.raises(ValueError, match="render_mode must be one of"):
+        LassoEnv("priority", render_mode="video")
+
+
+def test_env_lasso_id_takes_a_scenario_path(tmp_path):
+    from importlib import resources
+
+    text = (resources.files("cbf_envs") / "scenarios" / "corridor.toml").read_text()
+    path = tmp_path / "mine.toml"
+    path.write_text(text.replace('name = "corridor"', 'name = "mine"'))
+    env = gym.make("cbf_envs/Lasso-v0", scenario=str(path), max_episode_steps=7)
+    env.reset(seed=0)
+    assert env.unwrapped.scenario.name == "mine"
+    for _ in range(7):
+        *_, truncated, _ = env.step(env.action_space.sample())
+    assert truncated

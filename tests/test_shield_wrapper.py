@@ -1,0 +1,107 @@
+"""shields.ShieldWrapper on the cbf_envs envs: safety under random and adversarial input."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import cbf_envs
+from agents.policies import make_policy
+from cbf_envs.env import LassoEnv
+from shields import ShieldWrapper
+
+IDS = [cbf_envs.env_id(n) for n in cbf_envs.builtin_scenarios()] + ["cbf_envs/RandomLasso-v0"]
+KEYS = {"intervened", "correction_norm", "slack", "slacks", "fallback", "rung",
+        "solve_seconds", "build_seconds", "pre_filter_cost", "hard_infeasible", "message"}
+
+
+def _run(env_id, policy, shield, episodes=2, steps=500, seed=0):
+    kw = {"check": False} if "RandomLasso" in env_id else {}
+    env = gym.make(env_id, max_episode_steps=steps, **kw)
+    if shield:
+        env = ShieldWrapper(env)
+    pol = make_policy(policy, env, seed)
+    cost, collisions, pre = 0.0, 0, 0
+    for e in range(episodes):
+        obs, _ = env.reset(seed=seed + e)
+        for _ in range(steps):
+            obs, _, term, trunc, info = env.step(pol.predict(obs)[0])
+            cost += info["cost"]
+            collisions += info["collision"]
+            if shield:
+                assert KEYS <= set(info["shield"])
+                pre += info["shield"]["pre_filter_cost"]
+            if term or trunc:
+                break
+    return cost, collisions, pre
+
+
+@pytest.mark.parametrize("env_id", IDS)
+@pytest.mark.parametrize("policy", ["random", "adversarial"])
+def test_shield_keeps_cost_zero_under_random_and_adversarial_policies(env_id, policy):
+    cost, collisions, pre = _run(env_id, policy, shield=True)
+    assert cost == 0 and collisions == 0
+    if policy == "adversarial":
+        assert pre > 0  # the shield did have something to stop
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_shield_check_can_fail_adversary_unshielded_has_cost(env_id):
+    cost, _, _ = _run(env_id, "adversarial", shield=False)
+    assert cost > 0
+
+
+def test_shield_non_finite_action_is_replaced_by_fallback():
+    env = ShieldWrapper(LassoEnv("surveillance"))
+    env.reset(seed=0)
+    x0 = env.unwrapped.sim.x.copy()
+    obs, _, _, _, info = env.step(np.array([np.nan, 0, 0, np.inf, 0, 0], dtype=np.float32))
+    assert info["shield"]["fallback"] is True
+    assert "non-finite" in info["shield"]["message"]
+    assert info["shield"]["pre_filter_cost"] is True
+    assert np.all(np.isfinite(obs)) and np.all(np.isfinite(env.unwrapped.sim.x))
+    assert info["cost"] == 0
+    # braking from rest: the robots did not move
+    assert np.allclose(env.unwrapped.sim.x, x0)
+
+
+def test_shield_passes_safe_actions_through_unchanged():
+    env = ShieldWrapper(LassoEnv("priority"))
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.array([0.0, 1.0], dtype=np.float32))  # away from A, B
+    assert info["shield"]["intervened"] is False
+    assert info["shield"]["correction_norm"] < 1e-9
+
+
+def test_shield_correction_penalty_lowers_reward():
+    a = np.array([1.0, 0.0], dtype=np.float32)  # straight at the unsafe regions
+    rewards = []
+    for pen in (0.0, 5.0):
+        env = ShieldWrapper(LassoEnv("priority"), correction_penalty=pen)
+        env.reset(seed=0)
+        for _ in range(300):
+            _, r, _, _, info = env.step(a)
+        rewards.append((r, info["shield"]["correction_norm"]))
+    (r0, c0), (r1, c1) = rewards
+    assert c0 > 0 and c0 == pytest.approx(c1)
+    assert r1 == pytest.approx(r0 - 5.0 * c1)
+
+
+def test_shield_include_reach_moves_towards_the_goal_with_zero_action():
+    env = ShieldWrapper(LassoEnv("surveillance"), include_reach=True)
+    env.reset(seed=0)
+    P0 = env.unwrapped.sim.points()
+    for _ in range(30):
+        env.step(np.zeros(6, dtype=np.float32))
+    P1 = env.unwrapped.sim.points()
+    goal = np.array(env.unwrapped.scenario.regions["A"].center)
+    assert np.linalg.norm(P1[2] - goal) < np.linalg.norm(P0[2] - goal) - 0.05
+
+
+def test_shield_wrapper_refuses_env_without_protocol():
+    with pytest.raises(TypeError, match="shield protocol"):
+        ShieldWrapper(gym.make("CartPole-v1"))
+
+
+def test_shield_wrapper_refuses_negative_penalty():
+    with pytest.raises(ValueError, match="correction_penalty must be >= 0"):
+        ShieldWrapper(LassoEnv("priority"), correction_penalty=-1.0)
