@@ -103,7 +103,9 @@ def _load_model(path: str):
     try:
         import stable_baselines3 as sb3
     except ImportError as e:
-        raise UsageError("a MODEL.zip policy needs the train extra: pip install -e '.[train]'") from e
+        raise UsageError(
+            "a MODEL.zip policy needs the train extra: pip install -e '.[train]'"
+        ) from e
     cls = {"ppo": sb3.PPO, "sac": sb3.SAC}.get(algo, sb3.PPO)
     return cls.load(path, device="cpu")
 
@@ -204,7 +206,8 @@ def _summary(res: dict) -> list[str]:
         firsts.setdefault(idx, []).append(row)
     for o in lasso.objectives:
         when = firsts.get(o.index, [])
-        at = ", ".join(f"{r} ({r * dt:.1f} s)" for r in when[:4]) + (" ..." if len(when) > 4 else "")
+        at = ", ".join(f"{r} ({r * dt:.1f} s)" for r in when[:4])
+        at += " ..." if len(when) > 4 else ""
         lines.append(f"  {o}  reached at step {at}" if when else f"  {o}  not reached")
     lines.append(
         "prefix: " + (f"done at step {rep.prefix_done_step}" if rep.prefix_done_step is not None
@@ -220,7 +223,8 @@ def _summary(res: dict) -> list[str]:
         lines.append(f"  {lit:12s} {mh}{viol}")
     lines.append(f"total cost {res['cost']:g}; collisions {res['collisions']} steps")
     if res["rungs"]:
-        lines.append("Algorithm 2 QP rungs: " + ", ".join(f"{k} {v}" for k, v in res["rungs"].items()))
+        rungs = ", ".join(f"{k} {v}" for k, v in res["rungs"].items())
+        lines.append(f"Algorithm 2 QP rungs: {rungs}")
     if res["shield_rungs"]:
         n = sum(res["shield_rungs"].values())
         lines.append(
@@ -229,7 +233,9 @@ def _summary(res: dict) -> list[str]:
         )
     q = traj["qp_seconds"][traj["qp_seconds"] > 0] * 1e6
     if len(q):
-        lines.append(f"QP solve time: median {np.median(q):.1f} us, p99 {np.percentile(q, 99):.1f} us")
+        lines.append(
+            f"QP solve time: median {np.median(q):.1f} us, p99 {np.percentile(q, 99):.1f} us"
+        )
     if res["stalled_at"] is not None:
         lines.append(f"STALL: no progress on the current objective from step {res['stalled_at']} "
                      "(local deadlock of the CBF-QP)")
@@ -347,6 +353,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the command line; return the exit status (2 for bad input)."""
     from cbf_envs.scenario import ScenarioError
     from cbf_envs.spec import SpecError
 

@@ -80,7 +80,8 @@ def random_scenario(rng: np.random.Generator, template: int | None = None) -> Sc
             continue
         starts: list[tuple[float, float]] = []
         for _ in range(400):
-            s = (float(rng.uniform(xmin + 0.2, xmax - 0.2)), float(rng.uniform(ymin + 0.2, ymax - 0.2)))
+            s = (float(rng.uniform(xmin + 0.2, xmax - 0.2)),
+                 float(rng.uniform(ymin + 0.2, ymax - 0.2)))
             if _far(s, 0.0, placed, 0.05) and all(math.dist(s, t) >= 0.3 for t in starts):
                 starts.append(s)
                 if len(starts) == 2:
@@ -152,8 +153,9 @@ class RandomLassoEnv(LassoEnv):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super(LassoEnv, self).reset(seed=seed)  # seeds self.np_random only
-        why = "unchecked"
-        for attempt in range(1, self.max_attempts + 1):
+        why, attempts = "unchecked", 0
+        for _ in range(self.max_attempts):
+            attempts += 1
             sc = random_scenario(self.np_random, self.template)
             if not self.check:
                 break
@@ -166,7 +168,7 @@ class RandomLassoEnv(LassoEnv):
                 "raise max_attempts or pass check=False"
             )
         self._set_scenario(sc)
-        self._map_info = {"map_attempts": attempt, "map_check": why, "spec": sc.spec_text}
+        self._map_info = {"map_attempts": attempts, "map_check": why, "spec": sc.spec_text}
         self.sim.reset()
         self._history = [self.sim.points()]
         info = self._info(0.0, (), False)

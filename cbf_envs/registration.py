@@ -12,12 +12,14 @@ __all__ = ["register_envs", "env_id", "make_lasso"]
 
 def env_id(scenario: str) -> str:
     """``"surveillance"`` -> ``"cbf_envs/Surveillance-v0"``."""
-    return "cbf_envs/" + "".join(p.capitalize() for p in scenario.replace("-", "_").split("_")) + "-v0"
+    parts = scenario.replace("-", "_").split("_")
+    return "cbf_envs/" + "".join(p.capitalize() for p in parts) + "-v0"
 
 
 def make_lasso(scenario="surveillance", max_episode_steps: int | None = None, **kwargs):
     """Entry point of ``cbf_envs/Lasso-v0``: a :class:`LassoEnv` truncated at the
-    scenario's ``max_steps`` (or ``max_episode_steps``)."""
+    scenario's ``max_steps`` (or ``max_episode_steps``).
+    """
     from cbf_envs.env import LassoEnv
 
     env = LassoEnv(scenario=scenario, **kwargs)
@@ -25,6 +27,7 @@ def make_lasso(scenario="surveillance", max_episode_steps: int | None = None, **
 
 
 def register_envs() -> None:
+    """Register the ids (idempotent; ``import cbf_envs`` calls it)."""
     for name in builtin_scenarios():
         i = env_id(name)
         if i in gym.registry:

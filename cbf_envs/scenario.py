@@ -49,7 +49,8 @@ class ScenarioError(ValueError):
 @dataclass(frozen=True)
 class CBFParams:
     """Controller constants (``[cbf]`` table). Rates are m/s (goal rows use distance-
-    like barriers, see ``shields.barriers``)."""
+    like barriers, see ``shields.barriers``).
+    """
 
     gamma: float = 0.15  # FCBF gain, m/s^(1-rho)
     rho: float = 0.5  # FCBF exponent (individual rows / unbounded functions)
@@ -66,7 +67,8 @@ class CBFParams:
 @dataclass(frozen=True)
 class Region:
     """A planar region: ``shape`` "disc" (``center``, ``radius``) or "ellipse"
-    (``center``, ``axes``, ``angle``). Metres and radians."""
+    (``center``, ``axes``, ``angle``). Metres and radians.
+    """
 
     name: str
     shape: str
@@ -185,7 +187,8 @@ class Scenario:
             d["max_angular_speed"] = self.max_angular_speed
         d["cbf"] = {k: getattr(self.cbf, k) for k in self.cbf.__dataclass_fields__}
         d["robots"] = [
-            {"name": r, "start": [float(v) for v in s]} for r, s in zip(self.robots, self.starts)
+            {"name": r, "start": [float(v) for v in s]}
+            for r, s in zip(self.robots, self.starts, strict=True)
         ]
         d["regions"] = {}
         for g, reg in self.regions.items():
@@ -327,6 +330,8 @@ def scenario_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Scena
                 f"regions: {sorted(regions)}"
             )
     priority = {}
+    if not isinstance(data.get("priority", {}), Mapping):
+        raise ScenarioError(f"{where}: [priority] must be a table of literal = weight")
     for k, v in dict(data.get("priority", {})).items():
         try:
             lit = Literal.parse(k)
@@ -364,7 +369,9 @@ def _cbf_params(d: Mapping, where: str) -> CBFParams:
     fields = CBFParams.__dataclass_fields__
     unknown = set(d) - set(fields)
     if unknown:
-        raise ScenarioError(f"{where}: [cbf] unknown key(s) {sorted(unknown)}; allowed: {sorted(fields)}")
+        raise ScenarioError(
+            f"{where}: [cbf] unknown key(s) {sorted(unknown)}; allowed: {sorted(fields)}"
+        )
     kw: dict[str, Any] = {}
     w = f"{where} [cbf]"
     for k in ("gamma", "alpha", "default_weight", "wall_weight"):
@@ -447,6 +454,8 @@ def _regions(d, where) -> dict[str, Region]:
 
 
 def _named(d, where, robots, regions) -> dict[str, dict]:
+    if not isinstance(d, Mapping):
+        raise ScenarioError(f"{where}: [propositions] must be a table of tables")
     out = {}
     for k, t in dict(d).items():
         w = f"{where} [propositions.{k}]"

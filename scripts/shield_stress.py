@@ -24,6 +24,7 @@ from shields import ShieldWrapper
 
 
 def episodes(env_id: str, policy: str, shield: bool, n: int, steps: int, seed: int) -> dict:
+    """Run ``n`` episodes of one (env, policy, shield) and total their statistics."""
     kw = {"check": False} if "RandomLasso" in env_id else {}
     env = gym.make(env_id, max_episode_steps=steps, **kw)
     if shield:
@@ -52,6 +53,7 @@ def episodes(env_id: str, policy: str, shield: bool, n: int, steps: int, seed: i
 
 
 def main(argv=None) -> int:
+    """Run every combination; exit 1 if a shielded run had cost."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--steps", type=int, default=500)
