@@ -5,8 +5,10 @@ built-in scenario, ``cbf_envs/Lasso-v0`` (keyword ``scenario=``) and
 ``cbf_envs/RandomLasso-v0``.
 """
 
+from cbf_envs import corridor_v0, priority_v0, surveillance_v0
 from cbf_envs.lasso import Lasso, Objective, lasso_sequence
 from cbf_envs.monitor import MonitorReport, monitor, trace
+from cbf_envs.parallel import parallel_env
 from cbf_envs.scenario import (
     Scenario,
     ScenarioError,
@@ -26,11 +28,17 @@ __all__ = [
     "Spec",
     "SpecError",
     "builtin_scenarios",
+    "corridor_v0",
+    "env_id",
     "lasso_sequence",
     "load_scenario",
     "monitor",
+    "parallel_env",
     "parse_spec",
+    "priority_v0",
+    "register_envs",
     "scenario_from_dict",
+    "surveillance_v0",
     "trace",
 ]
 

@@ -119,6 +119,7 @@ def test_renderer_bad_arguments(surveillance):
 def test_renderer_show_headless_warns_once(surveillance, monkeypatch):
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.delenv("SDL_VIDEODRIVER", raising=False)
     r = Renderer(surveillance)
     img = r.frame(surveillance.initial_state(), [], 0, Task(surveillance))
     if sys.platform.startswith("linux"):
@@ -131,6 +132,22 @@ def test_renderer_show_headless_warns_once(surveillance, monkeypatch):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         r.show(img)  # second call: silent
+    r.close()
+
+
+def test_renderer_show_draws_offscreen_with_dummy_sdl_driver(surveillance, monkeypatch):
+    pytest.importorskip("pygame")
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+    import warnings
+
+    r = Renderer(surveillance)
+    img = r.frame(surveillance.initial_state(), [], 0, Task(surveillance))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        r.show(img)
+        r.show(img)
+    assert r._window not in (None, False)
     r.close()
 
 
