@@ -162,7 +162,7 @@ def test_barrier_curvature_bounds_largest_neg_hessian_eigenvalue(name):
     for _ in range(3):
         P = random_points(rng)
         for r in range(term.k):
-            lam = max_neg_hessian_eig(lambda Q: term.value(Q)[r], P)
+            lam = max_neg_hessian_eig(lambda Q, r=r: term.value(Q)[r], P)
             assert lam <= term.curvature[r] + 1e-4
             if name in TIGHT:
                 assert lam == pytest.approx(term.curvature[r], rel=1e-4)

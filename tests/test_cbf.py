@@ -165,7 +165,7 @@ def sample_outside_union(rng, terms, n):
 
 
 def stacked(terms, P):
-    hs, Js = zip(*(t.metric(P) for t in terms))
+    hs, Js = zip(*(t.metric(P) for t in terms), strict=True)
     return np.concatenate(hs), np.vstack([J.reshape(1, -1) for J in Js])
 
 
@@ -263,7 +263,7 @@ def run_invariance(kind, steps, discrete, seed, nominal="random"):
         h_before = [t.barrier.value(P)[0] for t in safety]
         x = dyn.step(x, res.u, dt)
         P1 = dyn.point(x)
-        for t, hb in zip(safety, h_before):
+        for t, hb in zip(safety, h_before, strict=True):
             h1 = t.barrier.value(P1)[0]
             name = t.barrier.names[0]
             hmin[name] = min(hmin[name], h1)

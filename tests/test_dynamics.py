@@ -200,7 +200,8 @@ def test_limit_rows_first_four_are_axis_bounds():
     x = np.array([[0.0, 0.0, 0.4], [0.1, 0.2, -2.0]])
     A, b = dyn.limit_rows(x)
     assert A.shape == (2, 10, 2) and b.shape == (2, 10)
-    np.testing.assert_array_equal(A[:, :4], np.broadcast_to([[1, 0], [-1, 0], [0, 1], [0, -1]], (2, 4, 2)))
+    axes = np.broadcast_to([[1, 0], [-1, 0], [0, 1], [0, -1]], (2, 4, 2))
+    np.testing.assert_array_equal(A[:, :4], axes)
 
 
 @pytest.mark.parametrize("kind", ["single_integrator", "unicycle"])
@@ -245,7 +246,8 @@ def test_unicycle_bad_max_angular_speed_raises():
 
 
 def test_make_dynamics_unknown_kind_raises():
-    with pytest.raises(ValueError, match="unknown dynamics 'car'.*'single_integrator' or 'unicycle'"):
+    msg = "unknown dynamics 'car'.*'single_integrator' or 'unicycle'"
+    with pytest.raises(ValueError, match=msg):
         make_dynamics("car")
 
 
