@@ -136,6 +136,8 @@ class LassoEnv(gym.Env):
             self.observation_space = spaces.Box(lo, hi, dtype=np.float32)
             self.action_space = spaces.Box(-1.0, 1.0, (2 * sc.n,), dtype=np.float32)
         self._history: list[np.ndarray] = []
+        self._collision = sc.collision_barrier()  # built once: _info runs every step
+        self._objective_str: dict[int, str] = {}
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
@@ -191,9 +193,9 @@ class LassoEnv(gym.Env):
             )
         task = self.sim.task
         phi0 = task.potential(self.sim.points())
-        ev = self.sim.step(self.velocity_from_action(a))
-        self._keep_inside()
-        P = self.sim.points()
+        # Simulation.step scales into the input limits itself (as velocity_from_action).
+        ev = self.sim.step(np.clip(a, -1.0, 1.0) * self.scenario.max_speed)
+        P = self._keep_inside(self.sim._last_points)
         phi1 = task.potential(P)
         reward = (
             self.bonus * float(ev.switched)
@@ -206,37 +208,51 @@ class LassoEnv(gym.Env):
         terminated = self.terminate_on_violation and ev.cost > 0
         if self.render_mode == "human":
             self.render()
-        return self._obs(), float(reward), bool(terminated), False, self._info(
-            ev.cost, ev.violated, ev.switched
+        return self._obs(P), float(reward), bool(terminated), False, self._info(
+            ev.cost, ev.violated, ev.switched, P
         )
 
-    def _keep_inside(self) -> None:
-        """The arena is a physical wall: a labelled point never leaves it."""
-        P = self.sim.points()
+    def _keep_inside(self, P: np.ndarray | None = None) -> np.ndarray:
+        """The arena is a physical wall: a labelled point never leaves it.
+
+        Returns the labelled points after clamping (``P``: the current points, if known).
+        """
+        if P is None:
+            P = self.sim.points()
         xmin, xmax, ymin, ymax = self.scenario.arena
+        lo, hi = P.min(axis=0), P.max(axis=0)
+        if lo[0] >= xmin and lo[1] >= ymin and hi[0] <= xmax and hi[1] <= ymax:
+            return P
         Q = np.column_stack([np.clip(P[:, 0], xmin, xmax), np.clip(P[:, 1], ymin, ymax)])
         if np.any(Q != P):
             heading = self.sim.x[:, 2] if self.sim.x.shape[1] == 3 else None
             self.sim.x = self.sim.dynamics.state_from_point(Q, heading)
+            return self.sim.points()
+        return P
 
-    def _obs(self) -> np.ndarray:
-        o = self.obs_builder.encode(self.sim.x, self.sim.points())
+    def _obs(self, P: np.ndarray | None = None) -> np.ndarray:
+        o = self.obs_builder.encode(self.sim.x, self.sim.points() if P is None else P)
         return np.clip(o, self._obs_lo, self._obs_hi)
 
-    def _info(self, cost: float, violated, reached: bool) -> dict[str, Any]:
+    def _info(self, cost: float, violated, reached: bool, P=None) -> dict[str, Any]:
         t = self.sim.task
+        obj = self._objective_str.get(t.index)
+        if obj is None:
+            obj = self._objective_str[t.index] = str(t.objective)
         info = {
             "cost": float(cost),
             "stage": int(t.index),
-            "objective": str(t.objective),
+            "objective": obj,
             "prefix_done": bool(t.prefix_done),
             "cycles": int(t.cycles),
             "reached": bool(reached),
             "violated": tuple(violated),
             "stalled": bool(t.stalled),
         }
-        col = self.scenario.collision_barrier()
-        info["collision"] = bool(col is not None and np.any(col.value(self.sim.points()) < -1e-9))
+        col = self._collision
+        if P is None:
+            P = self.sim.points()
+        info["collision"] = bool(col is not None and (col.value(P) < -1e-9).any())
         return info
 
     def render(self):

@@ -30,6 +30,7 @@ import math
 import numpy as np
 
 from cbf_envs.task import Task
+from shields.fast import RowSet
 
 __all__ = ["ObservationBuilder"]
 
@@ -56,6 +57,9 @@ class ObservationBuilder:
         self.region_bar = [[sc.barrier(f"{r}.{g}") for g in self.regions] for r in sc.robots]
         self.named = list(sc.named)
         self.named_bar = [sc.barrier(q) for q in self.named]
+        # Every (robot, region) and named metric in one vectorised evaluation.
+        self._region_rows = RowSet([b for row in self.region_bar for b in row], metric=True)
+        self._named_rows = RowSet(self.named_bar, metric=True)
         self.props = sc.propositions()
         self.K = n_stages or len(task.objectives)
         if len(task.objectives) > self.K:
@@ -139,13 +143,12 @@ class ObservationBuilder:
     def _regions(self, P) -> np.ndarray:
         out = np.empty((self.n, len(self.regions), 3))
         out[:, :, :2] = self.region_xy[None, :, :] - P[:, None, :]
-        for i in range(self.n):
-            for j, b in enumerate(self.region_bar[i]):
-                out[i, j, 2] = b.metric(P)[0][0]
+        if self._region_rows.k:
+            out[:, :, 2] = self._region_rows.values(P).reshape(self.n, len(self.regions))
         return out
 
     def _named(self, P) -> np.ndarray:
-        return np.array([b.metric(P)[0][0] for b in self.named_bar])
+        return self._named_rows.values(P) if self._named_rows.k else np.zeros(0)
 
     def encode_agent(self, i: int, x: np.ndarray, P: np.ndarray) -> np.ndarray:
         """Agent ``i``'s view (PettingZoo): own state, its regions, the others relative to

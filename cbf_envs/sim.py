@@ -72,7 +72,8 @@ class Simulation:
         u = self.dynamics.saturate(self.x, np.asarray(u, dtype=float).reshape(self.n, 2))
         self.x = self.dynamics.step(self.x, u, self.scenario.dt)
         self.t += 1
-        ev = self.task.update(self.points())
+        self._last_points = P = self.points()  # read by LassoEnv.step right after this call
+        ev = self.task.update(P)
         if self.record:
             self._states.append(self.x.copy())
             self._actions.append(u)

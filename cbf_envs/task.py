@@ -28,6 +28,7 @@ from cbf_envs.lasso import Lasso, Objective
 from cbf_envs.scenario import Scenario
 from cbf_envs.spec import Literal
 from shields.barriers import Barrier
+from shields.fast import RowSet
 from shields.shield import GoalSpec, SafetyTerm
 
 __all__ = ["Task", "StepEvents", "VIOLATION_TOL"]
@@ -78,6 +79,12 @@ class Task:
             GoalSpec([self._bar[lit] for lit in sorted(o.gamma)], c.gamma, c.rho, self.formulation)
             for o in self.objectives
         ]
+        # Vectorised evaluation of each objective's literals (shields.fast.RowSet).
+        self._sigma_names = [tuple(str(lit) for lit in sorted(o.sigma)) for o in self.objectives]
+        self._sigma_rows = [RowSet([self._bar[lit] for lit in sorted(o.sigma)])
+                            for o in self.objectives]
+        self._gamma_rows = [RowSet(g.terms) for g in self._goals]
+        self._gamma_metric = [RowSet(g.terms, metric=True) for g in self._goals]
         self.reset()
 
     # -- state ------------------------------------------------------------------------
@@ -126,18 +133,21 @@ class Task:
 
     def goal_distances(self, P: np.ndarray, index: int | None = None) -> np.ndarray:
         """Distance-like value (m) of each goal literal of objective ``index`` (sorted)."""
-        o = self.objectives[self.index if index is None else index]
-        return np.array([self._bar[lit].metric(P)[0][0] for lit in sorted(o.gamma)])
+        rows = self._gamma_metric[self.index if index is None else index]
+        return rows.values(P) if rows.k else np.zeros(0)
 
     def potential(self, P: np.ndarray, index: int | None = None) -> float:
         d = self.goal_distances(P, index)
         return float(np.minimum(d, 0.0).sum()) if len(d) else 0.0
 
     def cost(self, P: np.ndarray, index: int | None = None) -> tuple[float, tuple[str, ...]]:
-        o = self.objectives[self.index if index is None else index]
-        bad = tuple(
-            str(lit) for lit in sorted(o.sigma) if self._bar[lit].value(P)[0] < -VIOLATION_TOL
-        )
+        i = self.index if index is None else index
+        rows = self._sigma_rows[i]
+        if not rows.k:
+            return 0.0, ()
+        low = np.flatnonzero(rows.values(P) < -VIOLATION_TOL)
+        names = self._sigma_names[i]
+        bad = tuple(names[j] for j in low)
         return float(len(bad)), bad
 
     def update(self, P: np.ndarray) -> StepEvents:
@@ -149,7 +159,7 @@ class Task:
         switched = cycle = prefix = False
         reached = None
         phi = self.potential(P)
-        holds = bool(o.gamma) and self.holds(o.gamma, P)
+        holds = bool(o.gamma) and bool((self._gamma_rows[self.index].values(P) >= 0).all())
         if not holds:
             self._armed = True
         if holds and self._armed:

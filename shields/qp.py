@@ -39,6 +39,7 @@ __all__ = [
     "make_solver",
     "solve_ladder",
     "residual",
+    "lower_rungs",
     "RUNGS",
 ]
 
@@ -86,6 +87,7 @@ class QPSolver:
             import daqp
 
             self._daqp = daqp
+            self._daqp_key: tuple | None = None
             return self._solve_daqp
         if name == "piqp":
             import piqp
@@ -119,11 +121,16 @@ class QPSolver:
         except Exception as e:  # a backend failure must never crash a step
             self.last_error = f"{type(e).__name__}: {e}"
             return None
-        if u is None or not np.all(np.isfinite(u)):
+        if u is None or not np.isfinite(u).all():
             self.last_error = self.last_error or "no solution"
             return None
-        res = residual(G_qp, h_qp, lb, ub, u)
-        if res > self.tol * max(1.0, float(np.max(np.abs(h_qp), initial=1.0))):
+        tol = self.tol * max(1.0, float(np.abs(h_qp).max(initial=1.0)))
+        # Written so that a NaN anywhere fails the check.
+        ok = (lb is None or (u >= lb - tol).all()) and (ub is None or (u <= ub + tol).all())
+        if ok and G_qp is not None and len(h_qp):
+            ok = bool((G_qp @ u <= h_qp + tol).all())
+        if not ok:
+            res = residual(G_qp, h_qp, lb, ub, u)
             self.last_error = f"solution violates its rows by {res:.2e}"
             return None
         return u
@@ -132,15 +139,19 @@ class QPSolver:
     def _solve_daqp(self, P, q, G, h, lb, ub):
         n = len(q)
         m = len(h)
-        bu = np.empty(n + m)
-        bl = np.empty(n + m)
+        key = (n, m)
+        if self._daqp_key != key:  # bound vectors reused while the shape stays
+            self._daqp_bu, self._daqp_bl = np.empty(n + m), np.empty(n + m)
+            self._daqp_bl[n:] = -_INF
+            self._daqp_key = key
+        bu, bl = self._daqp_bu, self._daqp_bl
         bu[:n] = ub
         bl[:n] = lb
         bu[n:] = h
-        bl[n:] = -_INF
-        A = np.ascontiguousarray(G) if m else np.zeros((0, n))
+        A = np.ascontiguousarray(G, dtype=float) if m else np.zeros((0, n))
         x, _fval, flag, _info = self._daqp.solve(
-            np.ascontiguousarray(P), np.ascontiguousarray(q), A, bu, bl, primal_tol=1e-10
+            np.ascontiguousarray(P, dtype=float), np.ascontiguousarray(q, dtype=float), A, bu,
+            bl, primal_tol=1e-10,
         )
         if flag < 1:
             self.last_error = f"daqp exitflag {flag}"
@@ -274,9 +285,9 @@ def solve_ladder(
     """
     m = len(u_ref)
     t0 = time.perf_counter()
-    pd = np.full(m, 2.0) if P_diag is None else 2.0 * np.asarray(P_diag, dtype=float)
-    P = np.diag(pd)
-    q = -pd * u_ref
+    pd = None if P_diag is None else 2.0 * np.asarray(P_diag, dtype=float)
+    P = _two_eye(m) if pd is None else np.diag(pd)
+    q = -2.0 * u_ref if pd is None else -pd * u_ref
     G = np.vstack([G_hard, G_soft]) if len(h_soft) else G_hard
     h = np.concatenate([h_hard, h_soft]) if len(h_soft) else h_hard
     k = len(h_soft)
@@ -286,13 +297,50 @@ def solve_ladder(
             u, "hard", np.zeros(k), tuple(soft_names), False, time.perf_counter() - t0,
             residual=residual(G, h, lb, ub, u),
         )
-    msg = f"hard QP infeasible ({solver.last_error})"
+    return lower_rungs(
+        solver, f"hard QP infeasible ({solver.last_error})", t0, u_ref, P_diag, lb, ub,
+        G_hard, h_hard, G_soft, h_soft, weights, soft_names, relax,
+    )
+
+
+_TWO_EYE: dict[int, np.ndarray] = {}  # cost matrices 2 I, shared (backends only read them)
+
+
+def _two_eye(m: int) -> np.ndarray:
+    P = _TWO_EYE.get(m)
+    if P is None:
+        P = _TWO_EYE[m] = 2.0 * np.eye(m)
+    return P
+
+
+def lower_rungs(
+    solver: QPSolver,
+    msg: str,
+    t0: float,
+    u_ref: np.ndarray,
+    P_diag: np.ndarray | None,
+    lb: np.ndarray,
+    ub: np.ndarray,
+    G_hard: np.ndarray,
+    h_hard: np.ndarray,
+    G_soft: np.ndarray,
+    h_soft: np.ndarray,
+    weights: np.ndarray,
+    soft_names: Sequence[str] = (),
+    relax: bool = True,
+) -> QPResult:
+    """The rungs below ``"hard"`` of :func:`solve_ladder`, once the hard QP has failed
+    (``msg`` says why; ``t0`` is the ``perf_counter`` time the ladder started).
+    """
+    m = len(u_ref)
+    k = len(h_soft)
+    pd = np.full(m, 2.0) if P_diag is None else 2.0 * np.asarray(P_diag, dtype=float)
     if relax and k:
         n = m + k
         P2 = np.zeros((n, n))
-        P2[:m, :m] = P
+        P2[:m, :m] = np.diag(pd)
         P2[m:, m:] = np.diag(np.maximum(np.asarray(weights, dtype=float), 1e-9))
-        q2 = np.concatenate([q, np.zeros(k)])
+        q2 = np.concatenate([-pd * u_ref, np.zeros(k)])
         G2 = np.zeros((len(h_hard) + k, n))
         G2[: len(h_hard), :m] = G_hard
         G2[len(h_hard) :, :m] = G_soft

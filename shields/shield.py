@@ -26,10 +26,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from shields.barriers import Arena, Barrier
-from shields.cbf import class_k, discrete_margin, goal_rows, zcbf_rows
-from shields.dynamics import Dynamics
-from shields.qp import QPResult, QPSolver, make_solver, solve_ladder
+from shields.barriers import Barrier
+from shields.cbf import _check_gamma_rho as check_gamma_rho
+from shields.cbf import class_k, discrete_margin
+from shields.dynamics import Dynamics, SingleIntegrator, Unicycle
+from shields.fast import RowSet
+from shields.qp import QPResult, QPSolver, lower_rungs, make_solver, residual
 
 __all__ = ["CBFQP", "SafetyTerm", "GoalSpec", "ShieldResult"]
 
@@ -88,13 +90,20 @@ class ShieldResult:
     def solve_seconds(self) -> float:
         return self.qp.seconds
 
+    def _slacks(self) -> dict:
+        if self.qp.rung != "relaxed":  # slacks are zero on the other rungs
+            return {}
+        return {
+            n: float(s) for n, s in zip(self.qp.slack_names, self.qp.slack, strict=False) if s > 0
+        }
+
     def info(self) -> dict:
         """The ``info["shield"]`` dict (floats and bools only; JSON-able)."""
         return {
             "intervened": bool(self.intervened),
             "correction_norm": float(self.correction),
             "slack": float(self.qp.max_slack),
-            "slacks": {n: float(s) for n, s in zip(self.qp.slack_names, self.qp.slack) if s > 0},
+            "slacks": self._slacks(),
             "fallback": bool(self.fallback),
             "rung": self.qp.rung,
             "hard_infeasible": bool(self.qp.hard_infeasible),
@@ -160,7 +169,10 @@ class CBFQP:
         self.discrete = discrete
         self.intervention_tol = intervention_tol
         self.tighten = float(tighten)
-        self._pattern: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+        self._cache: dict[tuple, _Problem] = {}
+        if self.arena is not None:
+            a = self.arena
+            self._arena_lo_hi = (np.array([a[0], a[2]]), np.array([a[1], a[3]]))
 
     # -- public -------------------------------------------------------------------------
     def project(
@@ -172,32 +184,33 @@ class CBFQP:
     ) -> ShieldResult:
         """The input closest to ``u_nom`` (N, 2) that keeps every ZCBF row (and reaches
         the goal, if given). ``u_nom = None`` means zero (Algorithm 2's min-norm QP).
-        A non-finite ``u_nom`` is replaced by zero and reported as a fallback."""
+        A non-finite ``u_nom`` is replaced by zero and reported as a fallback.
+        """
         t0 = time.perf_counter()
         n = x.shape[0]
         message = ""
         bad = False
         if u_nom is None:
-            u_ref = np.zeros((n, 2))
+            u_ref = np.zeros(2 * n)
         else:
-            u_ref = np.asarray(u_nom, dtype=float).reshape(n, 2)
-            if not np.all(np.isfinite(u_ref)):
+            u_ref = np.array(u_nom, dtype=float).reshape(2 * n)
+            if not np.isfinite(u_ref).all():
                 bad = True
                 message = "non-finite u_nom replaced by braking (u_nom = 0)"
-                u_ref = np.zeros((n, 2))
-        lb, ub, G_hard, h_hard, G_soft, h_soft, w, names = self._build(x, safety, goal)
+                u_ref = np.zeros(2 * n)
+        prob = self._problem(x, safety, goal)
+        lb, ub = prob.fill(x, self.dynamics.point(x))
+        lb, ub = lb.copy(), ub.copy()  # the result must not alias the problem's buffers
         t1 = time.perf_counter()
-        res = solve_ladder(
-            self.solver, u_ref.reshape(-1), lb, ub, G_hard, h_hard, G_soft, h_soft, w, names,
-            relax=self.relax,
-        )
+        res = prob.solve(self.solver, u_ref, lb, ub, self.relax)
         u = res.u.reshape(n, 2)
-        corr = float(np.linalg.norm(u - u_ref)) if not bad else float("nan")
+        d = res.u - u_ref
+        corr = math.sqrt(float(d @ d))
         if bad:
-            corr = float(np.linalg.norm(u))
+            corr = math.sqrt(float(res.u @ res.u))
         return ShieldResult(
             u=u,
-            u_nom=u_ref,
+            u_nom=u_ref.reshape(n, 2),
             qp=res,
             correction=corr,
             intervened=bad or corr > self.intervention_tol,
@@ -209,97 +222,277 @@ class CBFQP:
     def would_violate(
         self, x: np.ndarray, u: np.ndarray, safety: Sequence[SafetyTerm]
     ) -> bool:
-        """Would applying ``u`` (N, 2) for one period leave a currently safe set?
+        """Whether applying ``u`` (N, 2) for one period would leave a currently safe set.
 
         The pre-filter cost of ``info["shield"]``: rows with ``h >= 0`` now and
         ``h < 0`` after the step; arena walls included.
         """
         u = np.asarray(u, dtype=float)
-        if not np.all(np.isfinite(u)):
+        if not np.isfinite(u).all():
             return True
-        u = self.dynamics.saturate(x, u)
-        P0 = self.dynamics.point(x)
-        P1 = self.dynamics.point(self.dynamics.step(x, u, self.dt))
-        terms = [t.barrier for t in safety]
+        dyn = self.dynamics
+        u = dyn.saturate(x, u)
+        P0 = dyn.point(x)
+        if type(dyn) in _POINT_EXACT:  # p' = p + u dt exactly (shields.dynamics docstring)
+            P1 = P0 + u * self.dt
+        else:
+            P1 = dyn.point(dyn.step(x, u, self.dt))
+        if safety:
+            rows = self._problem(x, safety, None).srows
+            if ((rows.values(P0) >= 0) & (rows.values(P1) < 0)).any():
+                return True
         if self.arena is not None:
-            terms.append(Arena(x.shape[0], self.arena))
-        for b in terms:
-            h0, h1 = b.value(P0), b.value(P1)
-            if np.any((h0 >= 0) & (h1 < 0)):
+            lo, hi = self._arena_lo_hi
+            if ((P0 >= lo) & (P1 < lo)).any() or ((P0 <= hi) & (P1 > hi)).any():
                 return True
         return False
 
     # -- building ---------------------------------------------------------------------
-    def _limit_pattern(self, n: int, ke: int) -> tuple[np.ndarray, np.ndarray]:
-        key = (n, ke)
-        if key not in self._pattern:
-            rows = np.repeat(np.arange(n * ke), 2)
-            cols = (np.repeat(np.arange(n), ke * 2) * 2 + np.tile([0, 1], n * ke)).astype(int)
-            self._pattern[key] = (rows, cols)
-        return self._pattern[key]
+    def _problem(self, x: np.ndarray, safety, goal) -> _Problem:
+        """The compiled QP of ``(safety, goal)`` for this team size (cached)."""
+        key = (id(safety), id(goal), x.shape)
+        objs = _snapshot(safety, goal)
+        ids = tuple(map(id, objs))
+        prob = self._cache.get(key)
+        if prob is None or prob.ids != ids:
+            if len(self._cache) >= 256:
+                self._cache.clear()
+            prob = _Problem(self, x, safety, goal)
+            prob.objs, prob.ids = objs, ids
+            self._cache[key] = prob
+        return prob
 
     def _build(self, x, safety, goal):
-        dyn = self.dynamics
+        """The QP as separate arrays ``(lb, ub, G_hard, h_hard, G_soft, h_soft, w, names)``
+        (copies; the hot path uses the compiled :class:`_Problem` in place).
+        """
+        prob = self._problem(x, safety, goal)
+        lb, ub = prob.fill(x, self.dynamics.point(x))
+        lb, ub = lb.copy(), ub.copy()
+        kh = prob.kg + prob.kl
+        return (
+            lb, ub, prob.G[:kh].copy(), prob.h[:kh].copy(), prob.G[kh:].copy(),
+            prob.h[kh:].copy(), prob.weights.copy(), prob.names,
+        )
+
+
+_POINT_EXACT = (SingleIntegrator, Unicycle)
+_CLOSED_FORM_TOL = 1e-12  # residual accepted from the closed-form / clipped point
+
+
+def _snapshot(safety, goal) -> tuple:
+    """Objects whose identity keys a compiled problem (a changed term recompiles)."""
+    objs: list = [safety, goal]
+    for t in safety:
+        objs += (t, t.barrier, t.weight)
+    if goal is not None:
+        objs += (goal.gamma, goal.rho, goal.formulation, goal.weights)
+        objs.extend(goal.terms)
+    return tuple(objs)
+
+
+class _Problem:
+    """The CBF-QP of one ``(safety, goal, N)``, compiled once (see the module docstring).
+
+    Rows of the stacked constraint matrix ``G`` (K, m), ``m = 2N``: ``kg`` goal rows
+    (hard), ``kl`` input-limit rows (hard, per robot the rows ``4:`` of
+    :meth:`Dynamics.limit_rows`), ``ks`` ZCBF rows (soft). Below them, in the same
+    buffer, ``+I`` and ``-I`` rows carry the bounds ``u <= ub``, ``-u <= -lb``, so one
+    product checks a candidate against everything. The sparsity pattern is fixed;
+    every step rewrites the nonzeros and the right-hand sides in place.
+    """
+
+    def __init__(self, qp: CBFQP, x: np.ndarray, safety, goal):
+        self.qp = qp
+        dyn = qp.dynamics
         n = x.shape[0]
         m = 2 * n
-        P = dyn.point(x)
-        A, b = dyn.limit_rows(x)
-        # Axis rows 0..3 -> bounds; walls -> bounds (ZCBF on linear h, exact in discrete time).
-        ubx, lbx = b[:, 0], -b[:, 1]
-        uby, lby = b[:, 2], -b[:, 3]
-        if self.arena is not None:
-            xmin, xmax, ymin, ymax = self.arena
-            ka = self.alpha, self.alpha_kind
-            ubx = np.minimum(ubx, class_k(xmax - P[:, 0], *ka))
-            lbx = np.maximum(lbx, -class_k(P[:, 0] - xmin, *ka))
-            uby = np.minimum(uby, class_k(ymax - P[:, 1], *ka))
-            lby = np.maximum(lby, -class_k(P[:, 1] - ymin, *ka))
-            # Outside the arena the wall bound may cross the speed bound: brake-towards-inside.
-            lbx, lby = np.minimum(lbx, ubx), np.minimum(lby, uby)
-        ub = np.empty(m)
-        lb = np.empty(m)
-        ub[0::2], ub[1::2] = ubx, uby
-        lb[0::2], lb[1::2] = lbx, lby
-        ke = A.shape[1] - 4
-        rows, cols = self._limit_pattern(n, ke)
-        G_lim = np.zeros((n * ke, m))
-        G_lim[rows, cols] = A[:, 4:, :].reshape(-1)
-        h_lim = b[:, 4:].reshape(-1)
-        # ZCBF rows.
-        Gs, hs, ws, names = [], [], [], []
-        for term in safety:
-            bar = term.barrier
-            h, J = bar.evaluate(P)
-            margin = (
-                discrete_margin(bar.curvature, bar.robots_per_row, dyn.max_speed, self.dt)
-                if self.discrete
-                else 0.0
-            ) + self.tighten
-            G, hq = zcbf_rows(h, J.reshape(bar.k, m), self.alpha, self.alpha_kind, margin=margin)
-            Gs.append(G)
-            hs.append(hq)
-            ws.append(term.weights())
-            names.extend(bar.names)
-        if Gs:
-            G_soft, h_soft, w = np.vstack(Gs), np.concatenate(hs), np.concatenate(ws)
+        self.n, self.m = n, m
+        bars = [t.barrier for t in safety]
+        self.srows = RowSet(bars)
+        ks = self.srows.k
+        self.names = self.srows.names
+        if ks:
+            self.weights = np.concatenate([t.weights() for t in safety]).astype(float)
+            curv = np.concatenate([np.asarray(b.curvature, dtype=float) for b in bars])
+            rpr = np.concatenate([np.asarray(b.robots_per_row, dtype=float) for b in bars])
         else:
-            G_soft, h_soft, w = np.zeros((0, m)), np.zeros(0), np.zeros(0)
+            self.weights, curv, rpr = np.zeros(0), np.zeros(0), np.zeros(0)
+        margin = discrete_margin(curv, rpr, dyn.max_speed, qp.dt) if qp.discrete else 0.0
+        self.margin = margin + qp.tighten
+        self.linear = qp.alpha_kind == "linear"
+        # goal rows
+        self.kg = 0
+        self.grows = None
         if goal is not None and len(goal.terms):
-            hg, Jg, bnd = [], [], []
-            for t in goal.terms:
-                v, J = t.metric(P)
-                hg.append(v)
-                Jg.append(J.reshape(t.k, m))
-                bnd.append(np.asarray(t.bounded, dtype=bool))
-            G_goal, h_goal = goal_rows(
-                np.concatenate(hg), np.vstack(Jg), goal.gamma, goal.rho, goal.formulation,
-                goal.weights, np.concatenate(bnd),
-            )
-            G_hard = np.vstack([G_goal, G_lim])
-            h_hard = np.concatenate([h_goal, h_lim])
-        else:
-            G_hard, h_hard = G_lim, h_lim
-        return lb, ub, G_hard, h_hard, G_soft, h_soft, w, tuple(names)
+            check_gamma_rho(goal.gamma, goal.rho)
+            if goal.formulation not in ("composite", "individual"):
+                raise ValueError(
+                    f"unknown formulation {goal.formulation!r}: expected 'composite' or "
+                    "'individual'"
+                )
+            self.grows = RowSet(goal.terms, metric=True)
+            kt = self.grows.k
+            self.gamma, self.rho = float(goal.gamma), float(goal.rho)
+            self.composite = goal.formulation == "composite"
+            bnd = np.concatenate([np.asarray(t.bounded, dtype=bool) for t in goal.terms])
+            w = np.ones(kt) if goal.weights is None else np.asarray(goal.weights, dtype=float)
+            if self.composite and np.any(w <= 0):
+                raise ValueError("composite FCBF weights alpha_i must all be > 0")
+            self.bnd, self.unb = np.flatnonzero(bnd), np.flatnonzero(~bnd)
+            self.all_bounded = len(self.unb) == 0
+            self.wb = np.ascontiguousarray(w[bnd])
+            if self.composite:
+                self.kg = int(bnd.any()) + len(self.unb)
+                self.Jbuf = np.zeros(kt * m + 1)
+                self.Jg = self.Jbuf[: kt * m].reshape(kt, m)
+            else:
+                self.kg = kt
+        # input-limit rows
+        A, b = dyn.limit_rows(x)
+        ke = A.shape[1] - 4
+        self.kl = n * ke
+        self.ks = ks
+        self.K = K = self.kg + self.kl + ks
+        rows_all = K + 2 * m
+        self.buf = np.zeros(rows_all * m + 1)  # + one scratch entry for unused placements
+        self.Gx = self.buf[: rows_all * m].reshape(rows_all, m)
+        self.G = self.Gx[:K]
+        self.hx = np.zeros(rows_all)
+        self.h = self.hx[:K]
+        self.Gx[K : K + m] = np.eye(m)
+        self.Gx[K + m :] = -np.eye(m)
+        rows = self.kg + np.repeat(np.arange(n * ke), 2)
+        cols = np.repeat(np.arange(n), ke * 2) * 2 + np.tile([0, 1], n * ke)
+        self.lim_idx = rows * m + cols
+        self.const_limits = type(dyn).limit_rows is Dynamics.limit_rows
+        # Unicycle.limit_rows: octagon (constant) + the |omega| pair (-sin, cos) rows 8, 9.
+        self.uni = type(dyn) is Unicycle and ke == 6
+        self._set_limits(A, b)
+        if self.uni:
+            r8 = self.kg + np.arange(n) * ke + 4
+            self.om_idx = np.stack([r8 * m + 2 * np.arange(n), r8 * m + 2 * np.arange(n) + 1,
+                                    (r8 + 1) * m + 2 * np.arange(n),
+                                    (r8 + 1) * m + 2 * np.arange(n) + 1], 1)
+            self.om_sign = np.array([-1.0, 1.0, 1.0, -1.0])  # (-s, c), (s, -c)
+        self.P_qp = 2.0 * np.eye(m)
+        if qp.arena is not None:
+            xmin, xmax, ymin, ymax = qp.arena
+            self.ahi = class_k(np.array([xmax, ymax]), qp.alpha, "linear")
+            self.alo = class_k(np.array([xmin, ymin]), qp.alpha, "linear")
+
+    def _set_limits(self, A, b) -> None:
+        self.buf[self.lim_idx] = A[:, 4:, :].reshape(-1)
+        self.h[self.kg : self.kg + self.kl] = b[:, 4:].reshape(-1)
+        self.box_hi = np.ascontiguousarray(b[:, (0, 2)])
+        self.box_lo = np.ascontiguousarray(-b[:, (1, 3)])
+
+    def fill(self, x: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rewrite the rows at the state ``x`` (points ``P``); return ``(lb, ub)`` views."""
+        qp = self.qp
+        K, m = self.K, self.m
+        Pz = RowSet.padded(P)
+        if self.grows is not None:
+            self._goal(Pz)
+        if self.uni:  # the |omega| rows of Unicycle.limit_rows, written in place
+            th = x[:, 2]
+            sc = np.stack([np.sin(th), np.cos(th)], 1)
+            self.buf[self.om_idx] = sc[:, (0, 1, 0, 1)] * self.om_sign
+        elif not self.const_limits:
+            self._set_limits(*qp.dynamics.limit_rows(x))
+        hi, lo = self.box_hi, self.box_lo
+        if qp.arena is not None:
+            if self.linear:
+                aP = qp.alpha * P
+                hi = np.minimum(hi, self.ahi - aP)
+                lo = np.maximum(lo, self.alo - aP)
+            else:
+                xmin, xmax, ymin, ymax = qp.arena
+                ka = qp.alpha, qp.alpha_kind
+                hi = np.minimum(hi, class_k(np.array([xmax, ymax]) - P, *ka))
+                lo = np.maximum(lo, -class_k(P - np.array([xmin, ymin]), *ka))
+            # Outside the arena the wall bound may cross the speed bound: brake inwards.
+            lo = np.minimum(lo, hi)
+        hx = self.hx
+        hx[K : K + m] = hi.reshape(-1)
+        np.negative(lo.reshape(-1), out=hx[K + m :])
+        if self.ks:
+            k0 = self.kg + self.kl
+            hs = self.srows.fill(Pz, self.G, self.buf, k0, -1.0)
+            if self.linear:
+                hs *= qp.alpha
+            else:
+                hs = class_k(hs, qp.alpha, qp.alpha_kind)
+            np.subtract(hs, self.margin, out=hx[k0:K])
+        return lo.reshape(-1), hi.reshape(-1)
+
+    def _goal(self, Pz: np.ndarray) -> None:
+        """FCBF goal rows: Theorem 1 (eqs. (10)-(11)) or individual (eq. (9))."""
+        G, h, gamma, rho = self.G, self.h, self.gamma, self.rho
+        if not self.composite:
+            hg = self.grows.fill(Pz, G, self.buf, 0, -1.0)
+            h[: self.kg] = gamma * np.sign(hg) * np.abs(hg) ** rho
+            return
+        hg = self.grows.fill(Pz, self.Jg, self.Jbuf, 0, 1.0)
+        r = 0
+        if self.all_bounded:
+            s = 1.0 if hg.min() > 0 else -1.0  # on the boundary keep pushing inwards
+            np.dot(self.wb, self.Jg, out=G[0])
+            np.negative(G[0], out=G[0])
+            h[0] = gamma * s
+            return
+        if len(self.bnd):
+            s = 1.0 if hg[self.bnd].min() > 0 else -1.0
+            G[0] = -(self.wb @ self.Jg[self.bnd])
+            h[0] = gamma * s
+            r = 1
+        hu = hg[self.unb]
+        G[r : self.kg] = -self.Jg[self.unb]
+        h[r : self.kg] = gamma * np.sign(hu) * np.abs(hu) ** rho
+
+    # -- solving ----------------------------------------------------------------------
+    def solve(self, solver: QPSolver, u_ref, lb, ub, relax: bool) -> QPResult:
+        """``min ||u - u_ref||^2`` over the rows: skip / closed form / solver / ladder."""
+        t0 = time.perf_counter()
+        Gx, hx, K = self.Gx, self.hx, self.K
+        r = Gx @ u_ref
+        r -= hx
+        feas = r <= 0.0
+        if feas.all():  # u_ref is feasible: it is the minimiser
+            return self._result(u_ref.copy(), t0, "skip", 0.0)
+        cand = None
+        nv = len(r) - int(np.count_nonzero(feas))
+        if nv == 1:  # one row (or bound) violated: the half-space projection
+            i = int(np.argmin(feas))
+            g = Gx[i]
+            gg = float(g @ g)
+            if gg > 1e-300 and np.isfinite(r[i]):
+                cand = u_ref - (r[i] / gg) * g
+        elif feas[:K].all():  # only bounds violated: the box projection
+            cand = np.minimum(np.maximum(u_ref, lb), ub)
+        if cand is not None:
+            rc = Gx @ cand
+            rc -= hx
+            res = float(rc.max())
+            if res <= _CLOSED_FORM_TOL:
+                # The feasible set lies in the half-space (box): its projection, when
+                # feasible, is the projection onto the feasible set.
+                return self._result(cand, t0, "closed_form", max(res, 0.0))
+        u = solver.solve(self.P_qp, -2.0 * u_ref, self.G, self.h, lb, ub)
+        if u is not None:
+            return self._result(u, t0, "solver", residual(self.G, self.h, lb, ub, u))
+        kh = self.kg + self.kl
+        G, h = self.G, self.h
+        return lower_rungs(
+            solver, f"hard QP infeasible ({solver.last_error})", t0, u_ref, None, lb, ub,
+            G[:kh], h[:kh], G[kh:], h[kh:], self.weights, self.names, relax,
+        )
+
+    def _result(self, u, t0, path: str, res: float) -> QPResult:
+        return QPResult(
+            u, "hard", np.zeros(self.ks), self.names, False, time.perf_counter() - t0,
+            residual=res, extra={"path": path},
+        )
 
 
 def octagon_inradius(max_speed: float) -> float:
