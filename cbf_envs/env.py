@@ -191,12 +191,11 @@ class LassoEnv(gym.Env):
                 f"non-finite action entries at indices {bad.tolist()} (values "
                 f"{a[bad].tolist()}); the state was not changed"
             )
-        task = self.sim.task
-        phi0 = task.potential(self.sim.points())
-        # Simulation.step scales into the input limits itself (as velocity_from_action).
+        phi0 = self.sim.task.phi
+        # Simulation.step scales into the input limits and stops robots at the walls.
         ev = self.sim.step(np.clip(a, -1.0, 1.0) * self.scenario.max_speed)
-        P = self._keep_inside(self.sim._last_points)
-        phi1 = task.potential(P)
+        P = self.sim.points()
+        phi1 = ev.progress
         reward = (
             self.bonus * float(ev.switched)
             + self.shaping * (self.discount * phi1 - phi0)
@@ -211,24 +210,6 @@ class LassoEnv(gym.Env):
         return self._obs(P), float(reward), bool(terminated), False, self._info(
             ev.cost, ev.violated, ev.switched, P
         )
-
-    def _keep_inside(self, P: np.ndarray | None = None) -> np.ndarray:
-        """The arena is a physical wall: a labelled point never leaves it.
-
-        Returns the labelled points after clamping (``P``: the current points, if known).
-        """
-        if P is None:
-            P = self.sim.points()
-        xmin, xmax, ymin, ymax = self.scenario.arena
-        lo, hi = P.min(axis=0), P.max(axis=0)
-        if lo[0] >= xmin and lo[1] >= ymin and hi[0] <= xmax and hi[1] <= ymax:
-            return P
-        Q = np.column_stack([np.clip(P[:, 0], xmin, xmax), np.clip(P[:, 1], ymin, ymax)])
-        if np.any(Q != P):
-            heading = self.sim.x[:, 2] if self.sim.x.shape[1] == 3 else None
-            self.sim.x = self.sim.dynamics.state_from_point(Q, heading)
-            return self.sim.points()
-        return P
 
     def _obs(self, P: np.ndarray | None = None) -> np.ndarray:
         o = self.obs_builder.encode(self.sim.x, self.sim.points() if P is None else P)

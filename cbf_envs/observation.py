@@ -131,7 +131,7 @@ class ObservationBuilder:
         stage[t.index] = 1.0
         parts.append(stage)
         parts.append(
-            np.array([float(t.prefix_done), t.cycles / (1.0 + t.cycles), t.potential(P)])
+            np.array([float(t.prefix_done), t.cycles / (1.0 + t.cycles), t.phi])
         )
         return np.concatenate(parts).astype(np.float32)
 

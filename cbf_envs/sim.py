@@ -48,31 +48,51 @@ class Simulation:
             solver or c.solver, relax=c.relax,
         )
         self.record = record
+        a = scenario.arena
+        self._lo, self._hi = np.array([a[0], a[2]]), np.array([a[1], a[3]])
         self.reset()
 
     @property
     def n(self) -> int:
         return self.scenario.n
 
+    @property
+    def x(self) -> np.ndarray:
+        """Joint state (N, d); assigning it refreshes the cached labelled points."""
+        return self._x
+
+    @x.setter
+    def x(self, value: np.ndarray) -> None:
+        self._x = value
+        self._P = self.dynamics.point(value)
+
     def reset(self, x0: np.ndarray | None = None) -> None:
         self.x = self.scenario.initial_state() if x0 is None else np.array(x0, dtype=float)
         self.t = 0
-        self.task.reset()
+        self.task.reset(self._P)
         self._states = [self.x.copy()]
         self._actions: list[np.ndarray] = []
         self._stage = [self.task.index]
         self._qp_seconds: list[float] = []
 
     def points(self) -> np.ndarray:
-        """Labelled points (N, 2), m."""
-        return self.dynamics.point(self.x)
+        """Labelled points (N, 2), m (cached; do not modify the array)."""
+        return self._P
 
     def step(self, u: np.ndarray, qp_seconds: float = 0.0) -> StepEvents:
-        """Apply point velocities ``u`` (N, 2), m/s, saturated to the limits, for ``dt``."""
-        u = self.dynamics.saturate(self.x, np.asarray(u, dtype=float).reshape(self.n, 2))
-        self.x = self.dynamics.step(self.x, u, self.scenario.dt)
+        """Apply point velocities ``u`` (N, 2), m/s, saturated to the limits, for ``dt``.
+
+        The arena is a physical wall: a labelled point that would leave it is stopped
+        at the wall (the shield and Algorithm 2 never get there: their walls are ZCBFs).
+        """
+        u = self.dynamics.saturate(self._x, np.array(u, dtype=float).reshape(self.n, 2))
+        x = self.dynamics.step(self._x, u, self.scenario.dt)
+        P = self.dynamics.point(x)
+        if ((P < self._lo) | (P > self._hi)).any():
+            P = np.clip(P, self._lo, self._hi)
+            x = self.dynamics.state_from_point(P, x[:, 2] if x.shape[1] == 3 else None)
+        self._x, self._P = x, P
         self.t += 1
-        self._last_points = P = self.points()  # read by LassoEnv.step right after this call
         ev = self.task.update(P)
         if self.record:
             self._states.append(self.x.copy())

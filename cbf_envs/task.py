@@ -88,7 +88,8 @@ class Task:
         self.reset()
 
     # -- state ------------------------------------------------------------------------
-    def reset(self) -> None:
+    def reset(self, P: np.ndarray | None = None) -> None:
+        """Back to the first objective; ``P`` (N, 2), if given, sets :attr:`phi`."""
         self.index = 0
         self.cycles = 0
         self.prefix_done = self.lasso.p == 0
@@ -97,6 +98,7 @@ class Task:
         self._best = -np.inf
         self._since_best = 0
         self._armed = True  # l = 1 suffix: count a new visit only after leaving the goal
+        self.phi = 0.0 if P is None else self.potential(P)  # potential at the last update
 
     @property
     def objective(self) -> Objective:
@@ -158,8 +160,9 @@ class Task:
         o = self.objective
         switched = cycle = prefix = False
         reached = None
-        phi = self.potential(P)
-        holds = bool(o.gamma) and bool((self._gamma_rows[self.index].values(P) >= 0).all())
+        d = self.goal_distances(P)  # same sign as h (see shields.barriers: metric)
+        phi = float(np.minimum(d, 0.0).sum()) if len(d) else 0.0
+        holds = bool(o.gamma) and bool((d >= 0).all())
         if not holds:
             self._armed = True
         if holds and self._armed:
@@ -183,4 +186,5 @@ class Task:
             self._since_best = 0
         else:
             self._since_best += 1
+        self.phi = phi
         return StepEvents(cost, switched, reached, cycle, prefix, phi, bad)

@@ -41,6 +41,7 @@ import numpy as np
 __all__ = ["Dynamics", "SingleIntegrator", "Unicycle", "make_dynamics"]
 
 _COS8 = math.cos(math.pi / 8.0)
+_S2 = math.sqrt(0.5)
 
 
 def _octagon(max_speed: float) -> tuple[np.ndarray, np.ndarray]:
@@ -74,6 +75,7 @@ class Dynamics:
         if not (math.isfinite(self.max_speed) and self.max_speed > 0):
             raise ValueError(f"max_speed must be a positive number of m/s, got {self.max_speed!r}")
         self._oct_A, self._oct_b = _octagon(self.max_speed)
+        self._inv_a = 1.0 / (self.max_speed * _COS8)
 
     # -- geometry ---------------------------------------------------------------------
     def point(self, x: np.ndarray) -> np.ndarray:
@@ -104,12 +106,22 @@ class Dynamics:
         b = np.broadcast_to(self._oct_b, (n, 8))
         return A, b
 
+    def gauge(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Gauge (N,) of each robot's input in its limit polytope (<= 1 inside).
+
+        Closed form of ``max_k A[i, k] u_i / b[i, k]`` for the octagon:
+        ``max(|u_x|, |u_y|, (|u_x| + |u_y|) / sqrt(2)) / inradius``.
+        """
+        au = np.abs(u)
+        m = np.maximum(np.maximum(au[:, 0], au[:, 1]), (au[:, 0] + au[:, 1]) * _S2)
+        return m * self._inv_a
+
     def saturate(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Scale each robot's input (N, 2) into its limit polytope along its direction."""
-        A, b = self.limit_rows(x)
-        gauge = np.max(np.einsum("nkj,nj->nk", A, u) / b, axis=1)
-        scale = 1.0 / np.maximum(gauge, 1.0)
-        return u * scale[:, None]
+        g = self.gauge(x, u)
+        if g.max() <= 1.0:
+            return u
+        return u / np.maximum(g, 1.0)[:, None]
 
     def step(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
         """Advance the joint state (N, d) by ``dt`` seconds with point velocities (N, 2)."""
@@ -159,16 +171,32 @@ class Unicycle(Dynamics):
             raise ValueError(f"max_angular_speed must be > 0 rad/s, got {self.max_angular_speed!r}")
         self.state_dim = 3
         self.name = "unicycle"
+        self._inv_lw = 1.0 / (self.projection_distance * self.max_angular_speed)
 
     def point(self, x: np.ndarray) -> np.ndarray:
         l = self.projection_distance
-        return np.stack([x[:, 0] + l * np.cos(x[:, 2]), x[:, 1] + l * np.sin(x[:, 2])], axis=1)
+        out = np.empty((x.shape[0], 2))
+        th = x[:, 2]
+        np.multiply(np.cos(th), l, out=out[:, 0])
+        np.multiply(np.sin(th), l, out=out[:, 1])
+        out += x[:, :2]
+        return out
 
     def state_from_point(self, p: np.ndarray, heading: np.ndarray | None = None) -> np.ndarray:
         p = np.asarray(p, dtype=float)
         th = np.zeros(len(p)) if heading is None else np.asarray(heading, dtype=float)
         l = self.projection_distance
-        return np.stack([p[:, 0] - l * np.cos(th), p[:, 1] - l * np.sin(th), th], axis=1)
+        out = np.empty((len(p), 3))
+        out[:, 0] = p[:, 0] - l * np.cos(th)
+        out[:, 1] = p[:, 1] - l * np.sin(th)
+        out[:, 2] = th
+        return out
+
+    def gauge(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Octagon gauge, and ``|omega| / max_angular_speed`` (rows 8-9 of limit_rows)."""
+        th = x[:, 2]
+        perp = np.abs(np.cos(th) * u[:, 1] - np.sin(th) * u[:, 0]) * self._inv_lw
+        return np.maximum(super().gauge(x, u), perp)
 
     def g(self, x: np.ndarray) -> np.ndarray:
         th = x[2]
@@ -201,16 +229,22 @@ class Unicycle(Dynamics):
         ``psi_dot = -(|u| / l) sin(psi)``, so ``tan(psi'/2) = tan(psi/2) exp(-|u| dt / l)``.
         """
         l = self.projection_distance
-        p = self.point(x) + u * dt
-        speed = np.hypot(u[:, 0], u[:, 1])
-        phi = np.arctan2(u[:, 1], u[:, 0])
+        p = self.point(x)
+        p += u * dt
+        ux, uy = u[:, 0], u[:, 1]
+        speed = np.hypot(ux, uy)
+        phi = np.arctan2(uy, ux)
         psi = np.mod(x[:, 2] - phi + np.pi, 2 * np.pi) - np.pi
-        decay = np.exp(-speed * dt / l)
+        decay = np.exp(speed * (-dt / l))
+        psi_new = 2.0 * np.arctan(np.tan(0.5 * psi) * decay)
         # psi = +-pi (driving backwards) is an unstable equilibrium: it stays.
-        psi_new = np.where(
-            np.abs(np.abs(psi) - np.pi) < 1e-12, psi, 2.0 * np.arctan(np.tan(psi / 2.0) * decay)
-        )
-        theta = np.where(speed > 0, phi + psi_new, x[:, 2])
+        back = np.abs(np.abs(psi) - np.pi) < 1e-12
+        if back.any():
+            psi_new[back] = psi[back]
+        theta = phi + psi_new
+        still = speed == 0
+        if still.any():
+            theta[still] = x[still, 2]
         theta = np.mod(theta + np.pi, 2 * np.pi) - np.pi
         return self.state_from_point(p, theta)
 

@@ -59,8 +59,13 @@ class _Core:
         terms = b.shield_terms()
         u_nom = b.velocity_from_action(action)
         goal = b.shield_goal() if self.include_reach else None
-        pre = b.shield_qp.would_violate(x, u_nom, terms)
         res = b.shield_qp.project(x, u_nom, terms, goal)
+        if res.qp.extra.get("path") == "skip" and not res.fallback:
+            # u_nom met every ZCBF row with its discrete-time margin, so
+            # h(x') >= (1 - alpha dt) h(x) >= 0 wherever h(x) >= 0: no safe set is left.
+            pre = False
+        else:
+            pre = b.shield_qp.would_violate(x, u_nom, terms)
         info = res.info()
         info["pre_filter_cost"] = bool(pre)
         return b.action_from_velocity(res.u), info
