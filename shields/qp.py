@@ -44,7 +44,7 @@ __all__ = [
 ]
 
 RUNGS = ("hard", "relaxed", "fallback")
-_INF = 1e20
+_INF = np.inf  # every backend here takes inf bounds (piqp treats 1e20 as finite)
 
 
 class ShieldError(RuntimeError):
@@ -181,7 +181,7 @@ class QPSolver:
     def _solve_qpsolvers(self, P, q, G, h, lb, ub):
         kw = {}
         if self._backend == "cvxopt":
-            kw = {"abstol": 1e-12, "reltol": 1e-12, "feastol": 1e-12}
+            kw = {"abstol": 1e-10, "reltol": 1e-10, "feastol": 1e-10}
         elif self._backend == "piqp":
             kw = {"eps_abs": 1e-10, "eps_rel": 1e-10}
         with warnings.catch_warnings():

@@ -11,21 +11,6 @@ from shields.shield import CBFQP, SafetyTerm
 
 SOLVERS = available_solvers()
 
-# Known defects of shields/qp.py (reported to the lead; strict, so a fix flips them):
-# * the relaxed QP bounds its slacks by _INF = 1e20, which piqp (infinity 1e30) treats as
-#   a finite bound (max-iter) and qpsolvers' cvxopt turns into a row (division by zero);
-# * cvxopt's abstol/reltol/feastol of 1e-12 are below what it reaches on some instances
-#   ("no solution"); 1e-10 solves them to 1e-8 of quadprog.
-_SLACK_BOUND_BUG = pytest.mark.xfail(
-    strict=True, reason="qp.py: slack upper bound 1e20 is not infinite for this backend")
-_CVXOPT_TOL_BUG = pytest.mark.xfail(
-    strict=True, reason="qp.py: cvxopt tolerances 1e-12 fail on some feasible instances")
-
-
-def _marked(mark, affected):
-    return [pytest.param(s, marks=mark) if s in affected else s for s in SOLVERS]
-
-
 def reference_qp(P, q, G, h, lb, ub):
     """quadprog: min 1/2 x^T P x + q^T x  s.t.  G x <= h, lb <= x <= ub."""
     n = len(q)
@@ -51,7 +36,7 @@ def test_available_solvers_lists_the_default():
     assert all(s in ("daqp", "piqp") or s.startswith("qpsolvers:") for s in SOLVERS)
 
 
-@pytest.mark.parametrize("name", _marked(_CVXOPT_TOL_BUG, {"qpsolvers:cvxopt"}))
+@pytest.mark.parametrize("name", SOLVERS)
 def test_qpsolver_agrees_with_reference_on_random_feasible_problems(name):
     solver = QPSolver(name)
     rng = np.random.default_rng(20)
@@ -86,7 +71,7 @@ def ladder_problem():
 
 
 @pytest.mark.parametrize(
-    "name", _marked(_SLACK_BOUND_BUG, {"piqp", "qpsolvers:piqp", "qpsolvers:cvxopt"})
+    "name", SOLVERS
 )
 def test_solve_ladder_infeasible_hard_goes_to_relaxed(name):
     lb, ub, Gh, hh, Gs, hs = ladder_problem()
