@@ -326,3 +326,24 @@ def raw_env(scenario: str | Path | Scenario = "surveillance", **kwargs):
 def env(scenario: str | Path | Scenario = "surveillance", **kwargs):
     """The AEC form: ``parallel_to_aec(parallel_env(...))`` (with ``OrderEnforcingWrapper``)."""
     return parallel_to_aec(LassoParallelEnv(scenario=scenario, **kwargs))
+
+
+def module_api(scenario: str):
+    """``(parallel_env, env, raw_env)`` bound to one built-in scenario, for the
+    MPE-style modules ``cbf_envs.<scenario>_v0``."""
+
+    def _parallel_env(**kwargs) -> LassoParallelEnv:
+        return parallel_env(scenario, **kwargs)
+
+    def _env(**kwargs):
+        return env(scenario, **kwargs)
+
+    def _raw_env(**kwargs):
+        return raw_env(scenario, **kwargs)
+
+    _parallel_env.__doc__ = f"The ``ParallelEnv`` of ``{scenario}``."
+    _env.__doc__ = f"The AEC env of ``{scenario}`` (with ``OrderEnforcingWrapper``)."
+    _raw_env.__doc__ = f"The AEC env of ``{scenario}`` without ``OrderEnforcingWrapper``."
+    for f, name in ((_parallel_env, "parallel_env"), (_env, "env"), (_raw_env, "raw_env")):
+        f.__name__ = f.__qualname__ = name
+    return _parallel_env, _env, _raw_env

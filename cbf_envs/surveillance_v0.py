@@ -9,25 +9,9 @@ for the spaces, rewards and episode end. ``parallel_env()`` is the ``ParallelEnv
 without it. Keyword arguments go to :class:`~cbf_envs.parallel.LassoParallelEnv`.
 """
 
-from __future__ import annotations
-
-from cbf_envs import parallel as _parallel
+from cbf_envs.parallel import module_api
 
 __all__ = ["parallel_env", "env", "raw_env"]
 
 SCENARIO = "surveillance"
-
-
-def parallel_env(**kwargs) -> _parallel.LassoParallelEnv:
-    """The ``ParallelEnv`` of ``surveillance``."""
-    return _parallel.parallel_env(SCENARIO, **kwargs)
-
-
-def env(**kwargs):
-    """The AEC env of ``surveillance`` (``parallel_to_aec``, with ``OrderEnforcingWrapper``)."""
-    return _parallel.env(SCENARIO, **kwargs)
-
-
-def raw_env(**kwargs):
-    """The AEC env of ``surveillance`` without ``OrderEnforcingWrapper``."""
-    return _parallel.raw_env(SCENARIO, **kwargs)
+parallel_env, env, raw_env = module_api(SCENARIO)
