@@ -160,7 +160,8 @@ class LassoEnv(gym.Env):
     def velocity_from_action(self, action: np.ndarray) -> np.ndarray:
         """The point velocities (N, 2), m/s, that the raw env applies for ``action``:
         clipped to [-1, 1], times ``max_speed``, scaled into the input limits.
-        Non-finite entries stay non-finite (the shield replaces them)."""
+        Non-finite entries stay non-finite (the shield replaces them).
+        """
         a = np.asarray(action, dtype=float).reshape(self.scenario.n, 2)
         if not np.all(np.isfinite(a)):
             return a * self.scenario.max_speed

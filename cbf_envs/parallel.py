@@ -330,7 +330,8 @@ def env(scenario: str | Path | Scenario = "surveillance", **kwargs):
 
 def module_api(scenario: str):
     """``(parallel_env, env, raw_env)`` bound to one built-in scenario, for the
-    MPE-style modules ``cbf_envs.<scenario>_v0``."""
+    MPE-style modules ``cbf_envs.<scenario>_v0``.
+    """
 
     def _parallel_env(**kwargs) -> LassoParallelEnv:
         return parallel_env(scenario, **kwargs)

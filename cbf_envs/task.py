@@ -52,7 +52,9 @@ class StepEvents:
 class Task:
     """Stage tracking for one scenario (see module docstring)."""
 
-    def __init__(self, scenario: Scenario, lasso: Lasso | None = None, formulation: str | None = None):
+    def __init__(
+        self, scenario: Scenario, lasso: Lasso | None = None, formulation: str | None = None
+    ):
         self.scenario = scenario
         self.lasso = lasso or scenario.lasso()
         self.objectives: tuple[Objective, ...] = self.lasso.objectives
@@ -154,7 +156,8 @@ class Task:
 
     def update(self, P: np.ndarray) -> StepEvents:
         """Account for the new points ``P``: cost under the objective in force, then the
-        switch of Algorithm 2 if ``P`` is in ``Gamma_i`` (at most one switch per step)."""
+        switch of Algorithm 2 if ``P`` is in ``Gamma_i`` (at most one switch per step).
+        """
         self.steps += 1
         cost, bad = self.cost(P)
         o = self.objective

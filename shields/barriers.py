@@ -291,7 +291,7 @@ class PairDistance(Barrier):
         i, j = np.triu_indices(n, 1)
         names = None
         if robot_names is not None:
-            names = [f"dist({robot_names[a]},{robot_names[b]})" for a, b in zip(i, j)]
+            names = [f"dist({robot_names[a]},{robot_names[b]})" for a, b in zip(i, j, strict=True)]
         return cls(np.stack([i, j], axis=1), distance, names)
 
     def value(self, P):
@@ -351,7 +351,8 @@ class Arena(Barrier):
         self.n = int(n)
         self.bounds = (xmin, xmax, ymin, ymax)
         names = robot_names or [f"r{i}" for i in range(n)]
-        self.names = tuple(f"wall_{w}({r})" for r in names for w in ("xmin", "xmax", "ymin", "ymax"))
+        walls = ("xmin", "xmax", "ymin", "ymax")
+        self.names = tuple(f"wall_{w}({r})" for r in names for w in walls)
         self.curvature = np.zeros(4 * n)
         self.neg_curvature = np.zeros(4 * n)
         self.robots_per_row = np.ones(4 * n, dtype=int)

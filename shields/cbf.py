@@ -122,7 +122,8 @@ def goal_rows(
     bounded: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Goal rows for ``Gamma = cap_i {h_i >= 0}``: ``"composite"`` (Theorem 1) or
-    ``"individual"`` (one FCBF each, eq. (9); eq. (12) with ``rho = 0``)."""
+    ``"individual"`` (one FCBF each, eq. (9); eq. (12) with ``rho = 0``).
+    """
     if len(h) == 0:
         return np.zeros((0, Lg.shape[1])), np.zeros(0)
     if formulation == "composite":

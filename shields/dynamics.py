@@ -165,7 +165,8 @@ class Unicycle(Dynamics):
         super().__post_init__()
         if not (self.projection_distance > 0):
             raise ValueError(
-                f"projection_distance must be > 0 m for a unicycle, got {self.projection_distance!r}"
+                "projection_distance must be > 0 m for a unicycle, "
+                f"got {self.projection_distance!r}"
             )
         if not (self.max_angular_speed > 0):
             raise ValueError(f"max_angular_speed must be > 0 rad/s, got {self.max_angular_speed!r}")
