@@ -105,3 +105,16 @@ def test_shield_wrapper_refuses_env_without_protocol():
 def test_shield_wrapper_refuses_negative_penalty():
     with pytest.raises(ValueError, match="correction_penalty must be >= 0"):
         ShieldWrapper(LassoEnv("priority"), correction_penalty=-1.0)
+
+
+def test_parallel_shield_wrapper_passes_parallel_api_test():
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # pettingzoo.test's own imports
+        from pettingzoo.test import parallel_api_test
+    from cbf_envs import surveillance_v0
+    from shields import ParallelShieldWrapper
+
+    env = ParallelShieldWrapper(surveillance_v0.parallel_env(max_cycles=150))
+    parallel_api_test(env, num_cycles=200)
