@@ -80,6 +80,7 @@ class QPSolver:
         self.name = name
         self.tol = float(tol)
         self.last_error: str = ""
+        self.last_residual: float = 0.0
         self._impl: Callable = self._select(name)
 
     def _select(self, name: str) -> Callable:
@@ -125,12 +126,14 @@ class QPSolver:
             self.last_error = self.last_error or "no solution"
             return None
         tol = self.tol * max(1.0, float(np.abs(h_qp).max(initial=1.0)))
-        # Written so that a NaN anywhere fails the check.
-        ok = (lb is None or (u >= lb - tol).all()) and (ub is None or (u <= ub + tol).all())
-        if ok and G_qp is not None and len(h_qp):
-            ok = bool((G_qp @ u <= h_qp + tol).all())
-        if not ok:
-            res = residual(G_qp, h_qp, lb, ub, u)
+        parts = [] if G_qp is None or not len(h_qp) else [G_qp @ u - h_qp]
+        if lb is not None:
+            parts.append(lb - u)
+        if ub is not None:
+            parts.append(u - ub)
+        res = float(np.max(np.concatenate(parts), initial=0.0)) if parts else 0.0
+        self.last_residual = res
+        if not res <= tol:  # also refuses a NaN anywhere
             self.last_error = f"solution violates its rows by {res:.2e}"
             return None
         return u

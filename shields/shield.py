@@ -31,7 +31,7 @@ from shields.cbf import _check_gamma_rho as check_gamma_rho
 from shields.cbf import class_k, discrete_margin
 from shields.dynamics import Dynamics, SingleIntegrator, Unicycle
 from shields.fast import RowSet
-from shields.qp import QPResult, QPSolver, lower_rungs, make_solver, residual
+from shields.qp import QPResult, QPSolver, lower_rungs, make_solver
 
 __all__ = ["CBFQP", "SafetyTerm", "GoalSpec", "ShieldResult"]
 
@@ -375,6 +375,9 @@ class _Problem:
                                     (r8 + 1) * m + 2 * np.arange(n),
                                     (r8 + 1) * m + 2 * np.arange(n) + 1], 1)
             self.om_sign = np.array([-1.0, 1.0, 1.0, -1.0])  # (-s, c), (s, -c)
+            self._sc = np.empty((n, 2))
+            self._om_cols = np.array([0, 1, 0, 1])
+            self._om_tmp = np.empty((n, 4))
         self.P_qp = 2.0 * np.eye(m)
         if qp.arena is not None:
             xmin, xmax, ymin, ymax = qp.arena
@@ -396,8 +399,11 @@ class _Problem:
             self._goal(Pz)
         if self.uni:  # the |omega| rows of Unicycle.limit_rows, written in place
             th = x[:, 2]
-            sc = np.stack([np.sin(th), np.cos(th)], 1)
-            self.buf[self.om_idx] = sc[:, (0, 1, 0, 1)] * self.om_sign
+            sc = self._sc
+            np.sin(th, out=sc[:, 0])
+            np.cos(th, out=sc[:, 1])
+            np.multiply(sc[:, self._om_cols], self.om_sign, out=self._om_tmp)
+            self.buf[self.om_idx] = self._om_tmp
         elif not self.const_limits:
             self._set_limits(*qp.dynamics.limit_rows(x))
         hi, lo = self.box_hi, self.box_lo
@@ -480,7 +486,7 @@ class _Problem:
                 return self._result(cand, t0, "closed_form", max(res, 0.0))
         u = solver.solve(self.P_qp, -2.0 * u_ref, self.G, self.h, lb, ub)
         if u is not None:
-            return self._result(u, t0, "solver", residual(self.G, self.h, lb, ub, u))
+            return self._result(u, t0, "solver", solver.last_residual)
         kh = self.kg + self.kl
         G, h = self.G, self.h
         return lower_rungs(
