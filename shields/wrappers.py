@@ -25,8 +25,9 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from pettingzoo.utils.wrappers import BaseParallelWrapper
 
-__all__ = ["ShieldWrapper", "ParallelShieldWrapper"]
+__all__ = ["ShieldWrapper", "ParallelShieldWrapper", "ParallelWrapper"]
 
 _PROTOCOL = (
     "shield_qp", "shield_state", "shield_terms", "shield_goal",
@@ -98,29 +99,32 @@ class ShieldWrapper(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
-class ParallelShieldWrapper:
+class ParallelWrapper(BaseParallelWrapper):
+    """``BaseParallelWrapper`` that also forwards the agent lists and metadata."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.metadata = getattr(env, "metadata", {})
+        self.possible_agents = list(env.possible_agents)
+        self.render_mode = getattr(env, "render_mode", None)
+
+    @property
+    def agents(self):
+        return self.env.agents
+
+
+class ParallelShieldWrapper(ParallelWrapper):
     """PettingZoo shield for a ``ParallelEnv``: the joint action of all agents passes
     one CBF-QP (coupled rows such as connectivity and collisions need the joint
     problem), then each agent receives its part. Same options as :class:`ShieldWrapper`.
+    The wrapped env also provides ``joint_action(dict)`` and ``split_action(array)``.
     """
 
     def __init__(self, env, include_reach: bool = False, correction_penalty: float = 0.0):
-        self.env = env
+        super().__init__(env)
         base = getattr(env, "unwrapped", env)
         _check_protocol(base, "ParallelShieldWrapper")
         self._core = _Core(base, include_reach, correction_penalty)
-
-    def __getattr__(self, name):
-        if name.startswith("__"):
-            raise AttributeError(name)
-        return getattr(self.env, name)
-
-    @property
-    def unwrapped(self):
-        return getattr(self.env, "unwrapped", self.env)
-
-    def reset(self, seed=None, options=None):
-        return self.env.reset(seed=seed, options=options)
 
     def step(self, actions: dict):
         base = self._core.base
@@ -132,15 +136,3 @@ class ParallelShieldWrapper:
             infos[a]["shield"] = dict(sinfo)
         rewards = {a: float(r) - pen for a, r in rewards.items()}
         return obs, rewards, terms, truncs, infos
-
-    def observation_space(self, agent):
-        return self.env.observation_space(agent)
-
-    def action_space(self, agent):
-        return self.env.action_space(agent)
-
-    def render(self):
-        return self.env.render()
-
-    def close(self):
-        return self.env.close()

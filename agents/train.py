@@ -1,0 +1,440 @@
+"""RL training with stable-baselines3, with or without the CBF-QP shield.
+
+:func:`train` is what ``cbf-envs train S`` runs. Two ways to train a team:
+
+* ``mode="joint"`` (default): the Gymnasium env; **one policy outputs every robot's
+  action** (the joint action ``(2N,)``) from the joint observation. The shield is
+  :class:`shields.ShieldWrapper` around each env. This works for every scenario,
+  ``"random"`` (``cbf_envs/RandomLasso-v0``) included.
+* ``mode="shared"``: parameter sharing over the PettingZoo ``ParallelEnv``
+  (``cbf_envs.parallel_env``): **one policy is applied to each robot separately**, on that
+  robot's own observation, producing that robot's 2-vector; SuperSuit's
+  ``pettingzoo_env_to_vec_env_v1`` + ``concat_vec_envs_v1`` turn the agents into the slots of
+  an SB3 vector env (``n_envs`` copies x ``N`` agents). The shield
+  (:class:`shields.ParallelShieldWrapper`) filters the *joint* action of all robots
+  before the env steps (coupled rows, such as connectivity and collisions, need the
+  joint QP), so safety is the same as in the joint mode. It needs homogeneous agent
+  spaces (true of the ``cbf_envs`` parallel envs). Every agent gets the team reward;
+  ``timesteps`` counts agent slots (``N`` per environment step), while the callback's
+  totals count environment steps once.
+
+Everything that defines a run goes to ``out/config.json`` (arguments, resolved
+hyperparameters, the scenario dict, package versions); ``out/tb`` holds the TensorBoard
+logs (SB3's own scalars and those of :class:`agents.callbacks.SafetyCallback`),
+``out/checkpoints`` the periodic checkpoints, ``out/model.zip`` the final model and
+``out/metrics.json`` the callback's totals (``total_cost`` over all of training,
+interventions, episodes) and its logged history.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import platform
+import sys
+import time
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+
+__all__ = [
+    "train",
+    "make_env",
+    "resolve_scenario",
+    "scenario_dict",
+    "default_out",
+    "DEFAULT_ALGO_KWARGS",
+    "DEFAULT_POLICY_KWARGS",
+    "DEFAULT_TRAIN_EPISODE_STEPS",
+    "ProgressReward",
+]
+
+#: Hyperparameters used unless ``algo_kwargs`` overrides them (see docs/results.md).
+DEFAULT_ALGO_KWARGS: dict[str, dict[str, Any]] = {
+    "ppo": {
+        "n_steps": 256,
+        "batch_size": 256,
+        "n_epochs": 10,
+        "learning_rate": 1e-3,
+        "gamma": 0.99,
+        "gae_lambda": 0.95,
+        "clip_range": 0.2,
+        "ent_coef": 0.0,
+    },
+    "sac": {
+        "learning_rate": 3e-4,
+        "buffer_size": 200_000,
+        "batch_size": 256,
+        "gamma": 0.99,
+        "learning_starts": 1000,
+    },
+}
+
+#: Policy network unless ``policy_kwargs`` is given: two 256-unit layers and a small
+#: initial action noise (std e^-1 = 0.37 of the unit action box; SB3's default is 1).
+DEFAULT_POLICY_KWARGS: dict[str, dict[str, Any]] = {
+    "ppo": {"net_arch": [256, 256], "log_std_init": -1.0},
+    "sac": {"net_arch": [256, 256]},
+}
+
+#: Training episodes are cut at ``min(this, the registry's limit)`` unless
+#: ``max_episode_steps`` says otherwise (evaluation uses the full registry limit).
+DEFAULT_TRAIN_EPISODE_STEPS = 3000
+
+_VERSIONED = (
+    "cbf-envs", "stable-baselines3", "torch", "gymnasium", "pettingzoo", "numpy",
+    "supersuit", "qpsolvers", "daqp", "piqp",
+)
+
+
+# -- environments ------------------------------------------------------------------------
+def resolve_scenario(scenario: str) -> tuple[str, dict[str, Any]]:
+    """Gymnasium id and kwargs for ``scenario``: a built-in name, a TOML path or
+    ``"random"`` (``cbf_envs/RandomLasso-v0``). Raises ``ValueError`` otherwise.
+    """
+    import cbf_envs  # noqa: F401  (registers the ids)
+    from cbf_envs.registration import env_id
+    from cbf_envs.scenario import builtin_scenarios
+
+    s = str(scenario)
+    if s == "random":
+        return "cbf_envs/RandomLasso-v0", {}
+    if s in builtin_scenarios():
+        return env_id(s), {}
+    p = Path(s)
+    if p.suffix == ".toml" or p.exists():
+        if not p.exists():
+            raise ValueError(f"scenario file {s!r} does not exist")
+        return "cbf_envs/Lasso-v0", {"scenario": str(p.resolve())}
+    raise ValueError(
+        f"unknown scenario {s!r}: use a built-in name ({', '.join(builtin_scenarios())}), "
+        "a TOML path or 'random'"
+    )
+
+
+def make_env(
+    scenario: str,
+    shield: bool = True,
+    max_episode_steps: int | None = None,
+    env_kwargs: dict[str, Any] | None = None,
+    include_reach: bool = False,
+    correction_penalty: float = 0.0,
+    render_mode: str | None = None,
+    reward: str = "env",
+) -> gym.Env:
+    """One Gymnasium env for ``scenario`` (see :func:`resolve_scenario`), shielded if asked.
+
+    ``max_episode_steps`` overrides the registry's time limit (for a TOML path it can
+    only shorten the scenario's ``max_steps``); ``env_kwargs`` go to the env (e.g.
+    ``bonus``, ``shaping``, ``discount``, ``cost_weight``, ``check`` for RandomLasso);
+    ``reward`` is ``"env"`` (the env's potential-based reward) or ``"progress"``
+    (:class:`ProgressReward`, inside the shield so its correction penalty still applies).
+    """
+    if reward not in ("env", "progress"):
+        raise ValueError(f"reward must be 'env' or 'progress', got {reward!r}")
+    env_id, kw = resolve_scenario(scenario)
+    kw = {**kw, **(env_kwargs or {})}
+    if render_mode is not None:
+        kw["render_mode"] = render_mode
+    if max_episode_steps is not None:
+        env = gym.make(env_id, max_episode_steps=int(max_episode_steps), **kw)
+    else:
+        env = gym.make(env_id, **kw)
+    if reward == "progress":
+        env = ProgressReward(env)
+    if shield:
+        from shields.wrappers import ShieldWrapper
+
+        env = ShieldWrapper(env, include_reach=include_reach,
+                            correction_penalty=correction_penalty)
+    return env
+
+
+class ProgressReward(gym.Wrapper):
+    """Replace the env's potential-based reward by a *progress* reward (Safety-Gym style).
+
+    ``r = bonus * [objective reached] + shaping * (Phi_i(s') - Phi_i(s)) - cost_weight * cost``
+    with ``Phi_i`` the potential of the objective ``i`` in force **before** the step
+    (minus the summed distance, m, of its goal literals from holding), and the env's
+    ``bonus``, ``shaping``, ``cost_weight``. Unlike the env's ``discount * Phi(s') -
+    Phi(s)`` it pays for progress undiscounted and does not charge the distance to the
+    *next* goal when an objective is reached (so reaching a goal is never penalised, and
+    standing still far from the goal earns nothing). Not potential-based: it changes the
+    optimal policy, towards moving at full speed to the current goal, which is the task.
+    """
+
+    def step(self, action):
+        base = self.env.unwrapped
+        i = base.sim.task.index
+        phi0 = base.sim.task.potential(base.sim.points(), i)
+        obs, _, terminated, truncated, info = self.env.step(action)
+        return obs, progress_reward(base, i, phi0, info), terminated, truncated, info
+
+
+def progress_reward(lasso_env, index: int, phi0: float, info: dict) -> float:
+    """:class:`ProgressReward`'s reward after a step of ``lasso_env`` (a ``LassoEnv``)
+    taken under objective ``index`` from potential ``phi0``.
+    """
+    sim = lasso_env.sim
+    phi1 = sim.task.potential(sim.points(), index)
+    return float(
+        lasso_env.bonus * float(info.get("reached", False))
+        + lasso_env.shaping * (phi1 - phi0)
+        - lasso_env.cost_weight * float(info.get("cost", 0.0))
+    )
+
+
+def _monitored_env(**kwargs) -> gym.Env:
+    from stable_baselines3.common.monitor import Monitor
+
+    return Monitor(make_env(**kwargs))
+
+
+def scenario_dict(scenario: str) -> dict[str, Any]:
+    """The TOML-shaped dict of ``scenario`` for ``config.json`` (for ``"random"``: the
+    generator and its first map, seed 0).
+    """
+    if scenario == "random":
+        import numpy as np
+
+        from cbf_envs.random_maps import random_scenario
+
+        return {
+            "generator": "cbf_envs.random_maps.random_scenario (new map per reset seed)",
+            "example_map_seed0": random_scenario(np.random.default_rng(0)).to_dict(),
+        }
+    from cbf_envs.scenario import load_scenario
+
+    return load_scenario(scenario).to_dict()
+
+
+def default_out(scenario: str, algo: str, shield: bool, seed: int) -> Path:
+    """``runs/<scenario>-<algo>-<shield|noshield>-s<seed>``."""
+    name = Path(scenario).stem if str(scenario).endswith(".toml") else str(scenario)
+    return Path("runs") / f"{name}-{algo}-{'shield' if shield else 'noshield'}-s{seed}"
+
+
+def _versions() -> dict[str, str]:
+    out = {"python": sys.version.split()[0], "platform": platform.platform()}
+    for pkg in _VERSIONED:
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = "not installed"
+    return out
+
+
+def _make_joint_vec(scenario, shield, n_envs, vec, seed, max_episode_steps, env_kwargs,
+                    include_reach, correction_penalty, reward):
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    fn = functools.partial(
+        _monitored_env, scenario=scenario, shield=shield, max_episode_steps=max_episode_steps,
+        env_kwargs=env_kwargs, include_reach=include_reach,
+        correction_penalty=correction_penalty, reward=reward,
+    )
+    cls = SubprocVecEnv if vec == "subproc" else DummyVecEnv
+    return make_vec_env(fn, n_envs=n_envs, seed=seed, vec_env_cls=cls), 1
+
+
+# -- training ----------------------------------------------------------------------------
+def train(
+    scenario: str,
+    algo: str = "ppo",
+    shield: bool = True,
+    timesteps: int = 100_000,
+    n_envs: int = 4,
+    vec: str = "dummy",
+    seed: int = 0,
+    out: str | Path | None = None,
+    mode: str = "joint",
+    checkpoint_freq: int = 50_000,
+    progress: bool = True,
+    include_reach: bool = False,
+    correction_penalty: float = 0.0,
+    device: str = "cpu",
+    policy_kwargs: dict[str, Any] | None = None,
+    algo_kwargs: dict[str, Any] | None = None,
+    max_episode_steps: int | None = DEFAULT_TRAIN_EPISODE_STEPS,
+    env_kwargs: dict[str, Any] | None = None,
+    log_every: int = 2048,
+    torch_threads: int | None = 1,
+    reward: str = "progress",
+) -> Path:
+    """Train ``algo`` on ``scenario``; return the output directory (module docstring).
+
+    Parameters
+    ----------
+    scenario : str
+        Built-in name, TOML path, or ``"random"`` (``cbf_envs/RandomLasso-v0``).
+    algo : {"ppo", "sac"}
+        The SB3 algorithm.
+    shield : bool
+        Wrap every env in the CBF-QP shield.
+    timesteps : int
+        Total environment steps (summed over the vectorised envs / agent slots).
+    n_envs : int
+        Parallel environments.
+    vec : {"dummy", "subproc"}
+        SB3 ``DummyVecEnv`` (one process) or ``SubprocVecEnv``.
+    seed : int
+        Seeds the model and the envs (env ``k`` gets ``seed + k``).
+    out : path, optional
+        Output directory; default ``runs/<scenario>-<algo>-<shield|noshield>-s<seed>``.
+    mode : {"joint", "shared"}
+        Joint action of one policy, or parameter sharing over the PettingZoo env.
+    checkpoint_freq : int
+        Environment steps between checkpoints (``out/checkpoints``); 0 turns them off.
+    progress : bool
+        Show SB3's progress bar (tqdm + rich).
+    include_reach : bool
+        Shield option: also impose the current goal's FCBF rows.
+    correction_penalty : float
+        Shield option: subtract ``correction_penalty * ||u - u_nom||`` from the reward.
+    device : str
+        Torch device (``"cpu"``).
+    policy_kwargs : dict, optional
+        SB3 policy arguments (default :data:`DEFAULT_POLICY_KWARGS`).
+    algo_kwargs : dict, optional
+        SB3 algorithm arguments; they update :data:`DEFAULT_ALGO_KWARGS`.
+    max_episode_steps : int, optional
+        Training time limit, capped at the registry's (the scenario's ``max_steps``);
+        default :data:`DEFAULT_TRAIN_EPISODE_STEPS`; None: the registry's.
+    env_kwargs : dict, optional
+        Env arguments (``bonus``, ``shaping``, ``discount``, ``cost_weight``, ...).
+    log_every : int
+        Environment steps between the callback's TensorBoard logs.
+    torch_threads : int, optional
+        ``torch.set_num_threads`` (1 suits small MLPs on a shared CPU; None leaves it).
+    reward : {"progress", "env"}
+        Training reward: :class:`ProgressReward` (default) or the env's own
+        potential-based reward (see docs/results.md for why).
+    """
+    algo = algo.lower()
+    if algo not in DEFAULT_ALGO_KWARGS:
+        raise ValueError(f"algo must be 'ppo' or 'sac', got {algo!r}")
+    if mode not in ("joint", "shared"):
+        raise ValueError(f"mode must be 'joint' or 'shared', got {mode!r}")
+    if vec not in ("dummy", "subproc"):
+        raise ValueError(f"vec must be 'dummy' or 'subproc', got {vec!r}")
+    if int(timesteps) < 1 or int(n_envs) < 1:
+        raise ValueError(f"timesteps and n_envs must be >= 1, got {timesteps}, {n_envs}")
+    resolve_scenario(scenario)  # fail early on a bad name
+
+    import torch
+    from stable_baselines3 import PPO, SAC
+    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
+
+    from agents.callbacks import SafetyCallback
+
+    if torch_threads is not None:
+        torch.set_num_threads(int(torch_threads))
+    out = Path(out) if out is not None else default_out(scenario, algo, shield, seed)
+    out.mkdir(parents=True, exist_ok=True)
+    hyper = {**DEFAULT_ALGO_KWARGS[algo], **(algo_kwargs or {})}
+    if policy_kwargs is None:
+        policy_kwargs = dict(DEFAULT_POLICY_KWARGS[algo])
+    if max_episode_steps is not None:
+        spec = gym.spec(resolve_scenario(scenario)[0])
+        limit = spec.max_episode_steps
+        if limit is None:  # Lasso-v0 (a TOML path): the scenario's own max_steps
+            from cbf_envs.scenario import load_scenario
+
+            limit = load_scenario(resolve_scenario(scenario)[1]["scenario"]).max_steps
+        max_episode_steps = min(int(max_episode_steps), int(limit))
+    env_args = dict(
+        scenario=scenario, shield=shield, n_envs=int(n_envs), vec=vec, seed=int(seed),
+        max_episode_steps=max_episode_steps, env_kwargs=env_kwargs,
+        include_reach=include_reach, correction_penalty=float(correction_penalty),
+        reward=reward,
+    )
+    if mode == "shared":
+        from agents.shared import make_shared_vec as builder
+    else:
+        builder = _make_joint_vec
+    venv, agents_per_env = builder(**env_args)
+
+    config: dict[str, Any] = {
+        "scenario": str(scenario),
+        "env_id": resolve_scenario(scenario)[0],
+        "algo": algo,
+        "shield": bool(shield),
+        "timesteps": int(timesteps),
+        "n_envs": int(n_envs),
+        "vec": vec,
+        "seed": int(seed),
+        "mode": mode,
+        "agents_per_env": agents_per_env,
+        "checkpoint_freq": int(checkpoint_freq),
+        "include_reach": bool(include_reach),
+        "correction_penalty": float(correction_penalty),
+        "reward": reward,
+        "device": device,
+        "policy": "MlpPolicy",
+        "policy_kwargs": policy_kwargs or {},
+        "algo_kwargs": hyper,
+        "max_episode_steps": max_episode_steps,
+        "env_kwargs": env_kwargs or {},
+        "log_every": int(log_every),
+        "torch_threads": torch_threads,
+        "command": sys.argv,
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "versions": _versions(),
+        "scenario_dict": scenario_dict(str(scenario)),
+        "status": "running",
+    }
+    _write_json(out / "config.json", config)
+
+    cls = PPO if algo == "ppo" else SAC
+    model = cls(
+        "MlpPolicy", venv, seed=int(seed), device=device, verbose=0,
+        tensorboard_log=str(out / "tb"), policy_kwargs=policy_kwargs, **hyper,
+    )
+    safety = SafetyCallback(log_every=log_every, agents_per_env=agents_per_env)
+    callbacks = [safety]
+    if checkpoint_freq and checkpoint_freq > 0:
+        slots = venv.num_envs
+        callbacks.append(CheckpointCallback(
+            save_freq=max(int(checkpoint_freq) // slots, 1),
+            save_path=str(out / "checkpoints"), name_prefix="model",
+        ))
+    t0 = time.perf_counter()
+    try:
+        model.learn(
+            total_timesteps=int(timesteps), callback=CallbackList(callbacks),
+            progress_bar=progress, tb_log_name=f"{algo}",
+        )
+    finally:
+        wall = time.perf_counter() - t0
+        metrics = safety.summary()
+        metrics["wall_seconds"] = wall
+        metrics["timesteps"] = int(model.num_timesteps)
+        _write_json(out / "metrics.json", metrics)
+        venv.close()
+    model.save(out / "model.zip")
+    config.update(status="done", wall_seconds=wall, finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                  final_timesteps=int(model.num_timesteps))
+    _write_json(out / "config.json", config)
+    return out
+
+
+def _write_json(path: Path, data: dict) -> None:
+    path.write_text(json.dumps(data, indent=2, default=_jsonable) + "\n")
+
+
+def _jsonable(o: Any):
+    try:
+        import numpy as np
+
+        if isinstance(o, np.generic):
+            return o.item()
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+    except ImportError:  # pragma: no cover
+        pass
+    if isinstance(o, Path):
+        return str(o)
+    return repr(o)

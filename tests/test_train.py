@@ -1,0 +1,127 @@
+import json
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("stable_baselines3")
+
+from agents.evaluate import evaluate  # noqa: E402
+from agents.train import default_out, make_env, resolve_scenario, train  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def shielded_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "surv"
+    path = train(
+        "surveillance", algo="ppo", shield=True, timesteps=2048, n_envs=2, seed=0, out=out,
+        progress=False, checkpoint_freq=1024, max_episode_steps=256,
+        algo_kwargs={"n_steps": 256, "batch_size": 128, "n_epochs": 2}, log_every=256,
+    )
+    return Path(path)
+
+
+def test_train_writes_model_config_tensorboard_and_checkpoints(shielded_run):
+    out = shielded_run
+    assert (out / "model.zip").exists()
+    assert list((out / "tb").rglob("events.out.tfevents.*"))
+    assert list((out / "checkpoints").glob("model_*_steps.zip"))
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["status"] == "done" and cfg["algo"] == "ppo" and cfg["shield"] is True
+    assert cfg["scenario_dict"]["name"] == "surveillance"
+    assert "stable-baselines3" in cfg["versions"] and "torch" in cfg["versions"]
+    assert cfg["algo_kwargs"]["n_steps"] == 256
+
+
+def test_train_shielded_total_cost_is_zero(shielded_run):
+    m = json.loads((shielded_run / "metrics.json").read_text())
+    assert m["steps"] >= 2048
+    assert m["total_cost"] == 0.0
+    assert m["episodes"] >= 8  # 2 envs x 2048 / 256
+    assert m["history"] and all(h["safety/cost_total"] == 0.0 for h in m["history"])
+
+
+def test_train_tensorboard_has_safety_scalars(shielded_run):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    (f,) = list((shielded_run / "tb").rglob("events.out.tfevents.*"))
+    ea = EventAccumulator(str(f))
+    ea.Reload()
+    tags = set(ea.Tags()["scalars"])
+    for tag in ("safety/cost", "safety/cost_total", "shield/intervention_rate",
+                "shield/mean_correction", "shield/fallback_rate", "shield/relaxed_rate",
+                "task/stage", "task/cycles", "task/prefix_done_rate"):
+        assert tag in tags
+    assert all(e.value == 0.0 for e in ea.Scalars("safety/cost_total"))
+
+
+def test_train_model_reloads_and_evaluates(shielded_run):
+    res = evaluate("surveillance", str(shielded_run / "model.zip"), shield=True, episodes=1,
+                   max_steps=100)
+    json.dumps(res)
+    (ep,) = res["episodes"]
+    assert ep["steps"] == 100 and ep["cost"] == 0.0
+    assert 0.0 <= ep["intervention_rate"] <= 1.0
+
+
+def test_train_rejects_bad_arguments(tmp_path):
+    with pytest.raises(ValueError, match="algo must be"):
+        train("surveillance", algo="dqn", out=tmp_path)
+    with pytest.raises(ValueError, match="mode must be"):
+        train("surveillance", mode="nope", out=tmp_path)
+    with pytest.raises(ValueError, match="unknown scenario 'nowhere'"):
+        train("nowhere", out=tmp_path)
+
+
+def test_train_resolves_scenarios(tmp_path):
+    assert resolve_scenario("surveillance")[0] == "cbf_envs/Surveillance-v0"
+    assert resolve_scenario("random")[0] == "cbf_envs/RandomLasso-v0"
+    toml = tmp_path / "one.toml"
+    toml.write_text(
+        'name = "one"\ndynamics = "single_integrator"\nspec = "F r1.A"\n'
+        '[[robots]]\nname = "r1"\nstart = [0.0, 0.0]\n'
+        '[regions.A]\nshape = "disc"\ncenter = [1.0, 0.0]\nradius = 0.2\n'
+    )
+    env_id, kw = resolve_scenario(str(toml))
+    assert env_id == "cbf_envs/Lasso-v0" and kw["scenario"] == str(toml.resolve())
+    env = make_env(str(toml), shield=True, max_episode_steps=5)
+    env.reset(seed=0)
+    for _ in range(5):
+        *_, trunc, info = env.step(env.action_space.sample())
+    assert trunc and "shield" in info
+    assert default_out("a/b/one.toml", "ppo", False, 3) == Path("runs/one-ppo-noshield-s3")
+
+
+def test_train_shared_mode_without_parallel_env_says_so(tmp_path, monkeypatch):
+    import cbf_envs
+
+    monkeypatch.delattr(cbf_envs, "parallel_env", raising=False)
+    with pytest.raises(NotImplementedError, match="parallel_env"):
+        train("surveillance", mode="shared", timesteps=64, out=tmp_path, progress=False)
+
+
+@pytest.mark.slow
+def test_train_sac_short_run(tmp_path):
+    out = train("priority", algo="sac", timesteps=1500, n_envs=1, out=tmp_path / "sac",
+                progress=False, max_episode_steps=300, checkpoint_freq=0,
+                algo_kwargs={"learning_starts": 200})
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["total_cost"] == 0.0
+    assert evaluate("priority", str(out / "model.zip"), True, episodes=1, max_steps=50)
+
+
+def test_train_shared_mode_parameter_sharing(tmp_path):
+    pytest.importorskip("supersuit")
+    import cbf_envs
+
+    if not hasattr(cbf_envs, "parallel_env"):
+        pytest.skip("cbf_envs.parallel_env not available")
+    out = train("surveillance", mode="shared", shield=True, timesteps=768, n_envs=1,
+                out=tmp_path / "shared", progress=False, checkpoint_freq=0,
+                max_episode_steps=128, algo_kwargs={"n_steps": 128, "batch_size": 128,
+                                                    "n_epochs": 1}, log_every=128)
+    cfg = json.loads((out / "config.json").read_text())
+    m = json.loads((out / "metrics.json").read_text())
+    assert cfg["mode"] == "shared" and cfg["agents_per_env"] == 3
+    assert m["total_cost"] == 0.0
+    # 3 agent slots per env: env steps counted once, so 768 slot-steps = 256 env steps
+    assert m["steps"] == 256 and m["episodes"] == 2
