@@ -280,7 +280,8 @@ def cmd_evaluate(args) -> int:
     from agents.evaluate import evaluate, format_table
 
     res = evaluate(args.scenario, args.policy, args.shield, episodes=args.episodes, seed=args.seed,
-                   max_steps=args.steps)
+                   max_steps=args.steps, deterministic=not args.stochastic,
+                   env_kwargs={"check": False} if args.raw_maps else None)
     if args.json:
         text = json.dumps(res, indent=2, default=float)
         if args.json == "-":
@@ -345,6 +346,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--episodes", type=int, default=10)
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--steps", type=int, default=None)
+    s.add_argument("--stochastic", action="store_true",
+                   help="sample a trained model's actions (default: deterministic)")
+    s.add_argument("--raw-maps", action="store_true",
+                   help="RandomLasso only: unchecked maps (check=False), to see where "
+                        "Algorithm 2 deadlocks or turns infeasible")
     s.add_argument("--json", metavar="FILE", nargs="?", const="-", default=None)
     s = sub.add_parser("bench", help="measure the shield, the controller and the solvers")
     s.add_argument("--json", action="store_true")

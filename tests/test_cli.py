@@ -100,3 +100,31 @@ def test_cli_bad_toml_files_exit_2(tmp_path):
     bad.write_text("this is = = not toml")
     p = subprocess.run(CLI + ["run", str(bad)], capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "not valid TOML" in p.stderr
+
+
+def test_cli_evaluate_baseline_json(tmp_path):
+    path = tmp_path / "ev.json"
+    assert main(["evaluate", "corridor", "--policy", "baseline", "--episodes", "2",
+                 "--steps", "1800", "--json", str(path)]) == 0
+    d = json.loads(path.read_text())
+    assert d["policy"] == "baseline" and len(d["episodes"]) == 2
+    assert all(e["prefix_done"] for e in d["episodes"])
+
+
+def test_cli_train_then_run_and_evaluate_the_model(tmp_path, capsys):
+    out = tmp_path / "m"
+    assert main(["train", "priority", "--timesteps", "512", "--n-envs", "2", "--out", str(out),
+                 "--no-progress"]) == 0
+    model = out / "model.zip"
+    assert model.exists() and (out / "config.json").exists()
+    assert main(["run", "priority", "--policy", str(model), "--shield", "--steps", "50"]) == 0
+    assert main(["evaluate", "priority", "--policy", str(model), "--shield", "--episodes", "1",
+                 "--steps", "50"]) == 0
+    assert "priority" in capsys.readouterr().out
+
+
+def test_cli_bench_quick_json(capsys):
+    assert main(["bench", "--quick", "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["surveillance.shielded_env_steps_per_s"] > 0
+    assert d["solver.fast_path.max_violation"] <= 1e-8
