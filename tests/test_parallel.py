@@ -142,13 +142,15 @@ def test_aec_render_rgb_array(factories):
     assert not np.array_equal(frames[0], frames[-1])  # the robots moved
 
 
-def test_aec_render_test_with_display():
+@pytest.mark.parametrize("module", [surveillance_v0, corridor_v0, priority_v0])
+def test_aec_render_test_every_mode(module, monkeypatch):
+    """PettingZoo's render_test over every declared mode ('human' draws off-screen
+    through SDL's dummy driver, as on a headless CI machine)."""
     pytest.importorskip("pygame")
-    import os
-
-    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        pytest.skip("no display for render_mode='human'")
-    render_test(lambda render_mode=None: corridor_v0.env(render_mode=render_mode))
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        render_test(lambda render_mode=None: module.env(render_mode=render_mode))
 
 
 def test_parallel_render_human_returns_none():
