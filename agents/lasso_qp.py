@@ -27,8 +27,7 @@ class LassoQPController:
 
     def control(self) -> np.ndarray:
         """The QP input (N, 2), m/s, for the simulation's current state and objective."""
-        task = self.sim.task
-        self.last = self.sim.qp.project(self.sim.x, None, task.safety_terms(), task.goal())
+        self.last = self.sim.qp_control()
         return self.last.u
 
 

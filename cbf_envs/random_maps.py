@@ -112,16 +112,13 @@ def random_scenario(rng: np.random.Generator, template: int | None = None) -> Sc
 
 def baseline_solves(sc: Scenario, steps: int) -> tuple[bool, str]:
     """Run Algorithm 2 for ``steps``; (solved, reason) as defined in the module docstring."""
-    from agents.lasso_qp import LassoQPController  # agents sits above; imported lazily
-
     sim = Simulation(sc, record=False)
-    ctl = LassoQPController(sim)
     need_cycle = any(o.gamma for o in sim.task.lasso.suffix)
     for _ in range(steps):
-        u = ctl.control()
-        if ctl.last.rung != "hard":
-            return False, f"QP {ctl.last.rung} at step {sim.t}"
-        ev = sim.step(u)
+        res = sim.qp_control()
+        if res.rung != "hard":
+            return False, f"QP {res.rung} at step {sim.t}"
+        ev = sim.step(res.u)
         if ev.cost > 0:
             return False, f"cost at step {sim.t}"
         if sim.task.prefix_done and (sim.task.cycles >= 1 or not need_cycle):

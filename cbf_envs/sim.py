@@ -12,7 +12,7 @@ import numpy as np
 
 from cbf_envs.scenario import Scenario
 from cbf_envs.task import StepEvents, Task
-from shields.shield import CBFQP
+from shields.shield import CBFQP, ShieldResult
 
 __all__ = ["Simulation"]
 
@@ -74,6 +74,15 @@ class Simulation:
         self._actions: list[np.ndarray] = []
         self._stage = [self.task.index]
         self._qp_seconds: list[float] = []
+
+    def qp_control(self) -> ShieldResult:
+        """Algorithm 2's QP at the current state: the min-norm input of eq. (7) under the
+        ZCBF rows of ``Sigma_i`` and the goal rows of ``Gamma_i`` (composite, Theorem 1,
+        or individual, eq. (9)), with the ladder hard -> relaxed (eq. (14)) -> braking.
+        ``agents.LassoQPController`` is the policy around it.
+        """
+        task = self.task
+        return self.qp.project(self._x, None, task.safety_terms(), task.goal())
 
     def points(self) -> np.ndarray:
         """Labelled points (N, 2), m (cached; do not modify the array)."""
