@@ -250,7 +250,7 @@ def cmd_run(args) -> int:
         np.savez(args.save, **res["traj"])
         print(f"saved trajectory to {args.save}")
     if args.plot:
-        from cbf_envs.render import plot_run
+        from cbf_envs.plot import plot_run
 
         plot_run(res["scenario"], res["traj"], None, args.plot, res["lasso"])
         print(f"saved plot to {args.plot}")

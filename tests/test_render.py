@@ -6,7 +6,8 @@ import textwrap
 import numpy as np
 import pytest
 
-from cbf_envs.render import Renderer, plot_run
+from cbf_envs.plot import plot_run
+from cbf_envs.render import Renderer
 from cbf_envs.scenario import builtin_scenarios, load_scenario, scenario_from_dict
 from cbf_envs.task import Task
 
