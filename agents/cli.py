@@ -96,18 +96,13 @@ def cmd_check(args) -> int:
 
 # -- run ----------------------------------------------------------------------------------
 def _load_model(path: str):
-    cfg = Path(path).with_name("config.json")
-    algo = "ppo"
-    if cfg.exists():
-        algo = json.loads(cfg.read_text()).get("algo", "ppo")
     try:
-        import stable_baselines3 as sb3
-    except ImportError as e:
+        from agents.evaluate import load_model
+    except ImportError as e:  # pragma: no cover - stable-baselines3 is in the train extra
         raise UsageError(
             "a MODEL.zip policy needs the train extra: pip install -e '.[train]'"
         ) from e
-    cls = {"ppo": sb3.PPO, "sac": sb3.SAC}.get(algo, sb3.PPO)
-    return cls.load(path, device="cpu")
+    return load_model(path)
 
 
 def run_scenario(
