@@ -375,6 +375,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"cbf-envs: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else e}",
               file=sys.stderr)
         return 2
+    except ImportError as e:
+        print(f"cbf-envs: missing dependency ({e}); training and models need the train "
+              "extra: pip install -e '.[train]'", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("cbf-envs: interrupted", file=sys.stderr)
         return 130
