@@ -382,7 +382,10 @@ def _cbf_params(d: Mapping, where: str) -> CBFParams:
         if not 0 <= kw["rho"] < 1:
             raise ScenarioError(f"{w}: 'rho' must be in [0, 1), got {kw['rho']}")
     if "stall_steps" in d:
-        kw["stall_steps"] = int(_num(d, "stall_steps", w, positive=True))
+        v = d["stall_steps"]
+        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+            raise ScenarioError(f"{w}: 'stall_steps' must be a positive integer, got {v!r}")
+        kw["stall_steps"] = v
     for k in ("composite", "relax"):
         if k in d:
             if not isinstance(d[k], bool):
@@ -393,7 +396,14 @@ def _cbf_params(d: Mapping, where: str) -> CBFParams:
             raise ScenarioError(f"{w}: 'alpha_kind' must be 'linear' or 'cubic'")
         kw["alpha_kind"] = d["alpha_kind"]
     if "solver" in d:
-        kw["solver"] = str(d["solver"])
+        from shields.qp import available_solvers
+
+        if d["solver"] not in available_solvers():
+            raise ScenarioError(
+                f"{w}: 'solver' {d['solver']!r} is not an installed QP backend; "
+                f"use one of {available_solvers()}"
+            )
+        kw["solver"] = d["solver"]
     return CBFParams(**kw)
 
 

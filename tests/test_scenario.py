@@ -382,3 +382,20 @@ def test_user_toml_loads_and_reaches_first_objective(tmp_path):
     P = sim.points()
     assert sim.task.holds(goal, P)
     assert all(sc.barrier("r1.A").value(P) >= 0) and all(sc.barrier("r2.A").value(P) >= 0)
+
+
+@pytest.mark.parametrize(
+    "cbf, message",
+    [
+        ({"stall_steps": 2.5}, "'stall_steps' must be a positive integer, got 2.5"),
+        ({"stall_steps": 0}, "'stall_steps' must be a positive integer"),
+        ({"solver": "gurobi"}, "'solver' 'gurobi' is not an installed QP backend"),
+    ],
+)
+def test_scenario_cbf_values_checked_at_load(cbf, message):
+    from cbf_envs.scenario import ScenarioError, load_scenario, scenario_from_dict
+
+    d = load_scenario("priority").to_dict()
+    d["cbf"].update(cbf)
+    with pytest.raises(ScenarioError, match=message):
+        scenario_from_dict(d)
