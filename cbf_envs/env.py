@@ -176,6 +176,10 @@ class LassoEnv(gym.Env):
     # -- gymnasium API ------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
+        return self._start_episode()
+
+    def _start_episode(self):
+        """Put the robots at their starts; the first ``(observation, info)``."""
         self.sim.reset()
         self._history = [self.sim.points()]
         return self._obs(), self._info(0.0, (), False)

@@ -72,6 +72,8 @@ class ObservationBuilder:
             self.n * self.s + self.n * len(self.regions) * 3 + len(self.named)
             + 2 * len(self.props) + self.K + 3
         )
+        self._layout = self._make_layout()
+        self._mine = [self._agent_props(i) for i in range(self.n)]
 
     def _objective_flags(self, i: int) -> np.ndarray:
         o = self.task.objectives[i]
@@ -101,6 +103,19 @@ class ObservationBuilder:
 
     def layout(self) -> dict[str, slice]:
         """Slices of each block in the joint vector."""
+        return self._layout
+
+    def _agent_props(self, i: int) -> np.ndarray:
+        """1 for every proposition about agent ``i`` (its regions, its named props)."""
+        name = self.task.scenario.robots[i]
+        mine = np.array([1.0 if p.split(".")[0] == name and "." in p else 0.0
+                         for p in self.props])
+        for q, t in self.task.scenario.named.items():
+            if name in t["robots"]:
+                mine[self.props.index(q)] = 1.0
+        return mine
+
+    def _make_layout(self) -> dict[str, slice]:
         out, k = {}, 0
         for name, size in (
             ("robots", self.n * self.s),
@@ -150,35 +165,31 @@ class ObservationBuilder:
     def _named(self, P) -> np.ndarray:
         return self._named_rows.values(P) if self._named_rows.k else np.zeros(0)
 
-    def encode_agent(self, i: int, x: np.ndarray, P: np.ndarray) -> np.ndarray:
+    def encode_agent(
+        self, i: int, x: np.ndarray, P: np.ndarray, full: np.ndarray | None = None
+    ) -> np.ndarray:
         """Agent ``i``'s view (PettingZoo): own state, its regions, the others relative to
         it, named propositions, the shared objective, its part in it, and progress.
 
         Layout: own ``s`` | regions ``R*3`` | others ``(N-1)*2`` (p_j - p_i, m) |
         named ``Q`` | goal ``M`` | safety ``M`` | mine ``M`` (1 where the proposition is
-        about agent i) | stage ``K`` | progress ``3``.
+        about agent i) | stage ``K`` | progress ``3``. ``full``: the joint observation of
+        the same state, if already encoded (it is sliced, not recomputed).
         """
-        full = self.encode(x, P)
-        lay = self.layout()
+        if full is None:
+            full = self.encode(x, P)
+        lay = self._layout
         own = full[lay["robots"]].reshape(self.n, self.s)[i]
         reg = full[lay["regions"]].reshape(self.n, -1)[i]
         others = (np.delete(P, i, axis=0) - P[i]).reshape(-1)
-        name = self.task.scenario.robots[i]
-        mine = np.array(
-            [1.0 if p.split(".")[0] == name and "." in p else 0.0 for p in self.props]
-        )
-        for q, t in self.task.scenario.named.items():
-            if name in t["robots"]:
-                mine[self.props.index(q)] = 1.0
         return np.concatenate(
             [own, reg, others, full[lay["named"]], full[lay["goal"]], full[lay["safety"]],
-             mine, full[lay["stage"]], full[lay["progress"]]]
+             self._mine[i], full[lay["stage"]], full[lay["progress"]]]
         ).astype(np.float32)
 
     def agent_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         lo, hi = self.bounds()
         lay = self.layout()
-        big = self.diag + self.extent
         s, R, M = self.s, len(self.regions), len(self.props)
         parts_lo = [lo[lay["robots"]][:s], lo[lay["regions"]][: R * 3],
                     np.full((self.n - 1) * 2, -self.diag), lo[lay["named"]],
@@ -188,6 +199,5 @@ class ObservationBuilder:
                     np.full((self.n - 1) * 2, self.diag), hi[lay["named"]],
                     hi[lay["goal"]], hi[lay["safety"]], np.ones(M), hi[lay["stage"]],
                     hi[lay["progress"]]]
-        del big
         return (np.concatenate(parts_lo).astype(np.float32),
                 np.concatenate(parts_hi).astype(np.float32))

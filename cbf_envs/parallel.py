@@ -266,20 +266,20 @@ class LassoParallelEnv(ParallelEnv):
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
         if seed is not None:
             self.np_random, self.np_random_seed = seeding.np_random(seed)
-        _, info = self._env.reset(seed=seed, options=options)
+        full, info = self._env.reset(seed=seed, options=options)
         self._steps = 0
         self.agents = list(self.possible_agents)
-        return self._observations(), self._infos(info)
+        return self._observations(None, full), self._infos(info)
 
     def step(self, actions: dict[str, Any]):
         if not self.agents:
             raise RuntimeError("step() called after the episode ended; call reset() first")
         joint = self.joint_action(actions, check_finite=True)
-        _, reward, terminated, _, info = self._env.step(joint)
+        full, reward, terminated, _, info = self._env.step(joint)
         self._steps += 1
         truncated = self._steps >= self.max_cycles
         live = list(self.agents)
-        obs = self._observations(live)
+        obs = self._observations(live, full)
         rewards = {a: float(reward) for a in live}
         terms = {a: bool(terminated) for a in live}
         truncs = {a: bool(truncated) for a in live}
@@ -288,11 +288,16 @@ class LassoParallelEnv(ParallelEnv):
             self.agents = []
         return obs, rewards, terms, truncs, infos
 
-    def _observations(self, agents: list[str] | None = None) -> dict[str, np.ndarray]:
+    def _observations(
+        self, agents: list[str] | None = None, full: np.ndarray | None = None
+    ) -> dict[str, np.ndarray]:
         b, x = self._env.obs_builder, self._env.sim.x
         P = self._env.sim.points()
+        if full is None:
+            full = self._env._obs(P)
         return {
-            a: np.clip(b.encode_agent(self._index[a], x, P), self._agent_lo, self._agent_hi)
+            a: np.clip(b.encode_agent(self._index[a], x, P, full), self._agent_lo,
+                       self._agent_hi)
             for a in (self.agents if agents is None else agents)
         }
 

@@ -166,8 +166,6 @@ class RandomLassoEnv(LassoEnv):
             )
         self._set_scenario(sc)
         self._map_info = {"map_attempts": attempts, "map_check": why, "spec": sc.spec_text}
-        self.sim.reset()
-        self._history = [self.sim.points()]
-        info = self._info(0.0, (), False)
+        obs, info = self._start_episode()
         info.update(self._map_info)
-        return self._obs(), info
+        return obs, info
