@@ -136,7 +136,6 @@ class LassoEnv(gym.Env):
             self.observation_space = spaces.Box(lo, hi, dtype=np.float32)
             self.action_space = spaces.Box(-1.0, 1.0, (2 * sc.n,), dtype=np.float32)
         self._history: list[np.ndarray] = []
-        self._collision = sc.collision_barrier()  # built once: _info runs every step
         self._objective_str: dict[int, str] = {}
         if self._renderer is not None:
             self._renderer.close()
@@ -149,6 +148,10 @@ class LassoEnv(gym.Env):
 
     def shield_state(self) -> np.ndarray:
         return self.sim.x
+
+    def shield_points(self) -> np.ndarray:
+        """The labelled points of :meth:`shield_state` (optional part of the protocol)."""
+        return self.sim.points()
 
     def shield_terms(self) -> list[SafetyTerm]:
         """ZCBF terms of the current ``Sigma_i`` plus inter-robot distances."""
@@ -163,15 +166,19 @@ class LassoEnv(gym.Env):
         Non-finite entries stay non-finite (the shield replaces them).
         """
         a = np.asarray(action, dtype=float).reshape(self.scenario.n, 2)
-        if not np.all(np.isfinite(a)):
+        if not np.isfinite(a).all():
             return a * self.scenario.max_speed
-        u = np.clip(a, -1.0, 1.0) * self.scenario.max_speed
+        u = np.maximum(a, -1.0)
+        np.minimum(u, 1.0, out=u)
+        u *= self.scenario.max_speed
         return self.sim.dynamics.saturate(self.sim.x, u)
 
     def action_from_velocity(self, u: np.ndarray) -> np.ndarray:
         """The normalised action (2N,) float32 that applies velocities ``u`` (N, 2)."""
-        a = np.asarray(u, dtype=float).reshape(-1) / self.scenario.max_speed
-        return np.clip(a, -1.0, 1.0).astype(np.float32)
+        a = np.asarray(u, dtype=float).reshape(-1) * (1.0 / self.scenario.max_speed)
+        np.maximum(a, -1.0, out=a)
+        np.minimum(a, 1.0, out=a)
+        return a.astype(np.float32)
 
     # -- gymnasium API ------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -190,15 +197,18 @@ class LassoEnv(gym.Env):
             raise ValueError(
                 f"action must have shape {self.action_space.shape}, got {np.shape(action)}"
             )
-        bad = np.flatnonzero(~np.isfinite(a))
-        if len(bad):
+        if not np.isfinite(a).all():
+            bad = np.flatnonzero(~np.isfinite(a))
             raise ValueError(
                 f"non-finite action entries at indices {bad.tolist()} (values "
                 f"{a[bad].tolist()}); the state was not changed"
             )
         phi0 = self.sim.task.phi
         # Simulation.step scales into the input limits and stops robots at the walls.
-        ev = self.sim.step(np.clip(a, -1.0, 1.0) * self.scenario.max_speed)
+        u = np.maximum(a, -1.0)  # a copy: the caller's action is not modified
+        np.minimum(u, 1.0, out=u)
+        u *= self.scenario.max_speed
+        ev = self.sim.step(u)
         P = self.sim.points()
         phi1 = ev.progress
         reward = (
@@ -217,8 +227,7 @@ class LassoEnv(gym.Env):
         )
 
     def _obs(self, P: np.ndarray | None = None) -> np.ndarray:
-        o = self.obs_builder.encode(self.sim.x, self.sim.points() if P is None else P)
-        return np.clip(o, self._obs_lo, self._obs_hi)
+        return self.obs_builder.encode(self.sim.x, self.sim.points() if P is None else P)
 
     def _info(self, cost: float, violated, reached: bool, P=None) -> dict[str, Any]:
         t = self.sim.task
@@ -235,10 +244,10 @@ class LassoEnv(gym.Env):
             "violated": tuple(violated),
             "stalled": bool(t.stalled),
         }
-        col = self._collision
         if P is None:
             P = self.sim.points()
-        info["collision"] = bool(col is not None and (col.value(P) < -1e-9).any())
+        col = t.collision_values(P)
+        info["collision"] = bool(len(col)) and float(col.min()) < -1e-9
         return info
 
     def render(self):

@@ -30,7 +30,6 @@ import math
 import numpy as np
 
 from cbf_envs.task import Task
-from shields.fast import RowSet
 
 __all__ = ["ObservationBuilder"]
 
@@ -54,12 +53,9 @@ class ObservationBuilder:
         self.s = 4 if self.unicycle else 2
         self.regions = list(sc.regions)
         self.region_xy = np.array([sc.regions[g].center for g in self.regions]).reshape(-1, 2)
-        self.region_bar = [[sc.barrier(f"{r}.{g}") for g in self.regions] for r in sc.robots]
         self.named = list(sc.named)
-        self.named_bar = [sc.barrier(q) for q in self.named]
-        # Every (robot, region) and named metric in one vectorised evaluation.
-        self._region_rows = RowSet([b for row in self.region_bar for b in row], metric=True)
-        self._named_rows = RowSet(self.named_bar, metric=True)
+        # Region and named values come from the task's one evaluation per step
+        # (Task.world: robot.region propositions first, then named ones).
         self.props = sc.propositions()
         self.K = n_stages or len(task.objectives)
         if len(task.objectives) > self.K:
@@ -74,6 +70,16 @@ class ObservationBuilder:
         )
         self._layout = self._make_layout()
         self._mine = [self._agent_props(i) for i in range(self.n)]
+        lay = self._layout
+        self._static_slice = slice(lay["goal"].start, lay["stage"].stop)
+        self._static = []  # goal and safety flags, stage one-hot: fixed per objective
+        for i in range(len(task.objectives)):
+            stage = np.zeros(self.K)
+            stage[i] = 1.0
+            self._static.append(np.concatenate([self._flags[i], stage]).astype(np.float32))
+        self._nr = self.n * len(self.regions)
+        lo, hi = self.bounds()
+        self._lo, self._hi = lo, hi
 
     def _objective_flags(self, i: int) -> np.ndarray:
         o = self.task.objectives[i]
@@ -136,34 +142,31 @@ class ObservationBuilder:
         return slice(lay["goal"].start, lay["stage"].stop)
 
     def encode(self, x: np.ndarray, P: np.ndarray) -> np.ndarray:
-        """Joint observation for state ``x`` (N, d) with labelled points ``P`` (N, 2)."""
+        """Joint observation for state ``x`` (N, d) with labelled points ``P`` (N, 2),
+        clipped to :meth:`bounds` (a new float32 array; written block by block).
+        """
         t = self.task
-        parts = [self._robots(x, P).reshape(-1)]
-        parts.append(self._regions(P).reshape(-1))
-        parts.append(self._named(P))
-        parts.append(self._flags[t.index])
-        stage = np.zeros(self.K)
-        stage[t.index] = 1.0
-        parts.append(stage)
-        parts.append(
-            np.array([float(t.prefix_done), t.cycles / (1.0 + t.cycles), t.phi])
-        )
-        return np.concatenate(parts).astype(np.float32)
-
-    def _robots(self, x, P) -> np.ndarray:
+        lay = self._layout
+        o = np.empty(self.size, dtype=np.float32)
+        n, nr = self.n, self._nr
+        rob = o[lay["robots"]].reshape(n, self.s)
+        rob[:, :2] = P
         if self.unicycle:
-            return np.column_stack([P, np.cos(x[:, 2]), np.sin(x[:, 2])])
-        return P
-
-    def _regions(self, P) -> np.ndarray:
-        out = np.empty((self.n, len(self.regions), 3))
-        out[:, :, :2] = self.region_xy[None, :, :] - P[:, None, :]
-        if self._region_rows.k:
-            out[:, :, 2] = self._region_rows.values(P).reshape(self.n, len(self.regions))
-        return out
-
-    def _named(self, P) -> np.ndarray:
-        return self._named_rows.values(P) if self._named_rows.k else np.zeros(0)
+            th = x[:, 2]
+            np.cos(th, out=rob[:, 2])
+            np.sin(th, out=rob[:, 3])
+        met = t.world(P)[0]  # robot.region propositions first, then named ones
+        if nr:
+            reg = o[lay["regions"]].reshape(n, len(self.regions), 3)
+            np.subtract(self.region_xy[None, :, :], P[:, None, :], out=reg[:, :, :2])
+            reg[:, :, 2] = met[:nr].reshape(n, len(self.regions))
+        o[lay["named"]] = met[nr:]
+        o[self._static_slice] = self._static[t.index]
+        c = t.cycles
+        o[-3:] = (1.0 if t.prefix_done else 0.0, c / (1.0 + c), t.phi)
+        np.minimum(o, self._hi, out=o)
+        np.maximum(o, self._lo, out=o)
+        return o
 
     def encode_agent(
         self, i: int, x: np.ndarray, P: np.ndarray, full: np.ndarray | None = None

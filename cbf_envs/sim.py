@@ -12,6 +12,7 @@ import numpy as np
 
 from cbf_envs.scenario import Scenario
 from cbf_envs.task import StepEvents, Task
+from shields.dynamics import SMALL_TEAM
 from shields.shield import CBFQP, ShieldResult
 
 __all__ = ["Simulation"]
@@ -65,6 +66,7 @@ class Simulation:
     def x(self, value: np.ndarray) -> None:
         self._x = value
         self._P = self.dynamics.point(value)
+        self._P.flags.writeable = False
 
     def reset(self, x0: np.ndarray | None = None) -> None:
         self.x = self.scenario.initial_state() if x0 is None else np.array(x0, dtype=float)
@@ -85,7 +87,7 @@ class Simulation:
         return self.qp.project(self._x, None, task.safety_terms(), task.goal())
 
     def points(self) -> np.ndarray:
-        """Labelled points (N, 2), m (cached; do not modify the array)."""
+        """Labelled points (N, 2), m (cached and read-only)."""
         return self._P
 
     def step(self, u: np.ndarray, qp_seconds: float = 0.0) -> StepEvents:
@@ -95,11 +97,11 @@ class Simulation:
         at the wall (the shield and Algorithm 2 never get there: their walls are ZCBFs).
         """
         u = self.dynamics.saturate(self._x, np.array(u, dtype=float).reshape(self.n, 2))
-        x = self.dynamics.step(self._x, u, self.scenario.dt)
-        P = self.dynamics.point(x)
-        if ((P < self._lo) | (P > self._hi)).any():
+        x, P = self.dynamics.advance(self._x, u, self.scenario.dt)
+        if self._outside(P):
             P = np.clip(P, self._lo, self._hi)
             x = self.dynamics.state_from_point(P, x[:, 2] if x.shape[1] == 3 else None)
+        P.flags.writeable = False  # points() hands it out; Task.world caches on it
         self._x, self._P = x, P
         self.t += 1
         ev = self.task.update(P)
@@ -109,6 +111,13 @@ class Simulation:
             self._stage.append(self.task.index)
             self._qp_seconds.append(qp_seconds)
         return ev
+
+    def _outside(self, P: np.ndarray) -> bool:
+        """Whether a labelled point is outside the arena."""
+        if len(P) <= SMALL_TEAM:
+            x0, x1, y0, y1 = self.scenario.arena
+            return not all(x0 <= px <= x1 and y0 <= py <= y1 for px, py in P.tolist())
+        return bool(((P < self._lo) | (P > self._hi)).any())
 
     def trajectory(self) -> dict[str, np.ndarray]:
         """The DESIGN.md trajectory arrays (row 0 is the initial state)."""

@@ -15,7 +15,11 @@ repeating the suffix forever. It also computes
   least 1 mm for ``stall_steps`` steps (a CBF-QP is a local controller: DESIGN.md,
   "Local deadlock").
 
-It knows the state only through the labelled points ``P`` (N, 2).
+It knows the state only through the labelled points ``P`` (N, 2). Everything a step
+needs at the new points -- cost, goal distances, the observation's region and named
+values, the collision flag -- comes from one evaluation of every proposition
+(:meth:`Task.world`: ``h`` and the distance-like metric of each proposition, plus the
+inter-robot distance rows), cached for the points of the last :meth:`Task.update`.
 """
 
 from __future__ import annotations
@@ -81,12 +85,24 @@ class Task:
             GoalSpec([self._bar[lit] for lit in sorted(o.gamma)], c.gamma, c.rho, self.formulation)
             for o in self.objectives
         ]
-        # Vectorised evaluation of each objective's literals (shields.fast.RowSet).
+        # One vectorised evaluation of every proposition per step (shields.fast.RowSet):
+        # a literal is +-1 times its proposition, in h and in the metric alike.
         self._sigma_names = [tuple(str(lit) for lit in sorted(o.sigma)) for o in self.objectives]
-        self._sigma_rows = [RowSet([self._bar[lit] for lit in sorted(o.sigma)])
-                            for o in self.objectives]
-        self._gamma_rows = [RowSet(g.terms) for g in self._goals]
-        self._gamma_metric = [RowSet(g.terms, metric=True) for g in self._goals]
+        pbars = [self._prop_bar[p] for p in self.props]
+        self._world_metric = RowSet(pbars, metric=True)
+        self._world_h = RowSet(pbars + ([col] if col is not None else []))
+        pidx = {p: k for k, p in enumerate(self.props)}
+
+        def select(lits):
+            lits = sorted(lits)
+            return (np.array([pidx[lit.prop] for lit in lits], dtype=np.intp),
+                    np.array([1.0 if lit.positive else -1.0 for lit in lits]))
+
+        self._sigma_sel = [select(o.sigma) for o in self.objectives]
+        self._gamma_sel = [select(o.gamma) for o in self.objectives]
+        self._n_props = len(self.props)
+        self._wP: np.ndarray | None = None
+        self._w: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))
         self.reset()
 
     # -- state ------------------------------------------------------------------------
@@ -122,6 +138,25 @@ class Task:
         return self._bar[lit]
 
     # -- evaluation ---------------------------------------------------------------------
+    def world(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(metric, h)`` at the points ``P``: the distance-like value (m) of every
+        proposition (:meth:`Scenario.propositions` order), and ``h`` of every
+        proposition followed by the inter-robot distance rows
+        (``|p_i - p_j|^2 - d^2``, pairs in ``PairDistance.all_pairs`` order).
+
+        Cached for the last ``P`` object evaluated (arrays of points are not modified
+        in place: :meth:`Simulation.points` returns read-only ones).
+        """
+        if P is self._wP:
+            return self._w
+        w = self._w = (self._world_metric.values(P), self._world_h.values(P))
+        self._wP = P
+        return w
+
+    def collision_values(self, P: np.ndarray) -> np.ndarray:
+        """``|p_i - p_j|^2 - d^2`` of every robot pair (empty without collision rows)."""
+        return self.world(P)[1][self._n_props :]
+
     def literal_values(self, P: np.ndarray) -> dict[Literal, float]:
         return {lit: float(b.value(P)[0]) for lit, b in self._bar.items()}
 
@@ -137,8 +172,8 @@ class Task:
 
     def goal_distances(self, P: np.ndarray, index: int | None = None) -> np.ndarray:
         """Distance-like value (m) of each goal literal of objective ``index`` (sorted)."""
-        rows = self._gamma_metric[self.index if index is None else index]
-        return rows.values(P) if rows.k else np.zeros(0)
+        idx, sign = self._gamma_sel[self.index if index is None else index]
+        return self.world(P)[0][idx] * sign
 
     def potential(self, P: np.ndarray, index: int | None = None) -> float:
         d = self.goal_distances(P, index)
@@ -146,10 +181,12 @@ class Task:
 
     def cost(self, P: np.ndarray, index: int | None = None) -> tuple[float, tuple[str, ...]]:
         i = self.index if index is None else index
-        rows = self._sigma_rows[i]
-        if not rows.k:
+        idx, sign = self._sigma_sel[i]
+        if not len(idx):
             return 0.0, ()
-        low = np.flatnonzero(rows.values(P) < -VIOLATION_TOL)
+        low = np.flatnonzero(self.world(P)[1][idx] * sign < -VIOLATION_TOL)
+        if not len(low):
+            return 0.0, ()
         names = self._sigma_names[i]
         bad = tuple(names[j] for j in low)
         return float(len(bad)), bad

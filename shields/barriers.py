@@ -34,6 +34,7 @@ Every row also carries ``curvature``: an upper bound on the largest eigenvalue o
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -95,6 +96,10 @@ class Barrier:
         g = np.maximum(g, 1e-9)
         return h / g, J / g[:, None, None]
 
+    def metric_value(self, P: np.ndarray) -> np.ndarray:
+        """The values (k,) of :meth:`metric` only (subclasses override when cheaper)."""
+        return self.metric(P)[0]
+
 
 class Negated(Barrier):
     """``-h`` of another term; Jacobians and curvature bounds follow."""
@@ -127,6 +132,9 @@ class Negated(Barrier):
     def metric(self, P):
         m, J = self.inner.metric(P)
         return -m, -J
+
+    def metric_value(self, P):
+        return -self.inner.metric_value(P)
 
 
 def _one(name: str, curv: float, neg_curv: float, n_robots: int):
@@ -256,6 +264,11 @@ class Connectivity(Barrier):
 
     bounded = np.array([False])
     neg_bounded = np.array([False])
+
+    def metric_value(self, P):
+        (xi, yi), (xj, yj) = P[self.i].tolist(), P[self.j].tolist()
+        xs = xj + self.delta1
+        return np.array([math.sqrt(xs * xs + self.delta2) - math.hypot(xj - xi, yj - yi)])
 
     def metric(self, P):
         xs = P[self.j, 0] + self.delta1

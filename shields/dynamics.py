@@ -42,6 +42,12 @@ __all__ = ["Dynamics", "SingleIntegrator", "Unicycle", "make_dynamics"]
 
 _COS8 = math.cos(math.pi / 8.0)
 _S2 = math.sqrt(0.5)
+_PI, _TWO_PI = math.pi, 2.0 * math.pi
+# Teams of at most SMALL_TEAM robots take per-robot scalar paths (``math`` on Python
+# floats): on arrays of a few numbers numpy's per-call overhead (0.3-1 us a call)
+# dominates, and a scalar robot update is a few hundred ns. Larger teams are vectorised.
+# Both paths compute the same formulas (tests/test_dynamics.py checks they agree).
+SMALL_TEAM = 8
 
 
 def _octagon(max_speed: float) -> tuple[np.ndarray, np.ndarray]:
@@ -117,15 +123,41 @@ class Dynamics:
         return m * self._inv_a
 
     def saturate(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """Scale each robot's input (N, 2) into its limit polytope along its direction."""
+        """Scale each robot's input (N, 2) into its limit polytope along its direction.
+
+        Returns ``u`` itself when every robot is inside its limits.
+        """
+        if u.shape[0] <= SMALL_TEAM:
+            g = self._gauges(x, u.tolist())
+            if max(g) <= 1.0:
+                return u
+            return u / np.maximum(g, 1.0)[:, None]
+        return self._saturate_vec(x, u)
+
+    def _saturate_vec(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """:meth:`saturate`, vectorised over robots."""
         g = self.gauge(x, u)
         if g.max() <= 1.0:
             return u
         return u / np.maximum(g, 1.0)[:, None]
 
+    def _gauges(self, x: np.ndarray, ul: list) -> list[float]:
+        """:meth:`gauge` on Python floats (``ul`` = ``u.tolist()``; small teams)."""
+        inv_a, s2 = self._inv_a, _S2
+        out = []
+        for ux, uy in ul:
+            ax, ay = abs(ux), abs(uy)
+            out.append(max(ax, ay, (ax + ay) * s2) * inv_a)
+        return out
+
     def step(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
         """Advance the joint state (N, d) by ``dt`` seconds with point velocities (N, 2)."""
         raise NotImplementedError
+
+    def advance(self, x: np.ndarray, u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(step(x, u, dt), point(step(x, u, dt)))`` (models may compute both at once)."""
+        x1 = self.step(x, u, dt)
+        return x1, self.point(x1)
 
     def native_inputs(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The model's own inputs (N, 2) for point velocities ``u`` (N, 2)."""
@@ -199,6 +231,16 @@ class Unicycle(Dynamics):
         perp = np.abs(np.cos(th) * u[:, 1] - np.sin(th) * u[:, 0]) * self._inv_lw
         return np.maximum(super().gauge(x, u), perp)
 
+    def _gauges(self, x: np.ndarray, ul: list) -> list[float]:
+        inv_a, inv_lw, s2 = self._inv_a, self._inv_lw, _S2
+        cos, sin = math.cos, math.sin
+        out = []
+        for (ux, uy), th in zip(ul, x[:, 2].tolist(), strict=True):
+            ax, ay = abs(ux), abs(uy)
+            out.append(max(max(ax, ay, (ax + ay) * s2) * inv_a,
+                           abs(cos(th) * uy - sin(th) * ux) * inv_lw))
+        return out
+
     def g(self, x: np.ndarray) -> np.ndarray:
         th = x[2]
         return np.array([[math.cos(th), 0.0], [math.sin(th), 0.0], [0.0, 1.0]])
@@ -229,6 +271,12 @@ class Unicycle(Dynamics):
         With ``u`` held, ``psi = theta - atan2(u_y, u_x)`` obeys
         ``psi_dot = -(|u| / l) sin(psi)``, so ``tan(psi'/2) = tan(psi/2) exp(-|u| dt / l)``.
         """
+        if x.shape[0] <= SMALL_TEAM:
+            return self._step_small(x, u, dt)
+        return self._step_vec(x, u, dt)
+
+    def _step_vec(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+        """:meth:`step`, vectorised over robots."""
         l = self.projection_distance
         p = self.point(x)
         p += u * dt
@@ -248,6 +296,41 @@ class Unicycle(Dynamics):
             theta[still] = x[still, 2]
         theta = np.mod(theta + np.pi, 2 * np.pi) - np.pi
         return self.state_from_point(p, theta)
+
+    def advance(self, x: np.ndarray, u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        if x.shape[0] <= SMALL_TEAM:
+            return self._step_small(x, u, dt, points=True)
+        x1 = self._step_vec(x, u, dt)
+        return x1, self.point(x1)
+
+    def _step_small(self, x: np.ndarray, u: np.ndarray, dt: float, points: bool = False):
+        """:meth:`step` robot by robot on Python floats (small teams; same formulas).
+        With ``points``: ``(state, labelled points)`` (the points are ``p + u dt``).
+        """
+        l = self.projection_distance
+        k = -dt / l
+        cos, sin, atan2, atan, tan, exp = math.cos, math.sin, math.atan2, math.atan, math.tan, math.exp
+        pi, two_pi = _PI, _TWO_PI
+        rows, pts = [], []
+        for (bx, by, th), (ux, uy) in zip(x.tolist(), u.tolist(), strict=True):
+            px = bx + l * cos(th) + ux * dt
+            py = by + l * sin(th) + uy * dt
+            speed = math.hypot(ux, uy)
+            if speed == 0:
+                theta = th
+            else:
+                phi = atan2(uy, ux)
+                psi = (th - phi + pi) % two_pi - pi
+                if abs(abs(psi) - pi) >= 1e-12:  # psi = +-pi (backwards) stays
+                    psi = 2.0 * atan(tan(0.5 * psi) * exp(speed * k))
+                theta = phi + psi
+            theta = (theta + pi) % two_pi - pi
+            rows.append((px - l * cos(theta), py - l * sin(theta), theta))
+            pts.append((px, py))
+        x1 = np.array(rows, dtype=float).reshape(-1, 3)
+        if points:
+            return x1, np.array(pts, dtype=float).reshape(-1, 2)
+        return x1
 
 
 def make_dynamics(

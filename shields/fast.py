@@ -32,6 +32,17 @@ it is ``r - |p - c|``; ``min(a, b)`` for an ellipse); other terms use their own
 Rows are written into a caller's preallocated constraint matrix at fixed flat
 indices (the sparsity pattern is fixed per RowSet), so no ``(k, N, 2)`` Jacobian is
 allocated for single-robot rows.
+
+**Dense compiled form.** Every quadratic row is a quadratic polynomial of its slot
+coordinates ``z = (p_a, p_b)``: ``h = k + b^T z + z^T Q z``, so its gradient
+``2 Q z + b`` is *linear* in the padded points and ``h = k + (grad + b)^T z / 2``.
+For a team size, all gradient entries of all rows are then one matrix-vector product
+``L @ Pz`` and all values one more small product -- about six numpy calls whatever the
+number of terms, instead of one per step of the formula (on arrays of a few numbers
+numpy's cost is per call, not per entry). ``L`` has ``rows x slots x (2N + 2)``
+entries; above :data:`DENSE_MAX` entries (large teams with N^2 pair rows) the
+elementwise path above is used. Tests check both paths against
+:meth:`Barrier.evaluate`.
 """
 
 from __future__ import annotations
@@ -42,7 +53,9 @@ import numpy as np
 
 from shields.barriers import Barrier, Connectivity, Disc, Ellipse, Negated, PairDistance
 
-__all__ = ["RowSet"]
+__all__ = ["RowSet", "DENSE_MAX"]
+
+DENSE_MAX = 60_000  # entries of the dense gradient map L; beyond it, the elementwise path
 
 def _quad_rows(b: Barrier, metric: bool, s: float = 1.0) -> list[tuple] | None:
     """Parameters ``(a, b, w, cx, cy, m00, m01, m11, c0, e, d1, s)`` per row, or None."""
@@ -111,10 +124,10 @@ class RowSet:
         a, b, w = q[:, 0].astype(np.intp), q[:, 1].astype(np.intp), q[:, 2]
         self.has_pair = bool(np.any(w != 0))
         self.robots_per_row = np.where(w != 0, 2, 1)
-        # d (interleaved x, y per row) = Pz[ia] - Pz[ib] - c, Pz = (P.ravel(), 0)
+        # d (interleaved x, y per row) = Pz[ia] - Pz[ib] - c, Pz = (P.ravel(), 0, 1)
         self.ia = np.stack([2 * a, 2 * a + 1], 1).reshape(-1)
         ib = np.stack([2 * b, 2 * b + 1], 1)
-        ib[w == 0] = -1  # the trailing zero of Pz
+        ib[w == 0] = -2  # the zero of Pz (see padded)
         self.ib = ib.reshape(-1)
         self.c = np.stack([q[:, 3], q[:, 4]], 1).reshape(-1)
         M = np.empty((kq, 2, 2))
@@ -135,14 +148,80 @@ class RowSet:
         self.coef = np.stack([ga, gb], 1) if self.has_pair else ga[:, None]
         self.metric_coef = -sg * c0  # metric mode: grad = -s scale M' d / r
         self._place: dict[tuple[int, int, int], np.ndarray] = {}
+        self._q = q
+        self._dense: dict[int, tuple | None] = {}
+
+    # -- dense compiled form ----------------------------------------------------------
+    def _compile_dense(self, size: int) -> tuple | None:
+        """``(L, bz, sidx, k, half, ns)`` for padded points of length ``size``, or None
+        when ``L`` would exceed :data:`DENSE_MAX` entries (see the module docstring).
+
+        The polynomial is ``h`` of every row (value mode), or ``q = d^T M' d`` (metric
+        mode, where the value is ``s scale (1 - sqrt(q))``).
+        """
+        kq = self.kq
+        ns = 4 if self.has_pair else 2
+        if kq * ns * size > DENSE_MAX:
+            return None
+        q = self._q
+        L = np.zeros((kq, ns, size))
+        bz = np.zeros((kq, ns))
+        kc = np.zeros(kq)
+        sidx = np.full((kq, ns), size - 2, dtype=np.intp)  # unused slots read the 0
+        one = size - 1
+        for r in range(kq):
+            a, b, w, cx, cy, m00, m01, m11, c0, e, d1, sg = q[r]
+            M = np.array([[m00, m01], [m01, m11]])
+            c = np.array([cx, cy])
+            D = np.zeros((2, ns))
+            D[:, :2] = np.eye(2)
+            sidx[r, :2] = (2 * int(a), 2 * int(a) + 1)
+            if w != 0:
+                D[:, 2:] = -w * np.eye(2)
+                sidx[r, 2:] = (2 * int(b), 2 * int(b) + 1)
+            e0 = np.zeros(ns)
+            e0[0] = 1.0
+            if self.metric:  # q = d^T M' d: no sign, scale or connectivity term
+                sg, e, d1 = -1.0, 0.0, 0.0  # (the value form has -s d^T M d)
+                cst = 0.0
+            else:
+                cst = c0
+            Qr = sg * (e * np.outer(e0, e0) - D.T @ M @ D)
+            br = sg * (2.0 * e * d1 * e0 + 2.0 * D.T @ M @ c)
+            kc[r] = sg * (cst + e * d1 * d1 - c @ M @ c)
+            for t in range(ns):
+                for v in range(ns):
+                    L[r, t, sidx[r, v]] += 2.0 * Qr[t, v]
+                L[r, t, one] += br[t]
+            bz[r] = br
+        return (L.reshape(kq * ns, size), bz.reshape(-1), sidx.reshape(-1), kc,
+                np.full(ns, 0.5), ns)
+
+    def _dense_form(self, size: int) -> tuple | None:
+        try:
+            return self._dense[size]
+        except KeyError:
+            d = self._dense[size] = self._compile_dense(size) if self.kq else None
+            return d
+
+    def _dense_eval(self, dense: tuple, Pz: np.ndarray):
+        """``(polynomial values (kq,), gradient entries (kq * ns,))`` at ``Pz``."""
+        L, bz, sidx, kc, half, ns = dense
+        g = L @ Pz
+        t = g + bz
+        t *= Pz.take(sidx)
+        hq = t.reshape(-1, ns) @ half
+        hq += kc
+        return hq, g
 
     # -- evaluation -------------------------------------------------------------------
     @staticmethod
     def padded(P: np.ndarray) -> np.ndarray:
-        """``(P.ravel(), 0)``: the flat points (2N + 1,) that :meth:`fill` takes."""
-        Pz = np.empty(P.size + 1)
-        Pz[:-1] = P.reshape(-1)
-        Pz[-1] = 0.0
+        """``(P.ravel(), 0, 1)``: the flat points (2N + 2,) that :meth:`fill` takes."""
+        Pz = np.empty(P.size + 2)
+        Pz[:-2] = P.reshape(-1)
+        Pz[-2] = 0.0
+        Pz[-1] = 1.0
         return Pz
 
     def _quad(self, Pz: np.ndarray):
@@ -165,15 +244,26 @@ class RowSet:
             return h, Md, xe
         return h, Md, None
 
+    def _qvalues(self, Pz: np.ndarray) -> np.ndarray:
+        dense = self._dense_form(len(Pz))
+        if dense is None:
+            return self._quad(Pz)[0]
+        hq = self._dense_eval(dense, Pz)[0]
+        if self.metric:
+            np.maximum(hq, 0.0, out=hq)
+            np.sqrt(hq, out=hq)
+            return self.sc0 - self.sc0 * hq
+        return hq
+
     def values(self, P: np.ndarray) -> np.ndarray:
         """``h`` (or the metric) of every row (k,) at the points ``P`` (N, 2)."""
         if self.pure:
-            return self._quad(self.padded(P))[0]
+            return self._qvalues(self.padded(P))
         out = np.empty(self.k)
         if self.kq:
-            out[self.qrow] = self._quad(self.padded(P))[0]
+            out[self.qrow] = self._qvalues(self.padded(P))
         for bar, r0, k in self.generic:
-            out[r0 : r0 + k] = bar.metric(P)[0] if self.metric else bar.value(P)
+            out[r0 : r0 + k] = bar.metric_value(P) if self.metric else bar.value(P)
         return out
 
     def placement(self, m: int, row0: int, dummy: int) -> np.ndarray:
@@ -206,7 +296,25 @@ class RowSet:
         """
         m = G.shape[1]
         out = None if self.pure else np.empty(self.k)
-        if self.kq:
+        dense = self._dense_form(len(Pz)) if self.kq else None
+        if dense is not None:
+            h, g = self._dense_eval(dense, Pz)
+            idx = self.placement(m, row0, Gflat.size - 1)
+            if self.metric:  # grad = -s scale (grad q) / (2 sqrt(q)), 0 at the centre
+                r = np.sqrt(np.maximum(h, 0.0))
+                f = (-0.5 * sign) * self.sc0 / np.maximum(r, 1e-300)
+                f[r <= 1e-12] = 0.0
+                Gflat[idx] = (g.reshape(-1, dense[5]) * f[:, None]).reshape(-1)
+                h = self.sc0 - self.sc0 * r
+            elif sign == 1.0:
+                Gflat[idx] = g
+            else:
+                Gflat[idx] = g * sign
+            if out is None:
+                out = h
+            else:
+                out[self.qrow] = h
+        elif self.kq:
             h, Md, aux = self._quad(Pz)
             if self.metric:  # grad = -s scale M' d / sqrt(d^T M' d), 0 at the centre
                 f = sign * self.metric_coef / np.maximum(aux, 1e-300)
@@ -226,7 +334,7 @@ class RowSet:
             else:
                 out[self.qrow] = h
         if self.generic:
-            P = Pz[:-1].reshape(-1, 2)
+            P = Pz[:-2].reshape(-1, 2)
             for bar, r0, k in self.generic:
                 v, J = bar.metric(P) if self.metric else bar.evaluate(P)
                 G[row0 + r0 : row0 + r0 + k] = sign * J.reshape(k, m)

@@ -29,7 +29,7 @@ import numpy as np
 from shields.barriers import Barrier
 from shields.cbf import _check_gamma_rho as check_gamma_rho
 from shields.cbf import class_k, discrete_margin
-from shields.dynamics import Dynamics, SingleIntegrator, Unicycle
+from shields.dynamics import SMALL_TEAM, Dynamics, SingleIntegrator, Unicycle
 from shields.fast import RowSet
 from shields.qp import QPResult, QPSolver, lower_rungs, make_solver
 
@@ -99,11 +99,12 @@ class ShieldResult:
 
     def info(self) -> dict:
         """The ``info["shield"]`` dict (floats and bools only; JSON-able)."""
+        relaxed = self.qp.rung == "relaxed"  # slacks are zero on the other rungs
         return {
             "intervened": bool(self.intervened),
             "correction_norm": float(self.correction),
-            "slack": float(self.qp.max_slack),
-            "slacks": self._slacks(),
+            "slack": float(self.qp.max_slack) if relaxed else 0.0,
+            "slacks": self._slacks() if relaxed else {},
             "fallback": bool(self.fallback),
             "rung": self.qp.rung,
             "hard_infeasible": bool(self.qp.hard_infeasible),
@@ -170,6 +171,7 @@ class CBFQP:
         self.intervention_tol = intervention_tol
         self.tighten = float(tighten)
         self._cache: dict[tuple, _Problem] = {}
+        self._last: tuple | None = None  # (x, safety, P, problem) of the last project
         if self.arena is not None:
             a = self.arena
             self._arena_lo_hi = (np.array([a[0], a[2]]), np.array([a[1], a[3]]))
@@ -181,10 +183,12 @@ class CBFQP:
         u_nom: np.ndarray | None,
         safety: Sequence[SafetyTerm],
         goal: GoalSpec | None = None,
+        points: np.ndarray | None = None,
     ) -> ShieldResult:
         """The input closest to ``u_nom`` (N, 2) that keeps every ZCBF row (and reaches
         the goal, if given). ``u_nom = None`` means zero (Algorithm 2's min-norm QP).
         A non-finite ``u_nom`` is replaced by zero and reported as a fallback.
+        ``points``: ``dynamics.point(x)`` if the caller already has it (N, 2).
         """
         t0 = time.perf_counter()
         n = x.shape[0]
@@ -199,17 +203,17 @@ class CBFQP:
                 message = "non-finite u_nom replaced by braking (u_nom = 0)"
                 u_ref = np.zeros(2 * n)
         prob = self._problem(x, safety, goal)
-        lb, ub = prob.fill(x, self.dynamics.point(x))
-        lb, ub = lb.copy(), ub.copy()  # the result must not alias the problem's buffers
+        P = self.dynamics.point(x) if points is None else points
+        lb, ub = prob.fill(x, P)
+        self._last = (x, safety, P, prob)  # would_violate reuses P and h at x
         t1 = time.perf_counter()
         res = prob.solve(self.solver, u_ref, lb, ub, self.relax)
-        u = res.u.reshape(n, 2)
         d = res.u - u_ref
         corr = math.sqrt(float(d @ d))
         if bad:
             corr = math.sqrt(float(res.u @ res.u))
         return ShieldResult(
-            u=u,
+            u=res.u.reshape(n, 2),
             u_nom=u_ref.reshape(n, 2),
             qp=res,
             correction=corr,
@@ -232,17 +236,26 @@ class CBFQP:
             return True
         dyn = self.dynamics
         u = dyn.saturate(x, u)
-        P0 = dyn.point(x)
+        last = self._last
+        reuse = last is not None and last[0] is x and last[1] is safety
+        P0 = last[2] if reuse else dyn.point(x)
         if type(dyn) in _POINT_EXACT:  # p' = p + u dt exactly (shields.dynamics docstring)
             P1 = P0 + u * self.dt
         else:
             P1 = dyn.point(dyn.step(x, u, self.dt))
         if safety:
-            rows = self._problem(x, safety, None).srows
-            if ((rows.values(P0) >= 0) & (rows.values(P1) < 0)).any():
+            prob = last[3] if reuse else self._problem(x, safety, None)
+            h0 = prob.h0 if reuse else prob.srows.values(P0)  # h at x (from the fill)
+            if (prob.srows.values(P1)[h0 >= 0] < 0).any():
                 return True
         if self.arena is not None:
             lo, hi = self._arena_lo_hi
+            if len(P0) <= SMALL_TEAM:  # a wall crossed this step (scalar, small teams)
+                x0, x1, y0, y1 = self.arena
+                for (a, b), (c, d) in zip(P0.tolist(), P1.tolist(), strict=True):
+                    if ((a >= x0 > c) or (a <= x1 < c) or (b >= y0 > d) or (b <= y1 < d)):
+                        return True
+                return False
             if ((P0 >= lo) & (P1 < lo)).any() or ((P0 <= hi) & (P1 > hi)).any():
                 return True
         return False
@@ -353,6 +366,9 @@ class _Problem:
         ke = A.shape[1] - 4
         self.kl = n * ke
         self.ks = ks
+        self.h0 = np.zeros(ks)  # h of the safety rows at the last fill
+        self._zero_slack = np.zeros(ks)
+        self._zero_slack.flags.writeable = False  # shared by every hard-rung result
         self.K = K = self.kg + self.kl + ks
         rows_all = K + 2 * m
         self.buf = np.zeros(rows_all * m + 1)  # + one scratch entry for unused placements
@@ -378,6 +394,7 @@ class _Problem:
             self._sc = np.empty((n, 2))
             self._om_cols = np.array([0, 1, 0, 1])
             self._om_tmp = np.empty((n, 4))
+            self.om_idx_flat = self.om_idx.reshape(-1)
         self.P_qp = 2.0 * np.eye(m)
         if qp.arena is not None:
             xmin, xmax, ymin, ymax = qp.arena
@@ -398,12 +415,19 @@ class _Problem:
         if self.grows is not None:
             self._goal(Pz)
         if self.uni:  # the |omega| rows of Unicycle.limit_rows, written in place
-            th = x[:, 2]
-            sc = self._sc
-            np.sin(th, out=sc[:, 0])
-            np.cos(th, out=sc[:, 1])
-            np.multiply(sc[:, self._om_cols], self.om_sign, out=self._om_tmp)
-            self.buf[self.om_idx] = self._om_tmp
+            if self.n <= SMALL_TEAM:
+                om = []
+                for th in x[:, 2].tolist():
+                    sn, cs = math.sin(th), math.cos(th)
+                    om += (-sn, cs, sn, -cs)
+                self.buf[self.om_idx_flat] = om
+            else:
+                th = x[:, 2]
+                sc = self._sc
+                np.sin(th, out=sc[:, 0])
+                np.cos(th, out=sc[:, 1])
+                np.multiply(sc[:, self._om_cols], self.om_sign, out=self._om_tmp)
+                self.buf[self.om_idx] = self._om_tmp
         elif not self.const_limits:
             self._set_limits(*qp.dynamics.limit_rows(x))
         hi, lo = self.box_hi, self.box_lo
@@ -424,12 +448,12 @@ class _Problem:
         np.negative(lo.reshape(-1), out=hx[K + m :])
         if self.ks:
             k0 = self.kg + self.kl
-            hs = self.srows.fill(Pz, self.G, self.buf, k0, -1.0)
+            hs = self.h0 = self.srows.fill(Pz, self.G, self.buf, k0, -1.0)
             if self.linear:
-                hs *= qp.alpha
+                np.multiply(hs, qp.alpha, out=hx[k0:K])
             else:
-                hs = class_k(hs, qp.alpha, qp.alpha_kind)
-            np.subtract(hs, self.margin, out=hx[k0:K])
+                hx[k0:K] = class_k(hs, qp.alpha, qp.alpha_kind)
+            hx[k0:K] -= self.margin
         return lo.reshape(-1), hi.reshape(-1)
 
     def _goal(self, Pz: np.ndarray) -> None:
@@ -463,9 +487,9 @@ class _Problem:
         Gx, hx, K = self.Gx, self.hx, self.K
         r = Gx @ u_ref
         r -= hx
-        feas = r <= 0.0
-        if feas.all():  # u_ref is feasible: it is the minimiser
+        if r.max() <= 0.0:  # u_ref is feasible: it is the minimiser
             return self._result(u_ref.copy(), t0, "skip", 0.0)
+        feas = r <= 0.0  # (a NaN row is infeasible)
         cand = None
         nv = len(r) - int(np.count_nonzero(feas))
         if nv == 1:  # one row (or bound) violated: the half-space projection
@@ -496,7 +520,7 @@ class _Problem:
 
     def _result(self, u, t0, path: str, res: float) -> QPResult:
         return QPResult(
-            u, "hard", np.zeros(self.ks), self.names, False, time.perf_counter() - t0,
+            u, "hard", self._zero_slack, self.names, False, time.perf_counter() - t0,
             residual=res, extra={"path": path},
         )
 

@@ -10,6 +10,8 @@ object (``cbf_envs`` envs do):
 * ``shield_state()`` -- the joint state (N, d);
 * ``shield_terms()`` -- the ZCBF terms in force (list of :class:`SafetyTerm`);
 * ``shield_goal()`` -- the current goal rows (only with ``include_reach=True``);
+* ``shield_points()`` -- optional: the labelled points of ``shield_state()``, if the
+  env has them at hand (saves recomputing them);
 * ``velocity_from_action(a)`` / ``action_from_velocity(u)`` -- the action mapping.
 
 ``info["shield"]`` holds ``intervened``, ``correction_norm`` (m/s), ``slack`` (largest
@@ -51,6 +53,7 @@ class _Core:
         if correction_penalty < 0:
             raise ValueError(f"correction_penalty must be >= 0, got {correction_penalty!r}")
         self.base = base
+        self._points = getattr(base, "shield_points", None)  # optional: cached points
         self.include_reach = bool(include_reach)
         self.correction_penalty = float(correction_penalty)
 
@@ -60,7 +63,8 @@ class _Core:
         terms = b.shield_terms()
         u_nom = b.velocity_from_action(action)
         goal = b.shield_goal() if self.include_reach else None
-        res = b.shield_qp.project(x, u_nom, terms, goal)
+        pts = self._points() if self._points is not None else None
+        res = b.shield_qp.project(x, u_nom, terms, goal, points=pts)
         if res.qp.extra.get("path") == "skip" and not res.fallback:
             # u_nom met every ZCBF row with its discrete-time margin, so
             # h(x') >= (1 - alpha dt) h(x) >= 0 wherever h(x) >= 0: no safe set is left.

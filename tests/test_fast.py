@@ -72,7 +72,14 @@ def test_fast_path_matches_reference_solver_on_random_instances(kind, n):
     assert "solver" in paths or "closed_form" in paths
 
 
-def test_rowset_matches_barrier_evaluate_and_metric():
+@pytest.mark.parametrize("dense", [True, False])
+def test_rowset_matches_barrier_evaluate_and_metric(dense, monkeypatch):
+    """Both row paths (the dense compiled form and the elementwise one, which large
+    teams take) agree with each barrier's own evaluate / metric."""
+    import shields.fast
+
+    if not dense:
+        monkeypatch.setattr(shields.fast, "DENSE_MAX", 0)
     rng = np.random.default_rng(3)
     P = rng.uniform(-1, 1, size=(4, 2))
     bars: list[Barrier] = [
@@ -102,6 +109,8 @@ def test_rowset_matches_barrier_evaluate_and_metric():
     np.testing.assert_allclose(v, [b.metric(P)[0][0] for b in goal], atol=1e-12)
     np.testing.assert_allclose(
         Jm, np.vstack([b.metric(P)[1].reshape(1, m) for b in goal]), atol=1e-12)
+    np.testing.assert_allclose(mrows.values(P), v, atol=1e-12)
+    assert (rows._dense_form(len(RowSet.padded(P))) is not None) == dense
 
 
 def test_feasible_u_nom_is_returned_without_a_solve():
