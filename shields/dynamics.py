@@ -309,7 +309,8 @@ class Unicycle(Dynamics):
         """
         l = self.projection_distance
         k = -dt / l
-        cos, sin, atan2, atan, tan, exp = math.cos, math.sin, math.atan2, math.atan, math.tan, math.exp
+        cos, sin, atan2 = math.cos, math.sin, math.atan2
+        atan, tan, exp = math.atan, math.tan, math.exp
         pi, two_pi = _PI, _TWO_PI
         rows, pts = [], []
         for (bx, by, th), (ux, uy) in zip(x.tolist(), u.tolist(), strict=True):
