@@ -361,16 +361,24 @@ def _reference(name: str, inst_env, inst, out: dict) -> None:
     from shields.qp import residual
 
     qp = inst_env.shield_qp
-    tr, ts, viol, dist = [], [], 0.0, 0.0
+    # Each method in its own loop over the same instances (interleaving them would
+    # time each one with caches flushed by the other).
+    tr, ref_u = [], []
     for x, u_nom, terms in inst:
         u, sec = robotarium_reference(qp, x, u_nom, terms)
         tr.append(sec)
+        ref_u.append(u)
+    ts, our_u = [], []
+    for x, u_nom, terms in inst:
         t0 = time.perf_counter()
         res = qp.project(x, u_nom, terms)
         ts.append(time.perf_counter() - t0)
+        our_u.append(res.u.reshape(-1))
+    viol, dist = 0.0, 0.0
+    for (x, _u_nom, terms), u, v in zip(inst, ref_u, our_u, strict=True):
         lb, ub, Gh, hh, Gs, hs, _w, _n = qp._build(x, terms, None)
         viol = max(viol, residual(np.vstack([Gh, Gs]), np.concatenate([hh, hs]), lb, ub, u))
-        dist = max(dist, float(np.linalg.norm(u - res.u.reshape(-1))))
+        dist = max(dist, float(np.linalg.norm(u - v)))
     _stats(f"reference.{name}.robotarium_cvxopt_us", tr, out)
     _stats(f"reference.{name}.shield_us", ts, out)
     out[f"reference.{name}.max_violation"] = viol

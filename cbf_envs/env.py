@@ -149,6 +149,8 @@ class LassoEnv(gym.Env):
     def shield_state(self) -> np.ndarray:
         return self.sim.x
 
+    velocity_is_saturated = True  # velocity_from_action scales into the input limits
+
     def shield_points(self) -> np.ndarray:
         """The labelled points of :meth:`shield_state` (optional part of the protocol)."""
         return self.sim.points()

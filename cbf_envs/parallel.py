@@ -254,6 +254,11 @@ class LassoParallelEnv(ParallelEnv):
     def shield_goal(self) -> GoalSpec:
         return self._env.shield_goal()
 
+    def shield_points(self) -> np.ndarray:
+        return self._env.shield_points()
+
+    velocity_is_saturated = True  # LassoEnv.velocity_from_action scales into the limits
+
     def velocity_from_action(self, action: np.ndarray) -> np.ndarray:
         """Point velocities (N, 2), m/s, for a joint action (2N,) (see ``LassoEnv``)."""
         return self._env.velocity_from_action(action)

@@ -84,7 +84,7 @@ class Simulation:
         ``agents.LassoQPController`` is the policy around it.
         """
         task = self.task
-        return self.qp.project(self._x, None, task.safety_terms(), task.goal())
+        return self.qp.project(self._x, None, task.safety_terms(), task.goal(), points=self._P)
 
     def points(self) -> np.ndarray:
         """Labelled points (N, 2), m (cached and read-only)."""

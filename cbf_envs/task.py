@@ -89,7 +89,6 @@ class Task:
         # a literal is +-1 times its proposition, in h and in the metric alike.
         self._sigma_names = [tuple(str(lit) for lit in sorted(o.sigma)) for o in self.objectives]
         pbars = [self._prop_bar[p] for p in self.props]
-        self._world_metric = RowSet(pbars, metric=True)
         self._world_h = RowSet(pbars + ([col] if col is not None else []))
         pidx = {p: k for k, p in enumerate(self.props)}
 
@@ -149,7 +148,9 @@ class Task:
         """
         if P is self._wP:
             return self._w
-        w = self._w = (self._world_metric.values(P), self._world_h.values(P))
+        rows = self._world_h
+        h = rows.values(P)
+        w = self._w = (rows.metric_from(P, h, self._n_props), h)
         self._wP = P
         return w
 
@@ -176,17 +177,17 @@ class Task:
         return self.world(P)[0][idx] * sign
 
     def potential(self, P: np.ndarray, index: int | None = None) -> float:
-        d = self.goal_distances(P, index)
-        return float(np.minimum(d, 0.0).sum()) if len(d) else 0.0
+        return float(sum(v for v in self.goal_distances(P, index).tolist() if v < 0.0))
 
     def cost(self, P: np.ndarray, index: int | None = None) -> tuple[float, tuple[str, ...]]:
         i = self.index if index is None else index
         idx, sign = self._sigma_sel[i]
         if not len(idx):
             return 0.0, ()
-        low = np.flatnonzero(self.world(P)[1][idx] * sign < -VIOLATION_TOL)
-        if not len(low):
+        v = self.world(P)[1][idx] * sign
+        if v.min() >= -VIOLATION_TOL:
             return 0.0, ()
+        low = np.flatnonzero(v < -VIOLATION_TOL)
         names = self._sigma_names[i]
         bad = tuple(names[j] for j in low)
         return float(len(bad)), bad
@@ -200,9 +201,10 @@ class Task:
         o = self.objective
         switched = cycle = prefix = False
         reached = None
-        d = self.goal_distances(P)  # same sign as h (see shields.barriers: metric)
-        phi = float(np.minimum(d, 0.0).sum()) if len(d) else 0.0
-        holds = bool(o.gamma) and bool((d >= 0).all())
+        # goal distances: same sign as h (see shields.barriers: metric); a few numbers
+        d = self.goal_distances(P).tolist()
+        phi = float(sum(v for v in d if v < 0.0))
+        holds = bool(d) and min(d) >= 0
         if not holds:
             self._armed = True
         if holds and self._armed:

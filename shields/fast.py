@@ -105,6 +105,8 @@ class RowSet:
         quad: list[tuple] = []
         qrow: list[int] = []
         self.generic: list[tuple[Barrier, int, int]] = []
+        # value mode: rows whose metric follows from h (metric_from): (row, s/c0, s*scale)
+        derive: list[tuple[int, float, float]] = []
         row = 0
         for b in self.barriers:
             spec = _quad_rows(b, self.metric)
@@ -113,8 +115,16 @@ class RowSet:
             else:
                 quad.extend(spec)
                 qrow.extend(range(row, row + b.k))
+                mspec = None if self.metric else _quad_rows(b, True)
+                if mspec is not None and len(mspec) == 1 == len(spec):
+                    v, mm = spec[0], mspec[0]
+                    # disc / ellipse: M' c0 = M, so q' = d^T M' d = 1 - s h / c0
+                    if np.allclose(np.array(mm[5:8]) * v[8], v[5:8], rtol=1e-12, atol=0):
+                        derive.append((row, v[11] / v[8], mm[11] * mm[8]))
             names.extend(b.names)
             row += b.k
+        self._derive = derive
+        self._mplan: dict[int, tuple] = {}
         self.k = row
         self.names = tuple(names)
         self.pure = not self.generic  # every row on the vectorised path
@@ -254,6 +264,43 @@ class RowSet:
             np.sqrt(hq, out=hq)
             return self.sc0 - self.sc0 * hq
         return hq
+
+    def metric_from(self, P: np.ndarray, h: np.ndarray, k: int | None = None) -> np.ndarray:
+        """The metric (:meth:`Barrier.metric` values) of rows ``:k`` (default all) of a
+        value-mode set, given their ``h`` at ``P`` (from :meth:`values`).
+
+        Disc and ellipse rows need no second evaluation: ``d^T M' d = 1 - s h / c0``
+        (``M' = M / c0``), so their metric is ``s scale (1 - sqrt(1 - s h / c0))``;
+        other rows use their own :meth:`Barrier.metric_value`.
+        """
+        k = self.k if k is None else k
+        plan = self._mplan.get(k)
+        if plan is None:
+            der = [r for r in self._derive if r[0] < k]
+            idx = np.array([r[0] for r in der], dtype=np.intp)
+            done = set(idx.tolist())
+            row, gen = 0, []
+            for b in self.barriers:
+                if row < k and row not in done:
+                    gen.append((b, row, min(b.k, k - row)))
+                row += b.k
+            plan = self._mplan[k] = (
+                idx, np.array([r[1] for r in der]), np.array([r[2] for r in der]), gen,
+                len(idx) == k and bool(np.all(idx == np.arange(k))),
+            )
+        idx, inv, sc, gen, whole = plan
+        q = h[:k] if whole else h[idx]
+        q = 1.0 - q * inv
+        np.maximum(q, 0.0, out=q)
+        np.sqrt(q, out=q)
+        m = sc - sc * q
+        if whole:
+            return m
+        out = np.empty(k)
+        out[idx] = m
+        for b, r0, kk in gen:
+            out[r0 : r0 + kk] = b.metric_value(P)[:kk]
+        return out
 
     def values(self, P: np.ndarray) -> np.ndarray:
         """``h`` (or the metric) of every row (k,) at the points ``P`` (N, 2)."""

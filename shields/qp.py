@@ -114,8 +114,12 @@ class QPSolver:
             f"(see shields.available_solvers())"
         )
 
-    def solve(self, P_qp, q_qp, G_qp, h_qp, lb, ub) -> np.ndarray | None:
-        """Solve; return the minimiser, or ``None`` if infeasible / failed / inexact."""
+    def solve(self, P_qp, q_qp, G_qp, h_qp, lb, ub, check: bool = True) -> np.ndarray | None:
+        """Solve; return the minimiser, or ``None`` if infeasible / failed / inexact.
+
+        ``check=False`` skips the residual test (the caller runs it on its own stacked
+        rows); a non-finite point is still refused.
+        """
         self.last_error = ""
         try:
             u = self._impl(P_qp, q_qp, G_qp, h_qp, lb, ub)
@@ -125,6 +129,8 @@ class QPSolver:
         if u is None or not np.isfinite(u).all():
             self.last_error = self.last_error or "no solution"
             return None
+        if not check:
+            return u
         tol = self.tol * max(1.0, float(np.abs(h_qp).max(initial=1.0)))
         parts = [] if G_qp is None or not len(h_qp) else [G_qp @ u - h_qp]
         if lb is not None:

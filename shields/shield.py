@@ -224,18 +224,20 @@ class CBFQP:
         )
 
     def would_violate(
-        self, x: np.ndarray, u: np.ndarray, safety: Sequence[SafetyTerm]
+        self, x: np.ndarray, u: np.ndarray, safety: Sequence[SafetyTerm], saturated: bool = False
     ) -> bool:
         """Whether applying ``u`` (N, 2) for one period would leave a currently safe set.
 
         The pre-filter cost of ``info["shield"]``: rows with ``h >= 0`` now and
-        ``h < 0`` after the step; arena walls included.
+        ``h < 0`` after the step; arena walls included. ``u`` is first scaled into the
+        input limits, as the env applies it (``saturated=True``: it already is).
         """
         u = np.asarray(u, dtype=float)
         if not np.isfinite(u).all():
             return True
         dyn = self.dynamics
-        u = dyn.saturate(x, u)
+        if not saturated:
+            u = dyn.saturate(x, u)
         last = self._last
         reuse = last is not None and last[0] is x and last[1] is safety
         P0 = last[2] if reuse else dyn.point(x)
@@ -245,9 +247,11 @@ class CBFQP:
             P1 = dyn.point(dyn.step(x, u, self.dt))
         if safety:
             prob = last[3] if reuse else self._problem(x, safety, None)
-            h0 = prob.h0 if reuse else prob.srows.values(P0)  # h at x (from the fill)
-            if (prob.srows.values(P1)[h0 >= 0] < 0).any():
-                return True
+            h1 = prob.srows.values(P1)
+            if h1.min() < 0:
+                h0 = prob.h0 if reuse else prob.srows.values(P0)  # h at x (from the fill)
+                if (h1[h0 >= 0] < 0).any():
+                    return True
         if self.arena is not None:
             lo, hi = self._arena_lo_hi
             if len(P0) <= SMALL_TEAM:  # a wall crossed this step (scalar, small teams)
@@ -443,9 +447,10 @@ class _Problem:
                 lo = np.maximum(lo, -class_k(P - np.array([xmin, ymin]), *ka))
             # Outside the arena the wall bound may cross the speed bound: brake inwards.
             lo = np.minimum(lo, hi)
+        lo, hi = lo.reshape(-1), hi.reshape(-1)
         hx = self.hx
-        hx[K : K + m] = hi.reshape(-1)
-        np.negative(lo.reshape(-1), out=hx[K + m :])
+        hx[K : K + m] = hi
+        np.negative(lo, out=hx[K + m :])
         if self.ks:
             k0 = self.kg + self.kl
             hs = self.h0 = self.srows.fill(Pz, self.G, self.buf, k0, -1.0)
@@ -454,7 +459,7 @@ class _Problem:
             else:
                 hx[k0:K] = class_k(hs, qp.alpha, qp.alpha_kind)
             hx[k0:K] -= self.margin
-        return lo.reshape(-1), hi.reshape(-1)
+        return lo, hi
 
     def _goal(self, Pz: np.ndarray) -> None:
         """FCBF goal rows: Theorem 1 (eqs. (10)-(11)) or individual (eq. (9))."""
@@ -508,9 +513,15 @@ class _Problem:
                 # The feasible set lies in the half-space (box): its projection, when
                 # feasible, is the projection onto the feasible set.
                 return self._result(cand, t0, "closed_form", max(res, 0.0))
-        u = solver.solve(self.P_qp, -2.0 * u_ref, self.G, self.h, lb, ub)
-        if u is not None:
-            return self._result(u, t0, "solver", solver.last_residual)
+        u = solver.solve(self.P_qp, -2.0 * u_ref, self.G, self.h, lb, ub, check=False)
+        if u is not None:  # QPSolver.solve's acceptance test, on the stacked rows
+            rc = Gx @ u
+            rc -= hx
+            res = float(rc.max())
+            if res <= solver.tol * max(1.0, float(np.abs(self.h).max(initial=1.0))):
+                solver.last_residual = res
+                return self._result(u, t0, "solver", max(res, 0.0))
+            solver.last_error = f"solution violates its rows by {res:.2e}"
         kh = self.kg + self.kl
         G, h = self.G, self.h
         return lower_rungs(

@@ -11,7 +11,8 @@ object (``cbf_envs`` envs do):
 * ``shield_terms()`` -- the ZCBF terms in force (list of :class:`SafetyTerm`);
 * ``shield_goal()`` -- the current goal rows (only with ``include_reach=True``);
 * ``shield_points()`` -- optional: the labelled points of ``shield_state()``, if the
-  env has them at hand (saves recomputing them);
+  env has them at hand (saves recomputing them); ``velocity_is_saturated`` --
+  optional, True if ``velocity_from_action`` already scales into the input limits;
 * ``velocity_from_action(a)`` / ``action_from_velocity(u)`` -- the action mapping.
 
 ``info["shield"]`` holds ``intervened``, ``correction_norm`` (m/s), ``slack`` (largest
@@ -54,6 +55,8 @@ class _Core:
             raise ValueError(f"correction_penalty must be >= 0, got {correction_penalty!r}")
         self.base = base
         self._points = getattr(base, "shield_points", None)  # optional: cached points
+        # cbf_envs envs map actions into the input limits in velocity_from_action
+        self._saturated = bool(getattr(base, "velocity_is_saturated", False))
         self.include_reach = bool(include_reach)
         self.correction_penalty = float(correction_penalty)
 
@@ -70,7 +73,8 @@ class _Core:
             # h(x') >= (1 - alpha dt) h(x) >= 0 wherever h(x) >= 0: no safe set is left.
             pre = False
         else:
-            pre = b.shield_qp.would_violate(x, u_nom, terms)
+            # velocity_from_action has scaled u_nom into the input limits already
+            pre = b.shield_qp.would_violate(x, u_nom, terms, saturated=self._saturated)
         info = res.info()
         info["pre_filter_cost"] = bool(pre)
         return b.action_from_velocity(res.u), info

@@ -240,14 +240,47 @@ def test_changed_term_recompiles_the_problem():
 
 
 def test_would_violate_matches_the_step():
+    """Fresh, and reusing the h of a projection just made at the same state."""
     rng = np.random.default_rng(5)
-    for _ in range(30):
+    seen = set()
+    for _ in range(60):
         dyn, x, terms = random_world(rng, 3, "uni")
         qp = CBFQP(dyn, 0.033, arena=[-1.0, 1.0, -1.0, 1.0])
         u = rng.normal(scale=0.5, size=(3, 2))
+        if rng.random() < 0.5:  # robot 0 at 3 mm from the right wall
+            P = dyn.point(x)
+            P[0, 0] = 0.997
+            x = dyn.state_from_point(P, x[:, 2])
+        us = dyn.saturate(x, u)
         P0 = dyn.point(x)
-        P1 = dyn.point(dyn.step(x, dyn.saturate(x, u), 0.033))
-        want = any(
+        P1 = dyn.point(dyn.step(x, us, 0.033))
+        want = bool(any(
             np.any((t.barrier.value(P0) >= 0) & (t.barrier.value(P1) < 0)) for t in terms
-        ) or np.any((np.abs(P0) <= 1.0) & (np.abs(P1) > 1.0))
-        assert qp.would_violate(x, u, terms) == bool(want)
+        ) or np.any((np.abs(P0) <= 1.0) & (np.abs(P1) > 1.0)))
+        assert qp.would_violate(x, u, terms) == want
+        qp.project(x, us, terms)
+        assert qp.would_violate(x, us, terms, saturated=True) == want
+        seen.add(want)
+    assert seen == {True, False}
+
+
+def test_metric_from_values_matches_the_metric_of_every_row():
+    """RowSet.metric_from derives disc / ellipse metrics from h and evaluates the rest
+    (connectivity, half-planes) itself; it equals each barrier's metric."""
+    rng = np.random.default_rng(11)
+    bars: list[Barrier] = [
+        Disc(0, [0.1, 0.2], 0.3), Ellipse(1, [0.0, -0.1], [0.4, 0.2], 0.7),
+        Disc(2, [0.5, 0.5], 0.2).negated(), Ellipse(3, [0.2, 0.0], [0.3, 0.1], 2.0).negated(),
+        Connectivity(0, 2, 0.3, 0.05), Halfplane(1, [1.0, 2.0], 0.3),
+        Connectivity(1, 3, -0.2, 0.1).negated(), Disc(3, [-0.4, 0.1], 0.5),
+    ]
+    rows = RowSet(bars + [PairDistance.all_pairs(4, 0.2)])
+    k = sum(b.k for b in bars)
+    for _ in range(50):
+        P = rng.uniform(-1, 1, size=(4, 2))
+        m = rows.metric_from(P, rows.values(P), k)
+        np.testing.assert_allclose(m, [b.metric(P)[0][0] for b in bars], atol=1e-9)
+    discs = RowSet(bars[:4])  # every row derived from h: no second evaluation
+    P = rng.uniform(-1, 1, size=(4, 2))
+    np.testing.assert_allclose(discs.metric_from(P, discs.values(P)),
+                               RowSet(bars[:4], metric=True).values(P), atol=1e-12)
