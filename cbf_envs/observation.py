@@ -30,6 +30,7 @@ import math
 import numpy as np
 
 from cbf_envs.task import Task
+from shields.dynamics import SMALL_TEAM
 
 __all__ = ["ObservationBuilder"]
 
@@ -80,6 +81,45 @@ class ObservationBuilder:
         self._nr = self.n * len(self.regions)
         lo, hi = self.bounds()
         self._lo, self._hi = lo, hi
+        self._compile()
+
+    def _compile(self) -> None:
+        """Index plans for :meth:`encode`: a template per objective (static entries),
+        the affine entries (positions, region offsets ``c - p``) as one matrix product
+        of the flat points, and the slots of the metrics and headings.
+        """
+        n, R, s = self.n, len(self.regions), self.s
+        lay = self._layout
+        rob0, reg0 = lay["robots"].start, lay["regions"].start
+        rows, cols, vals, const, idx = [], [], [], [], []
+        for i in range(n):
+            for c in range(2):  # p_i
+                rows.append(len(idx))
+                cols.append(2 * i + c)
+                vals.append(1.0)
+                const.append(0.0)
+                idx.append(rob0 + s * i + c)
+            for g in range(R):  # c_g - p_i
+                for c in range(2):
+                    rows.append(len(idx))
+                    cols.append(2 * i + c)
+                    vals.append(-1.0)
+                    const.append(float(self.region_xy[g, c]))
+                    idx.append(reg0 + 3 * (i * R + g) + c)
+        A = np.zeros((len(idx), 2 * n))
+        A[rows, cols] = vals
+        self._aff_A, self._aff_c = A, np.array(const)
+        self._aff_idx = np.array(idx, dtype=np.intp)
+        met = [reg0 + 3 * k + 2 for k in range(n * R)]  # robot.region metrics
+        met += list(range(lay["named"].start, lay["named"].stop))
+        self._met_idx = np.array(met, dtype=np.intp)
+        self._cs_idx = np.array([rob0 + s * i + 2 + c for i in range(n) for c in range(2)]
+                                if self.unicycle else [], dtype=np.intp)
+        self._templates = []
+        for st in self._static:
+            o = np.zeros(self.size, dtype=np.float32)
+            o[self._static_slice] = st
+            self._templates.append(o)
 
     def _objective_flags(self, i: int) -> np.ndarray:
         o = self.task.objectives[i]
@@ -146,22 +186,20 @@ class ObservationBuilder:
         clipped to :meth:`bounds` (a new float32 array; written block by block).
         """
         t = self.task
-        lay = self._layout
-        o = np.empty(self.size, dtype=np.float32)
-        n, nr = self.n, self._nr
-        rob = o[lay["robots"]].reshape(n, self.s)
-        rob[:, :2] = P
+        o = self._templates[t.index].copy()
+        aff = self._aff_A @ P.reshape(-1)
+        aff += self._aff_c
+        o[self._aff_idx] = aff
+        o[self._met_idx] = t.world(P)[0]  # robot.region propositions, then named ones
         if self.unicycle:
-            th = x[:, 2]
-            np.cos(th, out=rob[:, 2])
-            np.sin(th, out=rob[:, 3])
-        met = t.world(P)[0]  # robot.region propositions first, then named ones
-        if nr:
-            reg = o[lay["regions"]].reshape(n, len(self.regions), 3)
-            np.subtract(self.region_xy[None, :, :], P[:, None, :], out=reg[:, :, :2])
-            reg[:, :, 2] = met[:nr].reshape(n, len(self.regions))
-        o[lay["named"]] = met[nr:]
-        o[self._static_slice] = self._static[t.index]
+            if self.n <= SMALL_TEAM:
+                cs = []
+                for th in x[:, 2].tolist():
+                    cs += (math.cos(th), math.sin(th))
+            else:
+                th = x[:, 2]
+                cs = np.column_stack([np.cos(th), np.sin(th)]).reshape(-1)
+            o[self._cs_idx] = cs
         c = t.cycles
         o[-3:] = (1.0 if t.prefix_done else 0.0, c / (1.0 + c), t.phi)
         np.minimum(o, self._hi, out=o)

@@ -492,18 +492,18 @@ class _Problem:
         Gx, hx, K = self.Gx, self.hx, self.K
         r = Gx @ u_ref
         r -= hx
-        if r.max() <= 0.0:  # u_ref is feasible: it is the minimiser
+        i = int(r.argmax())  # (the first NaN, if any)
+        if r[i] <= 0.0:  # u_ref is feasible: it is the minimiser
             return self._result(u_ref.copy(), t0, "skip", 0.0)
-        feas = r <= 0.0  # (a NaN row is infeasible)
         cand = None
-        nv = len(r) - int(np.count_nonzero(feas))
+        nv = int(np.count_nonzero(~(r <= 0.0)))  # violated rows (a NaN row counts)
         if nv == 1:  # one row (or bound) violated: the half-space projection
-            i = int(np.argmin(feas))
             g = Gx[i]
             gg = float(g @ g)
-            if gg > 1e-300 and np.isfinite(r[i]):
-                cand = u_ref - (r[i] / gg) * g
-        elif feas[:K].all():  # only bounds violated: the box projection
+            ri = float(r[i])
+            if gg > 1e-300 and math.isfinite(ri):
+                cand = u_ref - (ri / gg) * g
+        elif K == 0 or r[:K].max() <= 0.0:  # only bounds violated: the box projection
             cand = np.minimum(np.maximum(u_ref, lb), ub)
         if cand is not None:
             rc = Gx @ cand

@@ -212,3 +212,46 @@ def test_env_lasso_id_takes_a_scenario_path(tmp_path):
     for _ in range(7):
         *_, truncated, _ = env.step(env.action_space.sample())
     assert truncated
+
+
+def _reference_observation(env) -> np.ndarray:
+    """The documented observation blocks, built naively from each barrier's metric."""
+    sc, t = env.scenario, env.sim.task
+    x, P = env.sim.x, env.sim.points()
+    parts = []
+    for i in range(sc.n):
+        parts += list(P[i])
+        if sc.dynamics_kind == "unicycle":
+            parts += [np.cos(x[i, 2]), np.sin(x[i, 2])]
+    for i, r in enumerate(sc.robots):
+        for g in sc.regions:
+            c = sc.regions[g].center
+            parts += [c[0] - P[i, 0], c[1] - P[i, 1], sc.barrier(f"{r}.{g}").metric(P)[0][0]]
+    parts += [sc.barrier(q).metric(P)[0][0] for q in sc.named]
+    props = sc.propositions()
+    o = t.objective
+    for lits in (o.gamma, o.sigma):
+        flags = [0.0] * len(props)
+        for lit in lits:
+            flags[props.index(lit.prop)] = 1.0 if lit.positive else -1.0
+        parts += flags
+    stage = [0.0] * len(t.objectives)
+    stage[t.index] = 1.0
+    parts += stage + [float(t.prefix_done), t.cycles / (1 + t.cycles), t.phi]
+    lo, hi = env.obs_builder.bounds()
+    return np.clip(np.array(parts, dtype=np.float32), lo, hi)
+
+
+@pytest.mark.parametrize("name", ["surveillance", "corridor", "priority", "swarm10"])
+def test_env_observation_matches_the_documented_blocks(name):
+    from agents.lasso_qp import LassoQPPolicy
+
+    env = LassoEnv(name)
+    obs, _ = env.reset(seed=0)
+    pol = LassoQPPolicy(env)
+    rng = np.random.default_rng(0)
+    for k in range(300):
+        a = pol.predict(obs)[0] if k % 3 else rng.uniform(-1, 1, env.action_space.shape)
+        obs, *_ = env.step(a.astype(np.float32))
+        if k % 10 == 0:
+            np.testing.assert_allclose(obs, _reference_observation(env), rtol=0, atol=2e-6)
