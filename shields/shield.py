@@ -268,14 +268,12 @@ class CBFQP:
     def _problem(self, x: np.ndarray, safety, goal) -> _Problem:
         """The compiled QP of ``(safety, goal)`` for this team size (cached)."""
         key = (id(safety), id(goal), x.shape)
-        objs = _snapshot(safety, goal)
-        ids = tuple(map(id, objs))
         prob = self._cache.get(key)
-        if prob is None or prob.ids != ids:
+        if prob is None or not _unchanged(prob.objs, safety, goal):
             if len(self._cache) >= 256:
                 self._cache.clear()
             prob = _Problem(self, x, safety, goal)
-            prob.objs, prob.ids = objs, ids
+            prob.objs = _snapshot(safety, goal)  # (holding them keeps their ids unique)
             self._cache[key] = prob
         return prob
 
@@ -299,13 +297,33 @@ _CLOSED_FORM_TOL = 1e-12  # residual accepted from the closed-form / clipped poi
 
 def _snapshot(safety, goal) -> tuple:
     """Objects whose identity keys a compiled problem (a changed term recompiles)."""
-    objs: list = [safety, goal]
+    objs: list = [safety, goal, len(safety)]
     for t in safety:
         objs += (t, t.barrier, t.weight)
     if goal is not None:
-        objs += (goal.gamma, goal.rho, goal.formulation, goal.weights)
+        objs += (goal.gamma, goal.rho, goal.formulation, goal.weights, goal.terms,
+                 len(goal.terms))
         objs.extend(goal.terms)
     return tuple(objs)
+
+
+def _unchanged(objs: tuple, safety, goal) -> bool:
+    """Whether ``(safety, goal)`` still consists of the objects of :func:`_snapshot`."""
+    if objs[0] is not safety or objs[1] is not goal or objs[2] != len(safety):
+        return False
+    i = 3
+    for t in safety:
+        if objs[i] is not t or objs[i + 1] is not t.barrier or objs[i + 2] is not t.weight:
+            return False
+        i += 3
+    if goal is None:
+        return True
+    terms = goal.terms
+    if (objs[i] is not goal.gamma or objs[i + 1] is not goal.rho
+            or objs[i + 2] is not goal.formulation or objs[i + 3] is not goal.weights
+            or objs[i + 4] is not terms or objs[i + 5] != len(terms)):
+        return False
+    return all(a is b for a, b in zip(objs[i + 6 :], terms, strict=True))
 
 
 class _Problem:

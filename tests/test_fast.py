@@ -239,6 +239,31 @@ def test_changed_term_recompiles_the_problem():
     assert r1.intervened and not r2.intervened
 
 
+def test_every_kind_of_change_recompiles_and_nothing_else_does():
+    qp = CBFQP(SingleIntegrator(max_speed=0.2), 0.033)
+    x = np.zeros((2, 2))
+    terms = [SafetyTerm(Disc(0, [0.2, 0.0], 0.1).negated())]
+    goal = GoalSpec([Disc(1, [0.5, 0.0], 0.1)])
+    prob = qp._problem(x, terms, goal)
+    assert qp._problem(x, terms, goal) is prob  # unchanged: reused
+    changes = [
+        lambda: terms.append(SafetyTerm(Disc(1, [0.0, 0.3], 0.1).negated())),
+        lambda: setattr(terms[0], "weight", 5.0),
+        lambda: setattr(terms[0], "barrier", Disc(0, [0.3, 0.0], 0.1).negated()),
+        lambda: goal.terms.append(Disc(0, [0.0, 0.5], 0.1)),
+        lambda: setattr(goal, "terms", [Disc(1, [0.6, 0.0], 0.1)]),
+        lambda: setattr(goal, "gamma", 0.2),
+        lambda: setattr(goal, "formulation", "individual"),
+    ]
+    for change in changes:
+        change()
+        new = qp._problem(x, terms, goal)
+        assert new is not prob
+        assert qp._problem(x, terms, goal) is new
+        prob = new
+    assert qp._problem(np.zeros((3, 2)), terms, goal) is not prob  # another team size
+
+
 def test_would_violate_matches_the_step():
     """Fresh, and reusing the h of a projection just made at the same state."""
     rng = np.random.default_rng(5)
