@@ -143,15 +143,17 @@ class Task:
         proposition followed by the inter-robot distance rows
         (``|p_i - p_j|^2 - d^2``, pairs in ``PairDistance.all_pairs`` order).
 
-        Cached for the last ``P`` object evaluated (arrays of points are not modified
-        in place: :meth:`Simulation.points` returns read-only ones).
+        Cached for the last read-only ``P`` evaluated (:meth:`Simulation.points`
+        returns read-only arrays, so a cached array cannot change under the cache).
         """
         if P is self._wP:
             return self._w
         rows = self._world_h
         h = rows.values(P)
-        w = self._w = (rows.metric_from(P, h, self._n_props), h)
-        self._wP = P
+        w = (rows.metric_from(P, h, self._n_props), h)
+        if not P.flags.writeable:
+            w[0].flags.writeable = w[1].flags.writeable = False  # shared: read-only
+            self._w, self._wP = w, P
         return w
 
     def collision_values(self, P: np.ndarray) -> np.ndarray:

@@ -255,3 +255,17 @@ def test_env_observation_matches_the_documented_blocks(name):
         obs, *_ = env.step(a.astype(np.float32))
         if k % 10 == 0:
             np.testing.assert_allclose(obs, _reference_observation(env), rtol=0, atol=2e-6)
+
+
+def test_task_world_cache_only_trusts_read_only_points():
+    env = LassoEnv("surveillance")
+    env.reset(seed=0)
+    task = env.sim.task
+    P = env.sim.points()
+    assert not P.flags.writeable  # the simulation's points cannot be changed in place
+    m, h = task.world(P)
+    assert task.world(P)[1] is h and not h.flags.writeable
+    Q = P.copy()  # a caller's writeable array: evaluated every time
+    c0 = task.cost(Q)
+    Q[2] = env.scenario.regions["O"].center  # r3 into the danger zone
+    assert task.cost(Q) != c0 and "!r3.O" in task.cost(Q)[1]
