@@ -187,7 +187,7 @@ class Task:
         if not len(idx):
             return 0.0, ()
         v = self.world(P)[1][idx] * sign
-        if v.min() >= -VIOLATION_TOL:
+        if v[v.argmin()] >= -VIOLATION_TOL:  # (argmin: cheaper than a reduction)
             return 0.0, ()
         low = np.flatnonzero(v < -VIOLATION_TOL)
         names = self._sigma_names[i]

@@ -248,7 +248,7 @@ class CBFQP:
         if safety:
             prob = last[3] if reuse else self._problem(x, safety, None)
             h1 = prob.srows.values(P1)
-            if h1.min() < 0:
+            if h1[h1.argmin()] < 0:  # (argmin: cheaper than a reduction)
                 h0 = prob.h0 if reuse else prob.srows.values(P0)  # h at x (from the fill)
                 if (h1[h0 >= 0] < 0).any():
                     return True
@@ -489,7 +489,7 @@ class _Problem:
         hg = self.grows.fill(Pz, self.Jg, self.Jbuf, 0, 1.0)
         r = 0
         if self.all_bounded:
-            s = 1.0 if hg.min() > 0 else -1.0  # on the boundary keep pushing inwards
+            s = 1.0 if hg[hg.argmin()] > 0 else -1.0  # on the boundary keep pushing inwards
             np.dot(self.wb, self.Jg, out=G[0])
             np.negative(G[0], out=G[0])
             h[0] = gamma * s
@@ -526,7 +526,7 @@ class _Problem:
         if cand is not None:
             rc = Gx @ cand
             rc -= hx
-            res = float(rc.max())
+            res = float(rc[rc.argmax()])
             if res <= _CLOSED_FORM_TOL:
                 # The feasible set lies in the half-space (box): its projection, when
                 # feasible, is the projection onto the feasible set.
@@ -535,7 +535,7 @@ class _Problem:
         if u is not None:  # QPSolver.solve's acceptance test, on the stacked rows
             rc = Gx @ u
             rc -= hx
-            res = float(rc.max())
+            res = float(rc[rc.argmax()])
             if res <= solver.tol * max(1.0, float(np.abs(self.h).max(initial=1.0))):
                 solver.last_residual = res
                 return self._result(u, t0, "solver", max(res, 0.0))
