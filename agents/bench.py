@@ -24,7 +24,9 @@ medians and 99th percentiles over the steps of the run):
   loops and solved by cvxopt with the Robotarium's barrier-certificate settings
   (``reltol = feastol = 1e-2``, 50 iterations), ``reference.robotarium_cvxopt_us.*`` the
   surveillance figure, and ``ratio.shield_vs_reference`` (reference median / shield
-  median, surveillance; ``ratio.<scenario>.shield_vs_reference`` per scenario);
+  median, surveillance; ``ratio.<scenario>.shield_vs_reference`` per scenario). The
+  reference and the shield are each timed in their own loop over the same instances
+  (interleaved, each would be timed with caches flushed by the other);
 * ``vector8.shielded_robot_steps_per_s`` / ``vector64...``: ``gymnasium.vector.
   SyncVectorEnv`` of ``ShieldWrapper(gym.make("cbf_envs/Surveillance-v0"))`` copies;
 * ``machine.*`` (cpu, cores, python, numpy, backends) and ``commit``.
