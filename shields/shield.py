@@ -207,7 +207,7 @@ class CBFQP:
         lb, ub = prob.fill(x, P)
         self._last = (x, safety, P, prob)  # would_violate reuses P and h at x
         t1 = time.perf_counter()
-        res = prob.solve(self.solver, u_ref, lb, ub, self.relax)
+        res = prob.solve(self.solver, u_ref, lb, ub, self.relax, zero_ref=u_nom is None or bad)
         d = res.u - u_ref
         corr = math.sqrt(float(d @ d))
         if bad:
@@ -377,6 +377,7 @@ class _Problem:
             self.bnd, self.unb = np.flatnonzero(bnd), np.flatnonzero(~bnd)
             self.all_bounded = len(self.unb) == 0
             self.wb = np.ascontiguousarray(w[bnd])
+            self.neg_wb = -self.wb
             if self.composite:
                 self.kg = int(bnd.any()) + len(self.unb)
                 self.Jbuf = np.zeros(kt * m + 1)
@@ -490,8 +491,7 @@ class _Problem:
         r = 0
         if self.all_bounded:
             s = 1.0 if hg[hg.argmin()] > 0 else -1.0  # on the boundary keep pushing inwards
-            np.dot(self.wb, self.Jg, out=G[0])
-            np.negative(G[0], out=G[0])
+            np.dot(self.neg_wb, self.Jg, out=G[0])
             h[0] = gamma * s
             return
         if len(self.bnd):
@@ -504,12 +504,19 @@ class _Problem:
         h[r : self.kg] = gamma * np.sign(hu) * np.abs(hu) ** rho
 
     # -- solving ----------------------------------------------------------------------
-    def solve(self, solver: QPSolver, u_ref, lb, ub, relax: bool) -> QPResult:
-        """``min ||u - u_ref||^2`` over the rows: skip / closed form / solver / ladder."""
+    def solve(
+        self, solver: QPSolver, u_ref, lb, ub, relax: bool, zero_ref: bool = False
+    ) -> QPResult:
+        """``min ||u - u_ref||^2`` over the rows: skip / closed form / solver / ladder.
+        ``zero_ref``: ``u_ref`` is all zeros (Algorithm 2's min-norm QP).
+        """
         t0 = time.perf_counter()
         Gx, hx, K = self.Gx, self.hx, self.K
-        r = Gx @ u_ref
-        r -= hx
+        if zero_ref:
+            r = np.negative(hx)
+        else:
+            r = Gx @ u_ref
+            r -= hx
         i = int(r.argmax())  # (the first NaN, if any)
         if r[i] <= 0.0:  # u_ref is feasible: it is the minimiser
             return self._result(u_ref.copy(), t0, "skip", 0.0)
