@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Dynamics", "SingleIntegrator", "Unicycle", "make_dynamics"]
+__all__ = ["Dynamics", "SingleIntegrator", "Unicycle", "make_dynamics", "SMALL_TEAM"]
 
 _COS8 = math.cos(math.pi / 8.0)
 _S2 = math.sqrt(0.5)

@@ -242,11 +242,26 @@ def _reference_observation(env) -> np.ndarray:
     return np.clip(np.array(parts, dtype=np.float32), lo, hi)
 
 
-@pytest.mark.parametrize("name", ["surveillance", "corridor", "priority", "swarm10"])
+def _unicycles10():
+    """Ten unicycles: above SMALL_TEAM, so the vectorised heading paths run."""
+    from cbf_envs.scenario import scenario_from_dict
+
+    return scenario_from_dict({
+        "name": "uni10", "dynamics": "unicycle", "max_steps": 500, "arena": [-1.6, 1.6, -1, 1],
+        "collision_distance": 0.1, "spec": "F r0.A & G !r5.O",
+        "robots": [{"name": f"r{i}", "start": [-1.3 + 0.28 * i, -0.6, 0.3 * i]}
+                   for i in range(10)],
+        "regions": {"A": {"shape": "disc", "center": [1.0, 0.5], "radius": 0.2},
+                    "O": {"shape": "ellipse", "center": [0.0, 0.2], "axes": [0.3, 0.15],
+                          "angle": 0.4}},
+    })
+
+
+@pytest.mark.parametrize("name", ["surveillance", "corridor", "priority", "swarm10", "uni10"])
 def test_env_observation_matches_the_documented_blocks(name):
     from agents.lasso_qp import LassoQPPolicy
 
-    env = LassoEnv(name)
+    env = LassoEnv(_unicycles10() if name == "uni10" else name)
     obs, _ = env.reset(seed=0)
     pol = LassoQPPolicy(env)
     rng = np.random.default_rng(0)

@@ -52,7 +52,7 @@ def random_world(rng, n, kind):
 
 
 @pytest.mark.parametrize("kind", ["si", "uni"])
-@pytest.mark.parametrize("n", [1, 3, 8])
+@pytest.mark.parametrize("n", [1, 3, 8, 10])  # 10 > SMALL_TEAM: vectorised paths
 def test_fast_path_matches_reference_solver_on_random_instances(kind, n):
     rng = np.random.default_rng(n + (0 if kind == "si" else 100))
     paths = set()
