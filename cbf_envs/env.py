@@ -12,7 +12,7 @@ from gymnasium import spaces
 from cbf_envs.observation import ObservationBuilder
 from cbf_envs.scenario import Scenario, load_scenario
 from cbf_envs.sim import Simulation
-from shields.shield import CBFQP, GoalSpec, SafetyTerm
+from shields.shield import CBFQP, GoalSpec, InfoDict, SafetyTerm
 
 __all__ = ["LassoEnv"]
 
@@ -236,7 +236,7 @@ class LassoEnv(gym.Env):
         obj = self._objective_str.get(t.index)
         if obj is None:
             obj = self._objective_str[t.index] = str(t.objective)
-        info = {
+        info = InfoDict({  # (a dict that SB3's per-step deepcopy copies cheaply)
             "cost": float(cost),
             "stage": int(t.index),
             "objective": obj,
@@ -245,7 +245,7 @@ class LassoEnv(gym.Env):
             "reached": bool(reached),
             "violated": tuple(violated),
             "stalled": bool(t.stalled),
-        }
+        })
         if P is None:
             P = self.sim.points()
         col = t.collision_values(P)

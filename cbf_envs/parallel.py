@@ -21,7 +21,7 @@ from pettingzoo.utils.conversions import parallel_to_aec, parallel_to_aec_wrappe
 
 from cbf_envs.env import LassoEnv
 from cbf_envs.scenario import Scenario
-from shields.shield import CBFQP, GoalSpec, SafetyTerm
+from shields.shield import CBFQP, GoalSpec, InfoDict, SafetyTerm
 
 __all__ = ["LassoParallelEnv", "parallel_env", "env", "raw_env"]
 
@@ -307,7 +307,7 @@ class LassoParallelEnv(ParallelEnv):
         }
 
     def _infos(self, info: dict[str, Any], agents: list[str] | None = None) -> dict[str, dict]:
-        return {a: dict(info) for a in (self.agents if agents is None else agents)}
+        return {a: InfoDict(info) for a in (self.agents if agents is None else agents)}
 
     def state(self) -> np.ndarray:
         """The joint observation of ``LassoEnv`` (``state_space``), float32."""

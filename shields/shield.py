@@ -19,6 +19,7 @@ rows of the speed octagon are variable bounds, not rows.
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from collections.abc import Sequence
@@ -33,7 +34,35 @@ from shields.dynamics import SMALL_TEAM, Dynamics, SingleIntegrator, Unicycle
 from shields.fast import RowSet
 from shields.qp import QPResult, QPSolver, lower_rungs, make_solver
 
-__all__ = ["CBFQP", "SafetyTerm", "GoalSpec", "ShieldResult"]
+__all__ = ["CBFQP", "SafetyTerm", "GoalSpec", "ShieldResult", "InfoDict"]
+
+_ATOMIC = (float, int, bool, str, type(None))
+
+
+class InfoDict(dict):
+    """A ``dict`` whose :func:`copy.deepcopy` copies immutable scalar values by reference.
+
+    Step infos are mostly floats, bools and strings, and SB3's ``DummyVecEnv``
+    deep-copies every env's info on every step; the generic deepcopy visits each value
+    through its dispatch table. This one copies scalars (and tuples of strings) as they
+    are and deep-copies anything else (nested dicts, arrays), so the result is a deep
+    copy all the same. It pickles and JSON-encodes as a ``dict``.
+    """
+
+    __slots__ = ()
+
+    def __deepcopy__(self, memo):
+        out = InfoDict()
+        for k, v in self.items():
+            t = type(v)
+            if t in _ATOMIC or (t is tuple and all(type(e) is str for e in v)):
+                out[k] = v
+            else:
+                out[k] = copy.deepcopy(v, memo)
+        return out
+
+    def __reduce__(self):  # unpickles as a plain dict (no import of shields needed)
+        return dict, (dict(self),)
 
 
 @dataclass
@@ -100,7 +129,7 @@ class ShieldResult:
     def info(self) -> dict:
         """The ``info["shield"]`` dict (floats and bools only; JSON-able)."""
         relaxed = self.qp.rung == "relaxed"  # slacks are zero on the other rungs
-        return {
+        return InfoDict({
             "intervened": bool(self.intervened),
             "correction_norm": float(self.correction),
             "slack": float(self.qp.max_slack) if relaxed else 0.0,
@@ -111,7 +140,7 @@ class ShieldResult:
             "solve_seconds": float(self.qp.seconds),
             "build_seconds": float(self.build_seconds),
             "message": self.message or self.qp.message,
-        }
+        })
 
 
 class CBFQP:

@@ -30,6 +30,8 @@ import gymnasium as gym
 import numpy as np
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
+from shields.shield import InfoDict
+
 __all__ = ["ShieldWrapper", "ParallelShieldWrapper", "ParallelWrapper"]
 
 _PROTOCOL = (
@@ -141,6 +143,6 @@ class ParallelShieldWrapper(ParallelWrapper):
         obs, rewards, terms, truncs, infos = self.env.step(base.split_action(safe))
         pen = self._core.correction_penalty * sinfo["correction_norm"]
         for a in infos:
-            infos[a]["shield"] = dict(sinfo)
+            infos[a]["shield"] = InfoDict(sinfo)
         rewards = {a: float(r) - pen for a, r in rewards.items()}
         return obs, rewards, terms, truncs, infos

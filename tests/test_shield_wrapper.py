@@ -118,3 +118,24 @@ def test_parallel_shield_wrapper_passes_parallel_api_test():
 
     env = ParallelShieldWrapper(surveillance_v0.parallel_env(max_cycles=150))
     parallel_api_test(env, num_cycles=200)
+
+
+def test_step_infos_deep_copy_and_pickle_like_dicts():
+    """SB3's DummyVecEnv deep-copies infos every step: the cheap copy is still deep."""
+    import copy
+    import json
+    import pickle
+
+    env = ShieldWrapper(gym.make("cbf_envs/Surveillance-v0"))
+    env.reset(seed=0)
+    info = env.step(env.action_space.sample())[4]
+    info["extra"] = {"nested": [1.0, 2.0]}
+    info["shield"]["slacks"]["conn"] = 0.5
+    c = copy.deepcopy(info)
+    assert c == info and isinstance(c, dict)
+    c["extra"]["nested"].append(3.0)
+    c["shield"]["slacks"]["conn"] = 9.0
+    assert info["extra"]["nested"] == [1.0, 2.0] and info["shield"]["slacks"]["conn"] == 0.5
+    back = pickle.loads(pickle.dumps(info))
+    assert back == info and type(back) is dict
+    json.dumps(info)
