@@ -1,7 +1,9 @@
 """``cbf-envs bench``: the shield, Algorithm 2 and the QP backends, measured side by side.
 
-One run, on this machine, reports (flat dict, one key per figure; times in microseconds,
-medians and 99th percentiles over the steps of the run):
+One run, on this machine, reports (flat dict, one key per figure; times in microseconds;
+each timing as ``.median`` -- the best of the medians of 5 consecutive chunks of the
+samples, robust to bursts of other load on a shared machine -- ``.median_all`` and
+``.p99`` over all samples, see :func:`_stats`):
 
 * ``<scenario>.raw_env_steps_per_s`` / ``.shielded_env_steps_per_s`` and the step times
   ``.raw_env_step_us.*`` / ``.shielded_env_step_us.*`` (``gym.make(id)`` with random
@@ -52,10 +54,23 @@ SCENARIOS = ("surveillance", "swarm10", "swarm20")
 
 
 # -- helpers ---------------------------------------------------------------------------
+CHUNKS = 5  # a timing series is cut into this many consecutive chunks (see _stats)
+
+
 def _stats(key: str, seconds, out: dict) -> None:
+    """``key.median``: the lowest of the medians of :data:`CHUNKS` consecutive chunks of
+    the series (like ``timeit``'s best of repeats: on a shared machine a burst of other
+    load inflates a chunk, never deflates one); ``key.median_all``: the median of every
+    sample; ``key.p99``: the 99th percentile of every sample. Microseconds.
+    """
     a = np.asarray(seconds, dtype=float) * 1e6
-    out[f"{key}.median"] = float(np.median(a)) if len(a) else float("nan")
-    out[f"{key}.p99"] = float(np.percentile(a, 99)) if len(a) else float("nan")
+    if not len(a):
+        out[f"{key}.median"] = out[f"{key}.median_all"] = out[f"{key}.p99"] = float("nan")
+        return
+    chunks = [c for c in np.array_split(a, min(CHUNKS, len(a))) if len(c)]
+    out[f"{key}.median"] = float(min(np.median(c) for c in chunks))
+    out[f"{key}.median_all"] = float(np.median(a))
+    out[f"{key}.p99"] = float(np.percentile(a, 99))
 
 
 def _machine() -> dict:
@@ -85,11 +100,12 @@ def _machine() -> dict:
         out["commit"] = subprocess.run(
             ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=5,
         ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+        dirty = subprocess.run(  # the measured code only (not e.g. docs/bench.json)
+            ["git", "status", "--porcelain", "--untracked-files=no", "--",
+             "shields", "cbf_envs", "agents", "pyproject.toml"], cwd=root,
             capture_output=True, text=True, timeout=5,
         ).stdout.strip()
-        out["commit_dirty"] = bool(dirty)  # uncommitted changes to tracked files
+        out["commit_dirty"] = bool(dirty)  # uncommitted changes to the measured code
     except Exception:
         out["commit"] = ""
     return out

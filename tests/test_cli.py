@@ -128,3 +128,16 @@ def test_cli_bench_quick_json(capsys):
     d = json.loads(capsys.readouterr().out)
     assert d["surveillance.shielded_env_steps_per_s"] > 0
     assert d["solver.fast_path.max_violation"] <= 1e-8
+
+
+def test_bench_stats_best_chunk_median_resists_a_burst_of_load():
+    from agents.bench import _stats
+
+    rng = np.random.default_rng(0)
+    t = rng.normal(50e-6, 1e-6, 1000)
+    t[200:400] += 100e-6  # other load during one fifth of the run
+    out = {}
+    _stats("x", t, out)
+    assert abs(out["x.median"] - 50) < 1  # microseconds
+    assert out["x.median_all"] > out["x.median"]
+    assert out["x.p99"] > 140
