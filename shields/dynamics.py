@@ -208,6 +208,10 @@ class Unicycle(Dynamics):
 
     def point(self, x: np.ndarray) -> np.ndarray:
         l = self.projection_distance
+        if x.shape[0] <= SMALL_TEAM:
+            cos, sin = math.cos, math.sin
+            return np.array([(a + l * cos(t), b + l * sin(t)) for a, b, t in x.tolist()],
+                            dtype=float).reshape(-1, 2)
         out = np.empty((x.shape[0], 2))
         th = x[:, 2]
         np.multiply(np.cos(th), l, out=out[:, 0])

@@ -277,6 +277,9 @@ def test_small_team_scalar_step_matches_vectorised(n):
         u[back] = -0.1 * np.column_stack([np.cos(x[back, 2]), np.sin(x[back, 2])])
         np.testing.assert_allclose(dyn.step(x, u, DT), dyn._step_vec(x, u, DT),
                                    rtol=0, atol=1e-12)
+        l = dyn.projection_distance
+        P = x[:, :2] + l * np.column_stack([np.cos(x[:, 2]), np.sin(x[:, 2])])
+        np.testing.assert_allclose(dyn.point(x), P, rtol=0, atol=1e-15)
 
 
 @pytest.mark.parametrize("kind", ["single_integrator", "unicycle"])
