@@ -25,10 +25,11 @@ samples, robust to bursts of other load on a shared machine -- ``.median_all`` a
 * ``reference.<scenario>.robotarium_cvxopt_us.*``: the same QP built with per-row Python
   loops and solved by cvxopt with the Robotarium's barrier-certificate settings
   (``reltol = feastol = 1e-2``, 50 iterations), ``reference.robotarium_cvxopt_us.*`` the
-  surveillance figure, and ``ratio.shield_vs_reference`` (reference median / shield
-  median, surveillance; ``ratio.<scenario>.shield_vs_reference`` per scenario). The
-  reference and the shield are each timed in their own loop over the same instances
-  (interleaved, each would be timed with caches flushed by the other);
+  surveillance figure, and ``ratio.shield_vs_reference`` (reference time / shield
+  time, surveillance; ``ratio.<scenario>.shield_vs_reference`` per scenario). In
+  each of 5 groups of instances the reference and the shield are timed in their own
+  loop (interleaved, each would be timed with caches flushed by the other); the ratio
+  is the median of the 5 per-group ratios of medians;
 * ``vector8.shielded_robot_steps_per_s`` / ``vector64...``: ``gymnasium.vector.
   SyncVectorEnv`` of ``ShieldWrapper(gym.make("cbf_envs/Surveillance-v0"))`` copies;
 * ``machine.*`` (cpu, cores, python, numpy, backends) and ``commit``.
@@ -379,19 +380,28 @@ def _reference(name: str, inst_env, inst, out: dict) -> None:
     from shields.qp import residual
 
     qp = inst_env.shield_qp
-    # Each method in its own loop over the same instances (interleaving them would
-    # time each one with caches flushed by the other).
-    tr, ref_u = [], []
-    for x, u_nom, terms in inst:
-        u, sec = robotarium_reference(qp, x, u_nom, terms)
-        tr.append(sec)
-        ref_u.append(u)
-    ts, our_u = [], []
-    for x, u_nom, terms in inst:
-        t0 = time.perf_counter()
-        res = qp.project(x, u_nom, terms)
-        ts.append(time.perf_counter() - t0)
-        our_u.append(res.u.reshape(-1))
+    # In CHUNKS groups of instances, each method in its own loop over the group
+    # (interleaved per instance, each would be timed with caches flushed by the other);
+    # the ratio is the median of the per-group ratios, so slow drifts of other load
+    # on the machine hit both sides of each ratio alike.
+    tr, ts, ref_u, our_u, ratios = [], [], [], [], []
+    for group in np.array_split(np.arange(len(inst)), min(CHUNKS, len(inst))):
+        gr, gs = [], []
+        for k in group:
+            x, u_nom, terms = inst[k]
+            u, sec = robotarium_reference(qp, x, u_nom, terms)
+            gr.append(sec)
+            ref_u.append(u)
+        for k in group:
+            x, u_nom, terms = inst[k]
+            t0 = time.perf_counter()
+            res = qp.project(x, u_nom, terms)
+            gs.append(time.perf_counter() - t0)
+            our_u.append(res.u.reshape(-1))
+        if len(group):
+            ratios.append(float(np.median(gr) / np.median(gs)))
+        tr += gr
+        ts += gs
     viol, dist = 0.0, 0.0
     for (x, _u_nom, terms), u, v in zip(inst, ref_u, our_u, strict=True):
         lb, ub, Gh, hh, Gs, hs, _w, _n = qp._build(x, terms, None)
@@ -401,10 +411,7 @@ def _reference(name: str, inst_env, inst, out: dict) -> None:
     _stats(f"reference.{name}.shield_us", ts, out)
     out[f"reference.{name}.max_violation"] = viol
     out[f"reference.{name}.dist_to_shield"] = dist
-    out[f"ratio.{name}.shield_vs_reference"] = (
-        out[f"reference.{name}.robotarium_cvxopt_us.median"]
-        / out[f"reference.{name}.shield_us.median"]
-    )
+    out[f"ratio.{name}.shield_vs_reference"] = float(np.median(ratios))
 
 
 # -- public ----------------------------------------------------------------------------
