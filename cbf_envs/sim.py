@@ -59,11 +59,13 @@ class Simulation:
 
     @property
     def x(self) -> np.ndarray:
-        """Joint state (N, d); assigning it refreshes the cached labelled points."""
+        """Joint state (N, d), read-only; assigning it refreshes the cached labelled points."""
         return self._x
 
     @x.setter
     def x(self, value: np.ndarray) -> None:
+        value = np.array(value, dtype=float)  # our own copy, read-only like the points
+        value.flags.writeable = False
         self._x = value
         self._P = self.dynamics.point(value)
         self._P.flags.writeable = False
@@ -101,7 +103,8 @@ class Simulation:
         if self._outside(P):
             P = np.clip(P, self._lo, self._hi)
             x = self.dynamics.state_from_point(P, x[:, 2] if x.shape[1] == 3 else None)
-        P.flags.writeable = False  # points() hands it out; Task.world caches on it
+        # Handed out by x / points(); Task.world and CBFQP.would_violate cache on them.
+        x.flags.writeable = P.flags.writeable = False
         self._x, self._P = x, P
         self.t += 1
         ev = self.task.update(P)

@@ -268,7 +268,9 @@ class CBFQP:
         if not saturated:
             u = dyn.saturate(x, u)
         last = self._last
-        reuse = last is not None and last[0] is x and last[1] is safety
+        # the last projection's points and h, if made at this very (read-only) state
+        reuse = (last is not None and last[0] is x and last[1] is safety
+                 and not x.flags.writeable)
         P0 = last[2] if reuse else dyn.point(x)
         if type(dyn) in _POINT_EXACT:  # p' = p + u dt exactly (shields.dynamics docstring)
             P1 = P0 + u * self.dt
