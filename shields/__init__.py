@@ -1,7 +1,7 @@
 """shields: control barrier functions, the CBF-QP and a minimally invasive safety shield.
 
 Knows nothing of LTL or of ``cbf_envs``: environments hand it barrier terms and a
-dynamics model (see :class:`shields.wrappers.ShieldedEnv` for the protocol).
+dynamics model (the shield protocol is in the :mod:`shields.wrappers` docstring).
 """
 
 from shields.barriers import (

@@ -16,7 +16,7 @@ Hot-path design: rows of every term come from one compiled :class:`shields.fast.
 (a matrix product for all of them); the problem of each ``(safety, goal, N)`` is
 compiled once (sparsity pattern, octagon rows, the ``+-I`` rows that carry the bounds)
 and rewritten in place each step; walls and the axis rows of the speed octagon are
-variable bounds, not rows. :meth:`_Problem.solve` tries, in order: ``u_ref`` itself
+variable bounds, not rows. :meth:`shields.problem.Problem.solve` tries, in order: ``u_ref`` itself
 (feasible: the minimiser), the closed-form projection onto the one violated row or onto
 the box, then the solver; every candidate is checked against the stacked rows.
 Teams of at most :data:`shields.dynamics.SMALL_TEAM` robots take scalar paths for the
@@ -34,11 +34,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from shields.barriers import Barrier
-from shields.cbf import _check_gamma_rho as check_gamma_rho
-from shields.cbf import class_k, discrete_margin
+from shields.cbf import class_k
 from shields.dynamics import SMALL_TEAM, Dynamics, SingleIntegrator, Unicycle
-from shields.fast import RowSet
-from shields.qp import QPResult, QPSolver, lower_rungs, make_solver
+from shields.problem import Problem, snapshot, unchanged
+from shields.qp import QPResult, QPSolver, make_solver
 
 __all__ = ["CBFQP", "SafetyTerm", "GoalSpec", "ShieldResult", "InfoDict"]
 
@@ -205,7 +204,7 @@ class CBFQP:
         self.discrete = discrete
         self.intervention_tol = intervention_tol
         self.tighten = float(tighten)
-        self._cache: dict[tuple, _Problem] = {}
+        self._cache: dict[tuple, Problem] = {}
         self._last: tuple | None = None  # (x, safety, P, problem) of the last project
         if self.arena is not None:
             a = self.arena
@@ -302,21 +301,21 @@ class CBFQP:
         return False
 
     # -- building ---------------------------------------------------------------------
-    def _problem(self, x: np.ndarray, safety, goal) -> _Problem:
+    def _problem(self, x: np.ndarray, safety, goal) -> Problem:
         """The compiled QP of ``(safety, goal)`` for this team size (cached)."""
         key = (id(safety), id(goal), x.shape)
         prob = self._cache.get(key)
-        if prob is None or not _unchanged(prob.objs, safety, goal):
+        if prob is None or not unchanged(prob.objs, safety, goal):
             if len(self._cache) >= 256:
                 self._cache.clear()
-            prob = _Problem(self, x, safety, goal)
-            prob.objs = _snapshot(safety, goal)  # (holding them keeps their ids unique)
+            prob = Problem(self, x, safety, goal)
+            prob.objs = snapshot(safety, goal)  # (holding them keeps their ids unique)
             self._cache[key] = prob
         return prob
 
     def _build(self, x, safety, goal):
         """The QP as separate arrays ``(lb, ub, G_hard, h_hard, G_soft, h_soft, w, names)``
-        (copies; the hot path uses the compiled :class:`_Problem` in place).
+        (copies; the hot path uses the compiled :class:`Problem` in place).
         """
         prob = self._problem(x, safety, goal)
         lb, ub = prob.fill(x, self.dynamics.point(x))
@@ -329,275 +328,3 @@ class CBFQP:
 
 
 _POINT_EXACT = (SingleIntegrator, Unicycle)
-_CLOSED_FORM_TOL = 1e-12  # residual accepted from the closed-form / clipped point
-
-
-def _snapshot(safety, goal) -> tuple:
-    """Objects whose identity keys a compiled problem (a changed term recompiles)."""
-    objs: list = [safety, goal, len(safety)]
-    for t in safety:
-        objs += (t, t.barrier, t.weight)
-    if goal is not None:
-        objs += (goal.gamma, goal.rho, goal.formulation, goal.weights, goal.terms,
-                 len(goal.terms))
-        objs.extend(goal.terms)
-    return tuple(objs)
-
-
-def _unchanged(objs: tuple, safety, goal) -> bool:
-    """Whether ``(safety, goal)`` still consists of the objects of :func:`_snapshot`."""
-    if objs[0] is not safety or objs[1] is not goal or objs[2] != len(safety):
-        return False
-    i = 3
-    for t in safety:
-        if objs[i] is not t or objs[i + 1] is not t.barrier or objs[i + 2] is not t.weight:
-            return False
-        i += 3
-    if goal is None:
-        return True
-    terms = goal.terms
-    if (objs[i] is not goal.gamma or objs[i + 1] is not goal.rho
-            or objs[i + 2] is not goal.formulation or objs[i + 3] is not goal.weights
-            or objs[i + 4] is not terms or objs[i + 5] != len(terms)):
-        return False
-    return all(a is b for a, b in zip(objs[i + 6 :], terms, strict=True))
-
-
-class _Problem:
-    """The CBF-QP of one ``(safety, goal, N)``, compiled once (see the module docstring).
-
-    Rows of the stacked constraint matrix ``G`` (K, m), ``m = 2N``: ``kg`` goal rows
-    (hard), ``kl`` input-limit rows (hard, per robot the rows ``4:`` of
-    :meth:`Dynamics.limit_rows`), ``ks`` ZCBF rows (soft). Below them, in the same
-    buffer, ``+I`` and ``-I`` rows carry the bounds ``u <= ub``, ``-u <= -lb``, so one
-    product checks a candidate against everything. The sparsity pattern is fixed;
-    every step rewrites the nonzeros and the right-hand sides in place.
-    """
-
-    def __init__(self, qp: CBFQP, x: np.ndarray, safety, goal):
-        self.qp = qp
-        dyn = qp.dynamics
-        n = x.shape[0]
-        m = 2 * n
-        self.n, self.m = n, m
-        bars = [t.barrier for t in safety]
-        self.srows = RowSet(bars)
-        ks = self.srows.k
-        self.names = self.srows.names
-        if ks:
-            self.weights = np.concatenate([t.weights() for t in safety]).astype(float)
-            curv = np.concatenate([np.asarray(b.curvature, dtype=float) for b in bars])
-            rpr = np.concatenate([np.asarray(b.robots_per_row, dtype=float) for b in bars])
-        else:
-            self.weights, curv, rpr = np.zeros(0), np.zeros(0), np.zeros(0)
-        margin = discrete_margin(curv, rpr, dyn.max_speed, qp.dt) if qp.discrete else 0.0
-        self.margin = margin + qp.tighten
-        self.linear = qp.alpha_kind == "linear"
-        # goal rows
-        self.kg = 0
-        self.grows = None
-        if goal is not None and len(goal.terms):
-            check_gamma_rho(goal.gamma, goal.rho)
-            if goal.formulation not in ("composite", "individual"):
-                raise ValueError(
-                    f"unknown formulation {goal.formulation!r}: expected 'composite' or "
-                    "'individual'"
-                )
-            self.grows = RowSet(goal.terms, metric=True)
-            kt = self.grows.k
-            self.gamma, self.rho = float(goal.gamma), float(goal.rho)
-            self.composite = goal.formulation == "composite"
-            bnd = np.concatenate([np.asarray(t.bounded, dtype=bool) for t in goal.terms])
-            w = np.ones(kt) if goal.weights is None else np.asarray(goal.weights, dtype=float)
-            if self.composite and np.any(w <= 0):
-                raise ValueError("composite FCBF weights alpha_i must all be > 0")
-            self.bnd, self.unb = np.flatnonzero(bnd), np.flatnonzero(~bnd)
-            self.all_bounded = len(self.unb) == 0
-            self.wb = np.ascontiguousarray(w[bnd])
-            self.neg_wb = -self.wb
-            if self.composite:
-                self.kg = int(bnd.any()) + len(self.unb)
-                self.Jbuf = np.zeros(kt * m + 1)
-                self.Jg = self.Jbuf[: kt * m].reshape(kt, m)
-            else:
-                self.kg = kt
-        # input-limit rows
-        A, b = dyn.limit_rows(x)
-        ke = A.shape[1] - 4
-        self.kl = n * ke
-        self.ks = ks
-        self.h0 = np.zeros(ks)  # h of the safety rows at the last fill
-        self._zero_slack = np.zeros(ks)
-        self._zero_slack.flags.writeable = False  # shared by every hard-rung result
-        self.K = K = self.kg + self.kl + ks
-        rows_all = K + 2 * m
-        self.buf = np.zeros(rows_all * m + 1)  # + one scratch entry for unused placements
-        self.Gx = self.buf[: rows_all * m].reshape(rows_all, m)
-        self.G = self.Gx[:K]
-        self.hx = np.zeros(rows_all)
-        self.h = self.hx[:K]
-        self.Gx[K : K + m] = np.eye(m)
-        self.Gx[K + m :] = -np.eye(m)
-        rows = self.kg + np.repeat(np.arange(n * ke), 2)
-        cols = np.repeat(np.arange(n), ke * 2) * 2 + np.tile([0, 1], n * ke)
-        self.lim_idx = rows * m + cols
-        self.const_limits = type(dyn).limit_rows is Dynamics.limit_rows
-        # Unicycle.limit_rows: octagon (constant) + the |omega| pair (-sin, cos) rows 8, 9.
-        self.uni = type(dyn) is Unicycle and ke == 6
-        self._set_limits(A, b)
-        if self.uni:
-            r8 = self.kg + np.arange(n) * ke + 4
-            self.om_idx = np.stack([r8 * m + 2 * np.arange(n), r8 * m + 2 * np.arange(n) + 1,
-                                    (r8 + 1) * m + 2 * np.arange(n),
-                                    (r8 + 1) * m + 2 * np.arange(n) + 1], 1)
-            self.om_sign = np.array([-1.0, 1.0, 1.0, -1.0])  # (-s, c), (s, -c)
-            self._sc = np.empty((n, 2))
-            self._om_cols = np.array([0, 1, 0, 1])
-            self._om_tmp = np.empty((n, 4))
-            self.om_idx_flat = self.om_idx.reshape(-1)
-        self.P_qp = 2.0 * np.eye(m)
-        if qp.arena is not None:
-            xmin, xmax, ymin, ymax = qp.arena
-            self.ahi = class_k(np.array([xmax, ymax]), qp.alpha, "linear")
-            self.alo = class_k(np.array([xmin, ymin]), qp.alpha, "linear")
-
-    def _set_limits(self, A, b) -> None:
-        self.buf[self.lim_idx] = A[:, 4:, :].reshape(-1)
-        self.h[self.kg : self.kg + self.kl] = b[:, 4:].reshape(-1)
-        self.box_hi = np.ascontiguousarray(b[:, (0, 2)])
-        self.box_lo = np.ascontiguousarray(-b[:, (1, 3)])
-
-    def fill(self, x: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Rewrite the rows at the state ``x`` (points ``P``); return ``(lb, ub)`` views."""
-        qp = self.qp
-        K, m = self.K, self.m
-        Pz = RowSet.padded(P)
-        if self.grows is not None:
-            self._goal(Pz)
-        if self.uni:  # the |omega| rows of Unicycle.limit_rows, written in place
-            if self.n <= SMALL_TEAM:
-                om = []
-                for th in x[:, 2].tolist():
-                    sn, cs = math.sin(th), math.cos(th)
-                    om += (-sn, cs, sn, -cs)
-                self.buf[self.om_idx_flat] = om
-            else:
-                th = x[:, 2]
-                sc = self._sc
-                np.sin(th, out=sc[:, 0])
-                np.cos(th, out=sc[:, 1])
-                np.multiply(sc[:, self._om_cols], self.om_sign, out=self._om_tmp)
-                self.buf[self.om_idx] = self._om_tmp
-        elif not self.const_limits:
-            self._set_limits(*qp.dynamics.limit_rows(x))
-        hi, lo = self.box_hi, self.box_lo
-        if qp.arena is not None:
-            if self.linear:
-                aP = qp.alpha * P
-                hi = np.minimum(hi, self.ahi - aP)
-                lo = np.maximum(lo, self.alo - aP)
-            else:
-                xmin, xmax, ymin, ymax = qp.arena
-                ka = qp.alpha, qp.alpha_kind
-                hi = np.minimum(hi, class_k(np.array([xmax, ymax]) - P, *ka))
-                lo = np.maximum(lo, -class_k(P - np.array([xmin, ymin]), *ka))
-            # Outside the arena the wall bound may cross the speed bound: brake inwards.
-            lo = np.minimum(lo, hi)
-        lo, hi = lo.reshape(-1), hi.reshape(-1)
-        hx = self.hx
-        hx[K : K + m] = hi
-        np.negative(lo, out=hx[K + m :])
-        if self.ks:
-            k0 = self.kg + self.kl
-            hs = self.h0 = self.srows.fill(Pz, self.G, self.buf, k0, -1.0)
-            if self.linear:
-                np.multiply(hs, qp.alpha, out=hx[k0:K])
-            else:
-                hx[k0:K] = class_k(hs, qp.alpha, qp.alpha_kind)
-            hx[k0:K] -= self.margin
-        return lo, hi
-
-    def _goal(self, Pz: np.ndarray) -> None:
-        """FCBF goal rows: Theorem 1 (eqs. (10)-(11)) or individual (eq. (9))."""
-        G, h, gamma, rho = self.G, self.h, self.gamma, self.rho
-        if not self.composite:
-            hg = self.grows.fill(Pz, G, self.buf, 0, -1.0)
-            h[: self.kg] = gamma * np.sign(hg) * np.abs(hg) ** rho
-            return
-        hg = self.grows.fill(Pz, self.Jg, self.Jbuf, 0, 1.0)
-        r = 0
-        if self.all_bounded:
-            s = 1.0 if hg[hg.argmin()] > 0 else -1.0  # on the boundary keep pushing inwards
-            np.dot(self.neg_wb, self.Jg, out=G[0])
-            h[0] = gamma * s
-            return
-        if len(self.bnd):
-            s = 1.0 if hg[self.bnd].min() > 0 else -1.0
-            G[0] = -(self.wb @ self.Jg[self.bnd])
-            h[0] = gamma * s
-            r = 1
-        hu = hg[self.unb]
-        G[r : self.kg] = -self.Jg[self.unb]
-        h[r : self.kg] = gamma * np.sign(hu) * np.abs(hu) ** rho
-
-    # -- solving ----------------------------------------------------------------------
-    def solve(
-        self, solver: QPSolver, u_ref, lb, ub, relax: bool, zero_ref: bool = False
-    ) -> QPResult:
-        """``min ||u - u_ref||^2`` over the rows: skip / closed form / solver / ladder.
-        ``zero_ref``: ``u_ref`` is all zeros (Algorithm 2's min-norm QP).
-        """
-        t0 = time.perf_counter()
-        Gx, hx, K = self.Gx, self.hx, self.K
-        if zero_ref:
-            r = np.negative(hx)
-        else:
-            r = Gx @ u_ref
-            r -= hx
-        i = int(r.argmax())  # (the first NaN, if any)
-        if r[i] <= 0.0:  # u_ref is feasible: it is the minimiser
-            return self._result(u_ref.copy(), t0, "skip", 0.0)
-        cand = None
-        nv = int(np.count_nonzero(~(r <= 0.0)))  # violated rows (a NaN row counts)
-        if nv == 1:  # one row (or bound) violated: the half-space projection
-            g = Gx[i]
-            gg = float(g @ g)
-            ri = float(r[i])
-            if gg > 1e-300 and math.isfinite(ri):
-                cand = u_ref - (ri / gg) * g
-        elif K == 0 or r[:K].max() <= 0.0:  # only bounds violated: the box projection
-            cand = np.minimum(np.maximum(u_ref, lb), ub)
-        if cand is not None:
-            rc = Gx @ cand
-            rc -= hx
-            res = float(rc[rc.argmax()])
-            if res <= _CLOSED_FORM_TOL:
-                # The feasible set lies in the half-space (box): its projection, when
-                # feasible, is the projection onto the feasible set.
-                return self._result(cand, t0, "closed_form", max(res, 0.0))
-        u = solver.solve(self.P_qp, -2.0 * u_ref, self.G, self.h, lb, ub, check=False)
-        if u is not None:  # QPSolver.solve's acceptance test, on the stacked rows
-            rc = Gx @ u
-            rc -= hx
-            res = float(rc[rc.argmax()])
-            if res <= solver.tol * max(1.0, float(np.abs(self.h).max(initial=1.0))):
-                solver.last_residual = res
-                return self._result(u, t0, "solver", max(res, 0.0))
-            solver.last_error = f"solution violates its rows by {res:.2e}"
-        kh = self.kg + self.kl
-        G, h = self.G, self.h
-        return lower_rungs(
-            solver, f"hard QP infeasible ({solver.last_error})", t0, u_ref, None, lb, ub,
-            G[:kh], h[:kh], G[kh:], h[kh:], self.weights, self.names, relax,
-        )
-
-    def _result(self, u, t0, path: str, res: float) -> QPResult:
-        return QPResult(
-            u, "hard", self._zero_slack, self.names, False, time.perf_counter() - t0,
-            residual=res, extra={"path": path},
-        )
-
-
-def octagon_inradius(max_speed: float) -> float:
-    """Speed reachable in every direction under the octagon limit (m/s)."""
-    return max_speed * math.cos(math.pi / 8)
