@@ -14,13 +14,13 @@ current objective. It knows nothing of LTL: callers hand it barrier terms.
 
 Hot-path design: rows of every term come from one compiled :class:`shields.fast.RowSet`
 (a matrix product for all of them); the problem of each ``(safety, goal, N)`` is
-compiled once (sparsity pattern, octagon rows, the ``+-I`` rows that carry the bounds)
-and rewritten in place each step; walls and the axis rows of the speed octagon are
-variable bounds, not rows. :meth:`shields.problem.Problem.solve` tries, in order: ``u_ref`` itself
-(feasible: the minimiser), the closed-form projection onto the one violated row or onto
-the box, then the solver; every candidate is checked against the stacked rows.
-Teams of at most :data:`shields.dynamics.SMALL_TEAM` robots take scalar paths for the
-per-robot ``|omega|`` rows.
+compiled once (:class:`shields.problem.Problem`: sparsity pattern, octagon rows, the
+``+-I`` rows that carry the bounds) and rewritten in place each step; walls and the
+axis rows of the speed octagon are variable bounds, not rows. Its ``solve`` tries, in
+order: ``u_ref`` itself (feasible: the minimiser), the closed-form projection onto the
+one violated row or onto the box, then the solver; every candidate is checked against
+the stacked rows. Teams of at most :data:`shields.dynamics.SMALL_TEAM` robots take
+scalar paths for the per-robot ``|omega|`` rows.
 """
 
 from __future__ import annotations
