@@ -131,7 +131,6 @@ class LassoEnv(gym.Env):
         self.sim = Simulation(sc, formulation=self.formulation, record=False)
         self.obs_builder = ObservationBuilder(self.sim.task, self._n_stages)
         lo, hi = self.obs_builder.bounds()
-        self._obs_lo, self._obs_hi = lo, hi
         if not hasattr(self, "observation_space") or self.observation_space.shape != lo.shape:
             self.observation_space = spaces.Box(lo, hi, dtype=np.float32)
             self.action_space = spaces.Box(-1.0, 1.0, (2 * sc.n,), dtype=np.float32)

@@ -71,14 +71,6 @@ class ObservationBuilder:
         )
         self._layout = self._make_layout()
         self._mine = [self._agent_props(i) for i in range(self.n)]
-        lay = self._layout
-        self._static_slice = slice(lay["goal"].start, lay["stage"].stop)
-        self._static = []  # goal and safety flags, stage one-hot: fixed per objective
-        for i in range(len(task.objectives)):
-            stage = np.zeros(self.K)
-            stage[i] = 1.0
-            self._static.append(np.concatenate([self._flags[i], stage]).astype(np.float32))
-        self._nr = self.n * len(self.regions)
         lo, hi = self.bounds()
         self._lo, self._hi = lo, hi
         self._compile()
@@ -91,23 +83,21 @@ class ObservationBuilder:
         n, R, s = self.n, len(self.regions), self.s
         lay = self._layout
         rob0, reg0 = lay["robots"].start, lay["regions"].start
-        rows, cols, vals, const, idx = [], [], [], [], []
+        cols, vals, const, idx = [], [], [], []  # one row of A per affine entry
         for i in range(n):
             for c in range(2):  # p_i
-                rows.append(len(idx))
                 cols.append(2 * i + c)
                 vals.append(1.0)
                 const.append(0.0)
                 idx.append(rob0 + s * i + c)
             for g in range(R):  # c_g - p_i
                 for c in range(2):
-                    rows.append(len(idx))
                     cols.append(2 * i + c)
                     vals.append(-1.0)
                     const.append(float(self.region_xy[g, c]))
                     idx.append(reg0 + 3 * (i * R + g) + c)
         A = np.zeros((len(idx), 2 * n))
-        A[rows, cols] = vals
+        A[np.arange(len(idx)), cols] = vals
         self._aff_A, self._aff_c = A, np.array(const)
         self._aff_idx = np.array(idx, dtype=np.intp)
         met = [reg0 + 3 * k + 2 for k in range(n * R)]  # robot.region metrics
@@ -115,10 +105,11 @@ class ObservationBuilder:
         self._met_idx = np.array(met, dtype=np.intp)
         self._cs_idx = np.array([rob0 + s * i + 2 + c for i in range(n) for c in range(2)]
                                 if self.unicycle else [], dtype=np.intp)
-        self._templates = []
-        for st in self._static:
+        self._templates = []  # goal and safety flags, stage one-hot: fixed per objective
+        for i, flags in enumerate(self._flags):
             o = np.zeros(self.size, dtype=np.float32)
-            o[self._static_slice] = st
+            o[lay["goal"].start : lay["safety"].stop] = flags
+            o[lay["stage"].start + i] = 1.0
             self._templates.append(o)
 
     def _objective_flags(self, i: int) -> np.ndarray:

@@ -71,7 +71,7 @@ class Simulation:
         self._P.flags.writeable = False
 
     def reset(self, x0: np.ndarray | None = None) -> None:
-        self.x = self.scenario.initial_state() if x0 is None else np.array(x0, dtype=float)
+        self.x = self.scenario.initial_state() if x0 is None else x0  # the setter copies
         self.t = 0
         self.task.reset(self._P)
         self._states = [self.x.copy()]

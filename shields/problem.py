@@ -279,7 +279,7 @@ class Problem:
             rc = Gx @ u
             rc -= hx
             res = float(rc[rc.argmax()])
-            if res <= solver.tol * max(1.0, float(np.abs(self.h).max(initial=1.0))):
+            if res <= solver.accept_tol(self.h):
                 solver.last_residual = res
                 return self._result(u, t0, "solver", max(res, 0.0))
             solver.last_error = f"solution violates its rows by {res:.2e}"

@@ -131,7 +131,7 @@ class QPSolver:
             return None
         if not check:
             return u
-        tol = self.tol * max(1.0, float(np.abs(h_qp).max(initial=1.0)))
+        tol = self.accept_tol(h_qp)
         parts = [] if G_qp is None or not len(h_qp) else [G_qp @ u - h_qp]
         if lb is not None:
             parts.append(lb - u)
@@ -143,6 +143,10 @@ class QPSolver:
             self.last_error = f"solution violates its rows by {res:.2e}"
             return None
         return u
+
+    def accept_tol(self, h_qp: np.ndarray) -> float:
+        """Largest residual accepted from a point on rows with right-hand side ``h_qp``."""
+        return self.tol * max(1.0, float(np.abs(h_qp).max(initial=1.0)))
 
     # -- backends -------------------------------------------------------------------
     def _solve_daqp(self, P, q, G, h, lb, ub):
