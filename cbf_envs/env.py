@@ -166,13 +166,11 @@ class LassoEnv(gym.Env):
         clipped to [-1, 1], times ``max_speed``, scaled into the input limits.
         Non-finite entries stay non-finite (the shield replaces them).
         """
-        a = np.asarray(action, dtype=float).reshape(self.scenario.n, 2)
-        if not np.isfinite(a).all():
-            return a * self.scenario.max_speed
-        u = np.maximum(a, -1.0)
-        np.minimum(u, 1.0, out=u)
-        u *= self.scenario.max_speed
-        return self.sim.dynamics.saturate(self.sim.x, u)
+        a = np.asarray(action, dtype=float).reshape(-1)
+        u = self.sim.dynamics.clip_saturate(self.sim.x, a, self.scenario.max_speed)
+        if u is None:
+            return a.reshape(self.scenario.n, 2) * self.scenario.max_speed
+        return u
 
     def action_from_velocity(self, u: np.ndarray) -> np.ndarray:
         """The normalised action (2N,) float32 that applies velocities ``u`` (N, 2)."""
@@ -198,18 +196,16 @@ class LassoEnv(gym.Env):
             raise ValueError(
                 f"action must have shape {self.action_space.shape}, got {np.shape(action)}"
             )
-        if not np.isfinite(a).all():
+        # clipped, scaled and saturated into a new array (the caller's is not modified)
+        u = self.sim.dynamics.clip_saturate(self.sim.x, a, self.scenario.max_speed)
+        if u is None:
             bad = np.flatnonzero(~np.isfinite(a))
             raise ValueError(
                 f"non-finite action entries at indices {bad.tolist()} (values "
                 f"{a[bad].tolist()}); the state was not changed"
             )
         phi0 = self.sim.task.phi
-        # Simulation.step scales into the input limits and stops robots at the walls.
-        u = np.maximum(a, -1.0)  # a copy: the caller's action is not modified
-        np.minimum(u, 1.0, out=u)
-        u *= self.scenario.max_speed
-        ev = self.sim.step(u)
+        ev = self.sim.step(u, saturated=True)  # (it stops robots at the walls)
         P = self.sim.points()
         phi1 = ev.progress
         reward = (

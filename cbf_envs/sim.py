@@ -92,13 +92,18 @@ class Simulation:
         """Labelled points (N, 2), m (cached and read-only)."""
         return self._P
 
-    def step(self, u: np.ndarray, qp_seconds: float = 0.0) -> StepEvents:
-        """Apply point velocities ``u`` (N, 2), m/s, saturated to the limits, for ``dt``.
+    def step(
+        self, u: np.ndarray, qp_seconds: float = 0.0, saturated: bool = False
+    ) -> StepEvents:
+        """Apply point velocities ``u`` (N, 2), m/s, saturated to the limits, for ``dt``
+        (``saturated``: ``u`` is a float array already within them, e.g. from
+        :meth:`Dynamics.clip_saturate`).
 
         The arena is a physical wall: a labelled point that would leave it is stopped
         at the wall (the shield and Algorithm 2 never get there: their walls are ZCBFs).
         """
-        u = self.dynamics.saturate(self._x, np.array(u, dtype=float).reshape(self.n, 2))
+        if not saturated:
+            u = self.dynamics.saturate(self._x, np.array(u, dtype=float).reshape(self.n, 2))
         x, P = self.dynamics.advance(self._x, u, self.scenario.dt)
         if self._outside(P):
             P = np.clip(P, self._lo, self._hi)

@@ -38,6 +38,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from shields import jit
+
 __all__ = ["Dynamics", "SingleIntegrator", "Unicycle", "make_dynamics", "SMALL_TEAM"]
 
 _COS8 = math.cos(math.pi / 8.0)
@@ -82,6 +84,8 @@ class Dynamics:
             raise ValueError(f"max_speed must be a positive number of m/s, got {self.max_speed!r}")
         self._oct_A, self._oct_b = _octagon(self.max_speed)
         self._inv_a = 1.0 / (self.max_speed * _COS8)
+        self._uni, self._inv_lw = False, 0.0  # the |omega| gauge (Unicycle sets them)
+        self.jit = jit.ENABLED  # shields.jit kernels (read when the model is built)
 
     # -- geometry ---------------------------------------------------------------------
     def point(self, x: np.ndarray) -> np.ndarray:
@@ -127,12 +131,35 @@ class Dynamics:
 
         Returns ``u`` itself when every robot is inside its limits.
         """
+        if self.jit and u.dtype == np.float64 and u.flags.c_contiguous:
+            out = np.empty(u.shape)
+            r = jit.clip_saturate(u.reshape(-1), math.inf, 1.0, x, self._uni, self._inv_a,
+                                  self._inv_lw, out)
+            if r >= 0:
+                return out if r else u
+            return self._saturate_vec(x, u)  # (non-finite entries: as the numpy path)
         if u.shape[0] <= SMALL_TEAM:
             g = self._gauges(x, u.tolist())
             if max(g) <= 1.0:
                 return u
             return u / np.maximum(g, 1.0)[:, None]
         return self._saturate_vec(x, u)
+
+    def clip_saturate(self, x: np.ndarray, a: np.ndarray, scale: float) -> np.ndarray | None:
+        """``saturate(x, clip(a, -1, 1) * scale)`` for a flat action ``a`` (2N,): the
+        velocities (N, 2) an env applies for a normalised action (a new array), or None
+        if an entry of ``a`` is not finite.
+        """
+        if self.jit and a.dtype == np.float64 and a.flags.c_contiguous:
+            out = np.empty((a.shape[0] // 2, 2))
+            r = jit.clip_saturate(a, 1.0, scale, x, self._uni, self._inv_a, self._inv_lw, out)
+            return None if r < 0 else out
+        if not np.isfinite(a).all():
+            return None
+        u = np.maximum(a, -1.0).reshape(-1, 2)
+        np.minimum(u, 1.0, out=u)
+        u *= scale
+        return self.saturate(x, u)
 
     def _saturate_vec(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """:meth:`saturate`, vectorised over robots."""
@@ -205,6 +232,7 @@ class Unicycle(Dynamics):
         self.state_dim = 3
         self.name = "unicycle"
         self._inv_lw = 1.0 / (self.projection_distance * self.max_angular_speed)
+        self._uni = True
 
     def point(self, x: np.ndarray) -> np.ndarray:
         l = self.projection_distance
@@ -275,9 +303,17 @@ class Unicycle(Dynamics):
         With ``u`` held, ``psi = theta - atan2(u_y, u_x)`` obeys
         ``psi_dot = -(|u| / l) sin(psi)``, so ``tan(psi'/2) = tan(psi/2) exp(-|u| dt / l)``.
         """
+        if self.jit and x.dtype == u.dtype == np.float64:
+            return self._step_jit(x, u, dt)[0]
         if x.shape[0] <= SMALL_TEAM:
             return self._step_small(x, u, dt)
         return self._step_vec(x, u, dt)
+
+    def _step_jit(self, x: np.ndarray, u: np.ndarray, dt: float):
+        """:meth:`advance` by the kernel :func:`shields.jit.unicycle_advance`."""
+        x1, P1 = np.empty(x.shape), np.empty((x.shape[0], 2))
+        jit.unicycle_advance(x, u, float(dt), self.projection_distance, x1, P1)
+        return x1, P1
 
     def _step_vec(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
         """:meth:`step`, vectorised over robots."""
@@ -302,6 +338,8 @@ class Unicycle(Dynamics):
         return self.state_from_point(p, theta)
 
     def advance(self, x: np.ndarray, u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        if self.jit and x.dtype == u.dtype == np.float64:
+            return self._step_jit(x, u, dt)
         if x.shape[0] <= SMALL_TEAM:
             return self._step_small(x, u, dt, points=True)
         x1 = self._step_vec(x, u, dt)

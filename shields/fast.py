@@ -51,6 +51,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from shields import jit
 from shields.barriers import Barrier, Connectivity, Disc, Ellipse, Negated, PairDistance
 
 __all__ = ["RowSet", "DENSE_MAX"]
@@ -160,6 +161,7 @@ class RowSet:
         self._place: dict[tuple[int, int, int], np.ndarray] = {}
         self._q = q
         self._dense: dict[int, tuple | None] = {}
+        self.jit = jit.ENABLED  # compiled kernels on the compact form (shields.jit)
 
     # -- dense compiled form ----------------------------------------------------------
     def _compile_dense(self, size: int) -> tuple | None:
@@ -171,10 +173,12 @@ class RowSet:
         """
         kq = self.kq
         ns = 4 if self.has_pair else 2
-        if kq * ns * size > DENSE_MAX:
+        if not self.jit and kq * ns * size > DENSE_MAX:
             return None
         q = self._q
-        L = np.zeros((kq, ns, size))
+        # with the kernels: the compact form C (kq*ns, ns+1), gradient entry (r, t) =
+        # C[., :ns] . Pz[sidx[r]] + C[., ns] (at most 4 coordinates; O(kq), no size cap)
+        L = np.zeros((kq, ns, ns + 1 if self.jit else size))
         bz = np.zeros((kq, ns))
         kc = np.zeros(kq)
         sidx = np.full((kq, ns), size - 2, dtype=np.intp)  # unused slots read the 0
@@ -201,10 +205,10 @@ class RowSet:
             kc[r] = sg * (cst + e * d1 * d1 - c @ M @ c)
             for t in range(ns):
                 for v in range(ns):
-                    L[r, t, sidx[r, v]] += 2.0 * Qr[t, v]
-                L[r, t, one] += br[t]
+                    L[r, t, v if self.jit else sidx[r, v]] += 2.0 * Qr[t, v]
+                L[r, t, ns if self.jit else one] += br[t]
             bz[r] = br
-        return (L.reshape(kq * ns, size), bz.reshape(-1), sidx.reshape(-1), kc,
+        return (L.reshape(kq * ns, -1), bz.reshape(-1), sidx.reshape(-1), kc,
                 np.full(ns, 0.5), ns)
 
     def _dense_form(self, size: int) -> tuple | None:
@@ -217,6 +221,10 @@ class RowSet:
     def _dense_eval(self, dense: tuple, Pz: np.ndarray):
         """``(polynomial values (kq,), gradient entries (kq * ns,))`` at ``Pz``."""
         L, bz, sidx, kc, half, ns = dense
+        if self.jit:
+            hq, g = np.empty(self.kq), np.empty(self.kq * ns)
+            jit.rows_eval(L, bz, sidx, kc, ns, Pz, hq, g)
+            return hq, g
         g = L @ Pz
         t = g + bz
         t *= Pz.take(sidx)
@@ -344,7 +352,19 @@ class RowSet:
         m = G.shape[1]
         out = None if self.pure else np.empty(self.k)
         dense = self._dense_form(len(Pz)) if self.kq else None
-        if dense is not None:
+        if dense is not None and self.jit:  # one kernel call writes rows and values
+            idx = self.placement(m, row0, Gflat.size - 1)
+            L, bz, sidx, kc, _, ns = dense
+            h = np.empty(self.kq)
+            if self.metric:
+                jit.rows_fill_metric(L, bz, sidx, kc, ns, Pz, idx, Gflat, sign, self.sc0, h)
+            else:
+                jit.rows_fill(L, bz, sidx, kc, ns, Pz, idx, Gflat, sign, h)
+            if out is None:
+                out = h
+            else:
+                out[self.qrow] = h
+        elif dense is not None:
             h, g = self._dense_eval(dense, Pz)
             idx = self.placement(m, row0, Gflat.size - 1)
             if self.metric:  # grad = -s scale (grad q) / (2 sqrt(q)), 0 at the centre

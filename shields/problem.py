@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from shields import jit
 from shields.cbf import _check_gamma_rho as check_gamma_rho
 from shields.cbf import class_k, discrete_margin
 from shields.dynamics import SMALL_TEAM, Dynamics, Unicycle
@@ -159,6 +160,44 @@ class Problem:
             xmin, xmax, ymin, ymax = qp.arena
             self.ahi = class_k(np.array([xmax, ymax]), qp.alpha, "linear")
             self.alo = class_k(np.array([xmin, ymin]), qp.alpha, "linear")
+        self.jit = jit.ENABLED
+        self.jrows = self._jit_rows() if self.jit else None
+        self._jfill = self._jit_fill_args() if self.jrows is not None else None
+
+    def _jit_rows(self) -> tuple | None:
+        """``(C, bz, sidx, kc, ns)`` of the ZCBF rows' compact form for the kernels of
+        :mod:`shields.jit` (empty arrays without rows), or None when a row is off it.
+        """
+        srows = self.srows
+        if not self.ks:
+            rows = (np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.intp), np.zeros(0), 2)
+        else:
+            dense = srows._dense_form(2 * self.n + 2) if srows.pure and srows.jit else None
+            if dense is None:
+                return None
+            rows = dense[:4] + (dense[5],)
+        # scratch of shields.jit.crossed: padded points, values, gradient entries
+        self.jscratch = (np.empty(2 * self.n + 2), np.empty(srows.kq), np.empty(rows[1].size))
+        return rows
+
+    def _jit_fill_args(self) -> tuple | None:
+        """The constant arguments of :func:`shields.jit.shield_fill`, or None where it
+        does not apply (goal rows, a non-linear ``alpha``, state-dependent limits other
+        than the unicycle's).
+        """
+        qp, ks = self.qp, self.ks
+        if self.grows is not None or not self.linear or not (self.uni or self.const_limits):
+            return None
+        idx = (self.srows.placement(self.m, self.kg + self.kl, self.buf.size - 1) if ks
+               else np.zeros(0, dtype=np.intp))
+        walls = (np.concatenate([self.ahi, self.alo]) if qp.arena is not None
+                 else np.zeros(0))
+        om = self.om_idx_flat if self.uni else np.zeros(0, dtype=np.intp)
+        margin = np.ascontiguousarray(np.broadcast_to(self.margin, (ks,)), dtype=float)
+        return (self.uni, om, np.ascontiguousarray(self.box_hi).reshape(-1),
+                np.ascontiguousarray(self.box_lo).reshape(-1), walls, float(qp.alpha),
+                *self.jrows, idx, margin, self.buf, self.hx, self.K, self.kg + self.kl,
+                np.empty(self.m + 2))
 
     def _set_limits(self, A, b) -> None:
         self.buf[self.lim_idx] = A[:, 4:, :].reshape(-1)
@@ -168,6 +207,12 @@ class Problem:
 
     def fill(self, x: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Rewrite the rows at the state ``x`` (points ``P``); return ``(lb, ub)`` views."""
+        if self._jfill is not None:
+            jf = self._jfill
+            h0, lo, hi = np.empty(self.ks), np.empty(self.m), np.empty(self.m)
+            jit.shield_fill(P, x, *jf, h0, lo, hi)
+            self.h0 = h0
+            return lo, hi
         qp = self.qp
         K, m = self.K, self.m
         Pz = RowSet.padded(P)
@@ -248,6 +293,14 @@ class Problem:
         """
         t0 = time.perf_counter()
         Gx, hx, K = self.Gx, self.hx, self.K
+        if self.jit:
+            cand = np.empty(self.m)
+            path, res = jit.prefilter(Gx, hx, K, u_ref, lb, ub, _CLOSED_FORM_TOL, cand)
+            if path == 0:
+                return self._result(cand, t0, "skip", 0.0)
+            if path == 1:
+                return self._result(cand, t0, "closed_form", res)
+            return self._solver_rungs(solver, u_ref, lb, ub, relax, t0)
         if zero_ref:
             r = np.negative(hx)
         else:
@@ -274,11 +327,19 @@ class Problem:
                 # The feasible set lies in the half-space (box): its projection, when
                 # feasible, is the projection onto the feasible set.
                 return self._result(cand, t0, "closed_form", max(res, 0.0))
+        return self._solver_rungs(solver, u_ref, lb, ub, relax, t0)
+
+    def _solver_rungs(self, solver: QPSolver, u_ref, lb, ub, relax: bool, t0) -> QPResult:
+        """The solver on the hard rows, then the lower rungs of the ladder."""
+        Gx, hx = self.Gx, self.hx
         u = solver.solve(self.P_qp, -2.0 * u_ref, self.G, self.h, lb, ub, check=False)
         if u is not None:  # QPSolver.solve's acceptance test, on the stacked rows
-            rc = Gx @ u
-            rc -= hx
-            res = float(rc[rc.argmax()])
+            if self.jit:
+                res = jit.residual(Gx, hx, u)
+            else:
+                rc = Gx @ u
+                rc -= hx
+                res = float(rc[rc.argmax()])
             if res <= solver.accept_tol(self.h):
                 solver.last_residual = res
                 return self._result(u, t0, "solver", max(res, 0.0))

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from shields import jit
 from shields.barriers import Barrier
 from shields.cbf import class_k
 from shields.dynamics import SMALL_TEAM, Dynamics, SingleIntegrator, Unicycle
@@ -206,9 +207,11 @@ class CBFQP:
         self.tighten = float(tighten)
         self._cache: dict[tuple, Problem] = {}
         self._last: tuple | None = None  # (x, safety, P, problem) of the last project
+        self._arena_arr = np.zeros(0)  # (xmin, xmax, ymin, ymax) for shields.jit.crossed
         if self.arena is not None:
             a = self.arena
             self._arena_lo_hi = (np.array([a[0], a[2]]), np.array([a[1], a[3]]))
+            self._arena_arr = np.array(a, dtype=float)
 
     # -- public -------------------------------------------------------------------------
     def project(
@@ -267,15 +270,21 @@ class CBFQP:
         input limits, as the env applies it (``saturated=True``: it already is).
         """
         u = np.asarray(u, dtype=float)
-        if not np.isfinite(u).all():
-            return True
         dyn = self.dynamics
-        if not saturated:
-            u = dyn.saturate(x, u)
         last = self._last
         # the last projection's points and h, if made at this very (read-only) state
         reuse = (last is not None and last[0] is x and last[1] is safety
                  and not x.flags.writeable)
+        if reuse and last[3].jrows is not None and type(dyn) in _POINT_EXACT:
+            prob = last[3]  # one kernel call (finite, rows, walls)
+            if not saturated:
+                u = dyn.saturate(x, u)
+            return jit.crossed(*prob.jrows, last[2], u, self.dt, prob.h0, self._arena_arr,
+                               *prob.jscratch)
+        if not np.isfinite(u).all():
+            return True
+        if not saturated:
+            u = dyn.saturate(x, u)
         P0 = last[2] if reuse else dyn.point(x)
         if type(dyn) in _POINT_EXACT:  # p' = p + u dt exactly (shields.dynamics docstring)
             P1 = P0 + u * self.dt

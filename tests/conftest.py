@@ -5,3 +5,18 @@ import os
 os.environ.setdefault("MPLBACKEND", "Agg")
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # pygame 'human' windows off-screen
 os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(params=["jit", "numpy"])
+def kernels(request, monkeypatch):
+    """Run a test with the compiled kernels of ``shields.jit`` and with their numpy
+    twins (objects read ``shields.jit.ENABLED`` when they are built)."""
+    import shields.jit
+
+    if request.param == "jit" and not shields.jit.ENABLED:
+        pytest.skip("compiled kernels are off (CBF_ENVS_JIT=0 or numba missing)")
+    if request.param == "numpy":
+        monkeypatch.setattr(shields.jit, "ENABLED", False)
+    return request.param

@@ -53,7 +53,7 @@ def random_world(rng, n, kind):
 
 @pytest.mark.parametrize("kind", ["si", "uni"])
 @pytest.mark.parametrize("n", [1, 3, 8, 10])  # 10 > SMALL_TEAM: vectorised paths
-def test_fast_path_matches_reference_solver_on_random_instances(kind, n):
+def test_fast_path_matches_reference_solver_on_random_instances(kind, n, kernels):
     rng = np.random.default_rng(n + (0 if kind == "si" else 100))
     paths = set()
     for _ in range(40):
@@ -72,13 +72,19 @@ def test_fast_path_matches_reference_solver_on_random_instances(kind, n):
     assert "solver" in paths or "closed_form" in paths
 
 
-@pytest.mark.parametrize("dense", [True, False])
-def test_rowset_matches_barrier_evaluate_and_metric(dense, monkeypatch):
-    """Both row paths (the dense compiled form and the elementwise one, which large
-    teams take) agree with each barrier's own evaluate / metric."""
+@pytest.mark.parametrize("mode", ["jit", "dense", "elementwise"])
+def test_rowset_matches_barrier_evaluate_and_metric(mode, monkeypatch):
+    """Every row path (the kernels on the compact form, the numpy dense form, and the
+    elementwise one that large teams take without the kernels) agrees with each
+    barrier's own evaluate / metric."""
     import shields.fast
+    import shields.jit
 
-    if not dense:
+    if mode == "jit" and not shields.jit.ENABLED:
+        pytest.skip("compiled kernels are off")
+    if mode != "jit":
+        monkeypatch.setattr(shields.jit, "ENABLED", False)
+    if mode == "elementwise":
         monkeypatch.setattr(shields.fast, "DENSE_MAX", 0)
     rng = np.random.default_rng(3)
     P = rng.uniform(-1, 1, size=(4, 2))
@@ -110,7 +116,8 @@ def test_rowset_matches_barrier_evaluate_and_metric(dense, monkeypatch):
     np.testing.assert_allclose(
         Jm, np.vstack([b.metric(P)[1].reshape(1, m) for b in goal]), atol=1e-12)
     np.testing.assert_allclose(mrows.values(P), v, atol=1e-12)
-    assert (rows._dense_form(len(RowSet.padded(P))) is not None) == dense
+    assert (rows._dense_form(len(RowSet.padded(P))) is not None) == (mode != "elementwise")
+    assert rows.jit == (mode == "jit")
 
 
 def test_feasible_u_nom_is_returned_without_a_solve():

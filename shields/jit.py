@@ -1,0 +1,321 @@
+"""Compiled kernels of the hot path (numba), and the switch that turns them off.
+
+On teams of a few robots the shield's and the env's work is a few dozen numbers, and
+numpy's cost is per call (0.3-1 us), not per entry: a step made of forty numpy calls
+costs forty calls. The kernels here do one such stage in one call of compiled code:
+
+* :func:`rows_eval` / :func:`rows_fill` / :func:`rows_fill_metric` -- every row of a
+  :class:`shields.fast.RowSet` (its compact form: each gradient entry is a combination
+  of at most four coordinates), writing the gradients into the QP's matrix in place;
+* :func:`shield_fill` -- all of :meth:`shields.problem.Problem.fill` for a shield;
+* :func:`prefilter` -- :meth:`shields.problem.Problem.solve`'s first tries: ``u_ref``
+  itself, the projection onto the one violated row or onto the box, each checked
+  against the stacked rows;
+* :func:`crossed` -- the pre-filter check of :meth:`shields.shield.CBFQP.would_violate`;
+* :func:`clip_saturate` and :func:`unicycle_advance` -- the action mapping, the input
+  limits and the unicycle's exact step (:mod:`shields.dynamics`).
+
+Each kernel has a numpy (or Python-float) twin that stays the reference: the tests
+check the two against each other, and the twin runs wherever a kernel does not apply.
+Set ``CBF_ENVS_JIT=0`` to run the twins only (numba is then not imported); without
+numba installed they run too. Kernels compile on first use and are cached on disk
+(numba's ``cache=True``), so a new process loads them in milliseconds.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+
+__all__ = ["ENABLED", "rows_eval", "rows_fill", "rows_fill_metric", "shield_fill", "residual",
+           "prefilter", "crossed", "clip_saturate", "unicycle_advance"]
+
+
+def _numba_njit():
+    if os.environ.get("CBF_ENVS_JIT", "1").strip().lower() in ("0", "false", "no", "off"):
+        return None
+    try:
+        from numba import njit
+    except ImportError:  # pragma: no cover - numba is a dependency
+        return None
+    return njit
+
+
+_njit = _numba_njit()
+#: Whether the compiled kernels are in use (objects read it when they are built).
+ENABLED: bool = _njit is not None
+
+
+def _kernel(f):
+    """``numba.njit(cache=True)`` when enabled; the plain function otherwise."""
+    if _njit is None:
+        return f
+    return _njit(cache=True, nogil=True, error_model="numpy")(f)
+
+
+# -- barrier rows -------------------------------------------------------------------------
+@_kernel
+def rows_eval(C, bz, sidx, kc, ns, Pz, hq, g):  # pragma: no cover - compiled
+    """Polynomial value ``hq[r]`` of every row and its gradient entries ``g`` (kq * ns).
+
+    ``g[i] = C[i, :ns] . Pz[sidx[r*ns : r*ns+ns]] + C[i, ns]`` for entry ``i = r*ns + t``;
+    ``hq[r] = (g + bz)[r*ns : r*ns+ns] . Pz[sidx[...]] / 2 + kc[r]``.
+    """
+    for r in range(kc.shape[0]):
+        b = r * ns
+        acc = 0.0
+        for t in range(ns):
+            i = b + t
+            s = C[i, ns]
+            for v in range(ns):
+                s += C[i, v] * Pz[sidx[b + v]]
+            g[i] = s
+            acc += (s + bz[i]) * Pz[sidx[i]]
+        hq[r] = 0.5 * acc + kc[r]
+
+
+@_kernel
+def rows_fill(C, bz, sidx, kc, ns, Pz, idx, Gflat, sign, hq):  # pragma: no cover - compiled
+    """:func:`rows_eval`, writing ``sign * g[i]`` to ``Gflat[idx[i]]`` (value mode)."""
+    for r in range(kc.shape[0]):
+        b = r * ns
+        acc = 0.0
+        for t in range(ns):
+            i = b + t
+            s = C[i, ns]
+            for v in range(ns):
+                s += C[i, v] * Pz[sidx[b + v]]
+            Gflat[idx[i]] = sign * s
+            acc += (s + bz[i]) * Pz[sidx[i]]
+        hq[r] = 0.5 * acc + kc[r]
+
+
+@_kernel
+def rows_fill_metric(C, bz, sidx, kc, ns, Pz, idx, Gflat, sign, sc0, hq):  # pragma: no cover
+    """Metric mode of :func:`rows_fill`: the polynomial is ``q = d^T M' d``, the value
+    ``sc0 (1 - sqrt(q))`` and the gradient ``-sc0 grad(q) / (2 sqrt(q))`` (0 at the centre).
+    """
+    for r in range(kc.shape[0]):
+        b = r * ns
+        acc = 0.0
+        for t in range(ns):
+            i = b + t
+            s = C[i, ns]
+            for v in range(ns):
+                s += C[i, v] * Pz[sidx[b + v]]
+            Gflat[idx[i]] = s
+            acc += (s + bz[i]) * Pz[sidx[i]]
+        q = 0.5 * acc + kc[r]
+        rq = math.sqrt(q) if q > 0.0 else 0.0
+        f = 0.0 if rq <= 1e-12 else (-0.5 * sign) * sc0[r] / rq
+        for t in range(ns):
+            Gflat[idx[b + t]] *= f
+        hq[r] = sc0[r] - sc0[r] * rq
+
+
+@_kernel
+def shield_fill(P, x, uni, om_idx, box_hi, box_lo, walls, alpha, C, bz, sidx, kc, ns, idx,
+                margin, buf, hx, K, k0, Pz, h0, lo, hi):  # pragma: no cover - compiled
+    """:meth:`shields.problem.Problem.fill` of a shield problem (no goal rows, linear
+    ``alpha``): ``Pz = (P, 0, 1)``; for a unicycle (``uni``) the ``|omega|`` row pair
+    of each heading ``x[:, 2]`` at the flat indices ``om_idx`` (4 per robot) of ``buf``; the
+    bounds ``lo``/``hi`` (2N,) from the speed box and the walls
+    (``walls = alpha (xmax, ymax, xmin, ymin)``, empty: no arena), also written to the
+    ``+-I`` rows of ``hx``; the ZCBF rows (``-grad h`` into ``buf`` at ``idx``, ``h``
+    into ``h0``, ``alpha h - margin`` into ``hx[k0:K]``).
+    """
+    n = P.shape[0]
+    m = 2 * n
+    for a in range(n):
+        Pz[2 * a] = P[a, 0]
+        Pz[2 * a + 1] = P[a, 1]
+    Pz[m] = 0.0
+    Pz[m + 1] = 1.0
+    for a in range(n if uni else 0):
+        sn, cs = math.sin(x[a, 2]), math.cos(x[a, 2])
+        buf[om_idx[4 * a]] = -sn
+        buf[om_idx[4 * a + 1]] = cs
+        buf[om_idx[4 * a + 2]] = sn
+        buf[om_idx[4 * a + 3]] = -cs
+    arena = walls.shape[0] == 4
+    for j in range(m):
+        up, dn = box_hi[j], box_lo[j]
+        if arena:
+            up = min(up, walls[j % 2] - alpha * Pz[j])
+            dn = max(dn, walls[2 + j % 2] - alpha * Pz[j])
+            dn = min(dn, up)  # outside the arena: brake inwards
+        hi[j] = up
+        lo[j] = dn
+        hx[K + j] = up
+        hx[K + m + j] = -dn
+    if kc.shape[0]:
+        rows_fill(C, bz, sidx, kc, ns, Pz, idx, buf, -1.0, h0)
+        for r in range(kc.shape[0]):
+            hx[k0 + r] = alpha * h0[r] - margin[r]
+
+
+# -- the QP's first tries -----------------------------------------------------------------
+@_kernel
+def residual(Gx, hx, u):  # pragma: no cover - compiled
+    """``max_i (Gx u - hx)_i`` (NaN if a row is NaN)."""
+    R, m = Gx.shape
+    res = -np.inf
+    for i in range(R):
+        s = -hx[i]
+        for j in range(m):
+            s += Gx[i, j] * u[j]
+        if s != s:
+            return s
+        if s > res:
+            res = s
+    return res
+
+
+@_kernel
+def prefilter(Gx, hx, K, u_ref, lb, ub, tol, out):  # pragma: no cover - compiled
+    """``(path, residual)``: 0 = ``u_ref`` meets every row; 1 = the closed-form point
+    (half-space or box projection) written to ``out`` meets them to ``tol``; 2 = neither
+    (call the solver). Rows are ``Gx u <= hx`` (bounds included as ``+-I`` rows; the
+    first ``K`` are general rows). A NaN row counts as violated.
+    """
+    R, m = Gx.shape
+    imax = 0
+    rmax = -np.inf
+    nv = 0
+    kv = 0
+    for i in range(R):
+        s = -hx[i]
+        for j in range(m):
+            s += Gx[i, j] * u_ref[j]
+        if not (s <= 0.0):
+            nv += 1
+            if i < K:
+                kv += 1
+            if s != s:  # NaN: first one wins, as argmax does
+                if rmax == rmax:
+                    rmax = s
+                    imax = i
+                continue
+        if s > rmax:
+            rmax = s
+            imax = i
+    if nv == 0:
+        for j in range(m):
+            out[j] = u_ref[j]
+        return 0, 0.0
+    if nv == 1:
+        gg = 0.0
+        for j in range(m):
+            gg += Gx[imax, j] * Gx[imax, j]
+        if not (gg > 1e-300 and math.isfinite(rmax)):
+            return 2, 0.0
+        f = rmax / gg
+        for j in range(m):
+            out[j] = u_ref[j] - f * Gx[imax, j]
+    elif kv == 0:
+        for j in range(m):
+            out[j] = min(max(u_ref[j], lb[j]), ub[j])
+    else:
+        return 2, 0.0
+    res = residual(Gx, hx, out)
+    if res <= tol:
+        return 1, max(res, 0.0)
+    return 2, 0.0
+
+
+@_kernel
+def crossed(C, bz, sidx, kc, ns, P0, u, dt, h0, arena, Pz, hq, g):  # pragma: no cover
+    """Whether the points ``P0 + u dt`` leave a row with ``h0 >= 0`` (``h0`` at ``P0``),
+    or cross an arena wall (``arena = (xmin, xmax, ymin, ymax)``, empty: none), or ``u``
+    is not finite.
+    ``Pz``, ``hq``, ``g``: scratch of the sizes :func:`rows_eval` takes.
+    """
+    n = P0.shape[0]
+    for a in range(n):
+        if not (math.isfinite(u[a, 0]) and math.isfinite(u[a, 1])):
+            return True
+    for a in range(n):
+        Pz[2 * a] = P0[a, 0] + u[a, 0] * dt
+        Pz[2 * a + 1] = P0[a, 1] + u[a, 1] * dt
+    Pz[2 * n] = 0.0
+    Pz[2 * n + 1] = 1.0
+    if kc.shape[0]:
+        rows_eval(C, bz, sidx, kc, ns, Pz, hq, g)
+        for r in range(kc.shape[0]):
+            if hq[r] < 0.0 and h0[r] >= 0.0:
+                return True
+    if arena.shape[0] == 4:
+        x0, x1, y0, y1 = arena[0], arena[1], arena[2], arena[3]
+        for a in range(n):
+            px, py = P0[a, 0], P0[a, 1]
+            qx, qy = Pz[2 * a], Pz[2 * a + 1]
+            if (px >= x0 > qx) or (px <= x1 < qx) or (py >= y0 > qy) or (py <= y1 < qy):
+                return True
+    return False
+
+
+# -- dynamics -----------------------------------------------------------------------------
+@_kernel
+def clip_saturate(a, lim, scale, x, uni, inv_a, inv_lw, out):  # pragma: no cover - compiled
+    """``out`` (N, 2) = ``clip(a, -lim, lim) * scale`` (``a`` flat, 2N), each robot
+    scaled into its input limits along its own direction (``Dynamics.saturate``).
+
+    The octagon gauge is ``max(|u_x|, |u_y|, (|u_x| + |u_y|) / sqrt 2) * inv_a``; for a
+    unicycle (``uni``; headings ``x[:, 2]``) also ``|omega|``'s
+    ``|cos(theta) u_y - sin(theta) u_x| * inv_lw``; a robot with gauge > 1 is divided
+    by it. ``lim = inf`` skips the clip. Returns -1 (``out`` unset) if an entry of
+    ``a`` is not finite, 1 if a robot was scaled, 0 otherwise.
+    """
+    n = out.shape[0]
+    for j in range(2 * n):
+        if not math.isfinite(a[j]):
+            return -1
+    s2 = math.sqrt(0.5)
+    scaled = 0
+    for i in range(n):
+        ux = min(max(a[2 * i], -lim), lim) * scale
+        uy = min(max(a[2 * i + 1], -lim), lim) * scale
+        ax, ay = abs(ux), abs(uy)
+        gmax = max(max(ax, ay), (ax + ay) * s2) * inv_a
+        if uni:
+            th = x[i, 2]
+            gw = abs(math.cos(th) * uy - math.sin(th) * ux) * inv_lw
+            if gw > gmax:
+                gmax = gw
+        if gmax > 1.0:
+            ux /= gmax
+            uy /= gmax
+            scaled = 1
+        out[i, 0] = ux
+        out[i, 1] = uy
+    return scaled
+
+
+@_kernel
+def unicycle_advance(x, u, dt, l, x1, P1):  # pragma: no cover - compiled
+    """Exact unicycle step (see ``Unicycle.step``): state ``x1`` (N, 3), points ``P1``."""
+    k = -dt / l
+    pi = math.pi
+    two_pi = 2.0 * math.pi
+    for i in range(x.shape[0]):
+        bx, by, th = x[i, 0], x[i, 1], x[i, 2]
+        ux, uy = u[i, 0], u[i, 1]
+        px = bx + l * math.cos(th) + ux * dt
+        py = by + l * math.sin(th) + uy * dt
+        speed = math.hypot(ux, uy)
+        if speed == 0.0:
+            theta = th
+        else:
+            phi = math.atan2(uy, ux)
+            psi = (th - phi + pi) % two_pi - pi
+            if abs(abs(psi) - pi) >= 1e-12:  # psi = +-pi (backwards) stays
+                psi = 2.0 * math.atan(math.tan(0.5 * psi) * math.exp(speed * k))
+            theta = phi + psi
+        theta = (theta + pi) % two_pi - pi
+        x1[i, 0] = px - l * math.cos(theta)
+        x1[i, 1] = py - l * math.sin(theta)
+        x1[i, 2] = theta
+        P1[i, 0] = px
+        P1[i, 1] = py
