@@ -30,6 +30,7 @@ import math
 import numpy as np
 
 from cbf_envs.task import Task
+from shields import jit
 from shields.dynamics import SMALL_TEAM
 
 __all__ = ["ObservationBuilder"]
@@ -74,6 +75,7 @@ class ObservationBuilder:
         lo, hi = self.bounds()
         self._lo, self._hi = lo, hi
         self._compile()
+        self.jit = jit.ENABLED  # the shields.jit kernel for encode
 
     def _compile(self) -> None:
         """Index plans for :meth:`encode`: a template per objective (static entries),
@@ -99,6 +101,7 @@ class ObservationBuilder:
         A = np.zeros((len(idx), 2 * n))
         A[np.arange(len(idx)), cols] = vals
         self._aff_A, self._aff_c = A, np.array(const)
+        self._aff_col, self._aff_val = np.array(cols, dtype=np.intp), np.array(vals)
         self._aff_idx = np.array(idx, dtype=np.intp)
         met = [reg0 + 3 * k + 2 for k in range(n * R)]  # robot.region metrics
         met += list(range(lay["named"].start, lay["named"].stop))
@@ -177,6 +180,14 @@ class ObservationBuilder:
         clipped to :meth:`bounds` (a new float32 array; written block by block).
         """
         t = self.task
+        if self.jit and P.dtype == x.dtype == np.float64:
+            c = t.cycles
+            o = np.empty(self.size, dtype=np.float32)
+            jit.encode(self._templates[t.index], self._aff_col, self._aff_val, self._aff_c,
+                       self._aff_idx, P, self._met_idx, t.world(P)[0], x, self.unicycle,
+                       self._cs_idx, (1.0 if t.prefix_done else 0.0, c / (1.0 + c), t.phi),
+                       self._lo, self._hi, o)
+            return o
         o = self._templates[t.index].copy()
         aff = self._aff_A @ P.reshape(-1)
         aff += self._aff_c

@@ -148,9 +148,7 @@ class Task:
         """
         if P is self._wP:
             return self._w
-        rows = self._world_h
-        h = rows.values(P)
-        w = (rows.metric_from(P, h, self._n_props), h)
+        w = self._world_h.values_metric(P, self._n_props)
         if not P.flags.writeable:
             w[0].flags.writeable = w[1].flags.writeable = False  # shared: read-only
             self._w, self._wP = w, P

@@ -162,6 +162,7 @@ class RowSet:
         self._q = q
         self._dense: dict[int, tuple | None] = {}
         self.jit = jit.ENABLED  # compiled kernels on the compact form (shields.jit)
+        self._scratch: dict[str, tuple] = {}
 
     # -- dense compiled form ----------------------------------------------------------
     def _compile_dense(self, size: int) -> tuple | None:
@@ -309,6 +310,26 @@ class RowSet:
         for b, r0, kk in gen:
             out[r0 : r0 + kk] = b.metric_value(P)[:kk]
         return out
+
+    def values_metric(self, P: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(metric_from(P, h, k), h)`` with ``h = values(P)`` (value mode): one kernel
+        call when every row is on the compact form and the first ``k`` are discs or
+        ellipses.
+        """
+        if self.jit and self.pure and not self.metric and self.kq:
+            self.metric_from(P, np.zeros(self.k), k)  # (builds the plan once)
+            idx, inv, sc, _, whole = self._mplan[k]
+            dense = self._dense_form(P.size + 2)
+            if whole and dense is not None and P.dtype == np.float64:
+                C, bz, sidx, kc, _, ns = dense
+                sc_ = self._scratch.get("vm")
+                if sc_ is None:
+                    sc_ = self._scratch["vm"] = (np.empty(P.size + 2), np.empty(bz.size))
+                h, met = np.empty(self.k), np.empty(k)
+                jit.rows_values_metric(C, bz, sidx, kc, ns, P, *sc_, h, inv, sc, met)
+                return met, h
+        h = self.values(P)
+        return self.metric_from(P, h, k), h
 
     def values(self, P: np.ndarray) -> np.ndarray:
         """``h`` (or the metric) of every row (k,) at the points ``P`` (N, 2)."""

@@ -12,8 +12,11 @@ costs forty calls. The kernels here do one such stage in one call of compiled co
   itself, the projection onto the one violated row or onto the box, each checked
   against the stacked rows;
 * :func:`crossed` -- the pre-filter check of :meth:`shields.shield.CBFQP.would_violate`;
-* :func:`clip_saturate` and :func:`unicycle_advance` -- the action mapping, the input
-  limits and the unicycle's exact step (:mod:`shields.dynamics`).
+* :func:`clip_saturate`, :func:`to_action` and :func:`unicycle_advance` -- the action
+  mapping both ways, the input limits and the unicycle's exact step
+  (:mod:`shields.dynamics`);
+* :func:`rows_values_metric`, :func:`outside` and :func:`encode` -- the env's world
+  evaluation (``cbf_envs.task.Task.world``), its wall check and its observation.
 
 Each kernel has a numpy (or Python-float) twin that stays the reference: the tests
 check the two against each other, and the twin runs wherever a kernel does not apply.
@@ -29,8 +32,9 @@ import os
 
 import numpy as np
 
-__all__ = ["ENABLED", "rows_eval", "rows_fill", "rows_fill_metric", "shield_fill", "residual",
-           "prefilter", "crossed", "clip_saturate", "unicycle_advance"]
+__all__ = ["ENABLED", "rows_eval", "rows_fill", "rows_fill_metric", "rows_values_metric",
+           "shield_fill", "residual", "prefilter", "crossed", "all_finite", "to_action",
+           "outside", "encode", "clip_saturate", "unicycle_advance"]
 
 
 def _numba_njit():
@@ -156,6 +160,26 @@ def shield_fill(P, x, uni, om_idx, box_hi, box_lo, walls, alpha, C, bz, sidx, kc
             hx[k0 + r] = alpha * h0[r] - margin[r]
 
 
+@_kernel
+def rows_values_metric(C, bz, sidx, kc, ns, P, Pz, g, h, inv, sc, met):  # pragma: no cover
+    """``h`` of every row at the points ``P`` (N, 2), and the metric of the first
+    ``len(met)`` rows from it: ``sc (1 - sqrt(max(1 - h inv, 0)))`` (disc and ellipse
+    rows, :meth:`shields.fast.RowSet.metric_from`). ``Pz``, ``g``: scratch.
+    """
+    n = P.shape[0]
+    for a in range(n):
+        Pz[2 * a] = P[a, 0]
+        Pz[2 * a + 1] = P[a, 1]
+    Pz[2 * n] = 0.0
+    Pz[2 * n + 1] = 1.0
+    rows_eval(C, bz, sidx, kc, ns, Pz, h, g)
+    for r in range(met.shape[0]):
+        q = 1.0 - h[r] * inv[r]
+        if q < 0.0:
+            q = 0.0
+        met[r] = sc[r] - sc[r] * math.sqrt(q)
+
+
 # -- the QP's first tries -----------------------------------------------------------------
 @_kernel
 def residual(Gx, hx, u):  # pragma: no cover - compiled
@@ -254,6 +278,62 @@ def crossed(C, bz, sidx, kc, ns, P0, u, dt, h0, arena, Pz, hq, g):  # pragma: no
             if (px >= x0 > qx) or (px <= x1 < qx) or (py >= y0 > qy) or (py <= y1 < qy):
                 return True
     return False
+
+
+@_kernel
+def all_finite(a):  # pragma: no cover - compiled
+    """Whether every entry of the flat array ``a`` is finite."""
+    for j in range(a.shape[0]):
+        if not math.isfinite(a[j]):
+            return False
+    return True
+
+
+@_kernel
+def to_action(u, inv_scale, out):  # pragma: no cover - compiled
+    """``out`` (float32, flat) = ``clip(u * inv_scale, -1, 1)`` for ``u`` (N, 2)."""
+    for i in range(u.shape[0]):
+        for c in range(2):
+            out[2 * i + c] = min(max(u[i, c] * inv_scale, -1.0), 1.0)
+
+
+@_kernel
+def outside(P, arena):  # pragma: no cover - compiled
+    """Whether a point of ``P`` (N, 2) is outside ``arena = (xmin, xmax, ymin, ymax)``."""
+    for a in range(P.shape[0]):
+        px, py = P[a, 0], P[a, 1]
+        if not (arena[0] <= px <= arena[1] and arena[2] <= py <= arena[3]):
+            return True
+    return False
+
+
+@_kernel
+def encode(tmpl, aff_col, aff_val, aff_c, aff_idx, P, met_idx, met, x, uni, cs_idx,
+           prog, lo, hi, out):  # pragma: no cover - compiled
+    """``cbf_envs.observation.ObservationBuilder.encode`` into ``out`` (float32): the
+    objective's template; entries ``aff_val * P.flat[aff_col] + aff_c`` at ``aff_idx``;
+    the metrics at ``met_idx``; for a unicycle the heading's cos, sin at ``cs_idx``; the
+    three progress entries last; clipped to ``[lo, hi]``.
+    """
+    k = out.shape[0]
+    for j in range(k):
+        out[j] = tmpl[j]
+    for r in range(aff_idx.shape[0]):
+        c = aff_col[r]
+        out[aff_idx[r]] = aff_val[r] * P[c // 2, c % 2] + aff_c[r]
+    for r in range(met_idx.shape[0]):
+        out[met_idx[r]] = met[r]
+    if uni:
+        for i in range(x.shape[0]):
+            out[cs_idx[2 * i]] = math.cos(x[i, 2])
+            out[cs_idx[2 * i + 1]] = math.sin(x[i, 2])
+    for j in range(3):
+        out[k - 3 + j] = prog[j]
+    for j in range(k):
+        if out[j] > hi[j]:
+            out[j] = hi[j]
+        if out[j] < lo[j]:
+            out[j] = lo[j]
 
 
 # -- dynamics -----------------------------------------------------------------------------

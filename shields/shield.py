@@ -206,6 +206,7 @@ class CBFQP:
         self.intervention_tol = intervention_tol
         self.tighten = float(tighten)
         self._cache: dict[tuple, Problem] = {}
+        self._jit = jit.ENABLED
         self._last: tuple | None = None  # (x, safety, P, problem) of the last project
         self._arena_arr = np.zeros(0)  # (xmin, xmax, ymin, ymax) for shields.jit.crossed
         if self.arena is not None:
@@ -235,7 +236,7 @@ class CBFQP:
             u_ref = np.zeros(2 * n)
         else:
             u_ref = np.array(u_nom, dtype=float).reshape(2 * n)
-            if not np.isfinite(u_ref).all():
+            if not (jit.all_finite(u_ref) if self._jit else np.isfinite(u_ref).all()):
                 bad = True
                 message = "non-finite u_nom replaced by braking (u_nom = 0)"
                 u_ref = np.zeros(2 * n)
