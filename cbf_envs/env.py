@@ -249,8 +249,7 @@ class LassoEnv(gym.Env):
         })
         if P is None:
             P = self.sim.points()
-        col = t.collision_values(P)
-        info["collision"] = bool(len(col)) and float(col[col.argmin()]) < -1e-9
+        info["collision"] = t.collided(P)
         return info
 
     def render(self):

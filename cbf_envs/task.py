@@ -31,6 +31,7 @@ import numpy as np
 from cbf_envs.lasso import Lasso, Objective
 from cbf_envs.scenario import Scenario
 from cbf_envs.spec import Literal
+from shields import jit
 from shields.barriers import Barrier
 from shields.fast import RowSet
 from shields.shield import GoalSpec, SafetyTerm
@@ -100,6 +101,9 @@ class Task:
         self._sigma_sel = [select(o.sigma) for o in self.objectives]
         self._gamma_sel = [select(o.gamma) for o in self.objectives]
         self._n_props = len(self.props)
+        self._jit = jit.ENABLED
+        self._no_idx, self._no_sign = np.zeros(0, dtype=np.intp), np.zeros(0)
+        self._stall_steps = scenario.cbf.stall_steps
         self._wP: np.ndarray | None = None
         self._w: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))
         self.reset()
@@ -123,7 +127,7 @@ class Task:
 
     @property
     def stalled(self) -> bool:
-        return self._since_best >= self.scenario.cbf.stall_steps and bool(self.objective.gamma)
+        return self._since_best >= self._stall_steps and bool(self.objectives[self.index].gamma)
 
     # -- rows for the QP --------------------------------------------------------------
     def safety_terms(self, index: int | None = None) -> list[SafetyTerm]:
@@ -158,6 +162,14 @@ class Task:
         """``|p_i - p_j|^2 - d^2`` of every robot pair (empty without collision rows)."""
         return self.world(P)[1][self._n_props :]
 
+    def collided(self, P: np.ndarray) -> bool:
+        """Whether two robots are closer than the collision distance (by over 1e-9)."""
+        h = self.world(P)[1]
+        if self._jit:
+            return bool(jit.signed_min(h, self._no_idx, self._no_sign, self._n_props) < -1e-9)
+        col = h[self._n_props :]
+        return bool(len(col)) and float(col[col.argmin()]) < -1e-9
+
     def literal_values(self, P: np.ndarray) -> dict[Literal, float]:
         return {lit: float(b.value(P)[0]) for lit, b in self._bar.items()}
 
@@ -184,7 +196,11 @@ class Task:
         idx, sign = self._sigma_sel[i]
         if not len(idx):
             return 0.0, ()
-        v = self.world(P)[1][idx] * sign
+        h = self.world(P)[1]
+        if self._jit:
+            if jit.signed_min(h, idx, sign, 0) >= -VIOLATION_TOL:
+                return 0.0, ()
+        v = h[idx] * sign
         if v[v.argmin()] >= -VIOLATION_TOL:  # (argmin: cheaper than a reduction)
             return 0.0, ()
         low = np.flatnonzero(v < -VIOLATION_TOL)
@@ -202,9 +218,14 @@ class Task:
         switched = cycle = prefix = False
         reached = None
         # goal distances: same sign as h (see shields.barriers: metric); a few numbers
-        d = self.goal_distances(P).tolist()
-        phi = float(sum(v for v in d if v < 0.0))
-        holds = bool(d) and min(d) >= 0
+        if self._jit:
+            idx, sign = self._gamma_sel[self.index]
+            phi, low = jit.neg_sum_min(self.world(P)[0], idx, sign)
+            holds = len(idx) > 0 and low >= 0
+        else:
+            d = self.goal_distances(P).tolist()
+            phi = float(sum(v for v in d if v < 0.0))
+            holds = bool(d) and min(d) >= 0
         if not holds:
             self._armed = True
         if holds and self._armed:

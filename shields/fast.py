@@ -317,7 +317,8 @@ class RowSet:
         ellipses.
         """
         if self.jit and self.pure and not self.metric and self.kq:
-            self.metric_from(P, np.zeros(self.k), k)  # (builds the plan once)
+            if k not in self._mplan:
+                self.metric_from(P, np.zeros(self.k), k)  # (builds the plan once)
             idx, inv, sc, _, whole = self._mplan[k]
             dense = self._dense_form(P.size + 2)
             if whole and dense is not None and P.dtype == np.float64:

@@ -15,8 +15,10 @@ costs forty calls. The kernels here do one such stage in one call of compiled co
 * :func:`clip_saturate`, :func:`to_action` and :func:`unicycle_advance` -- the action
   mapping both ways, the input limits and the unicycle's exact step
   (:mod:`shields.dynamics`);
-* :func:`rows_values_metric`, :func:`outside` and :func:`encode` -- the env's world
-  evaluation (``cbf_envs.task.Task.world``), its wall check and its observation.
+* :func:`rows_values_metric`, :func:`signed_min`, :func:`neg_sum_min`,
+  :func:`outside` and :func:`encode` -- the env's world evaluation
+  (``cbf_envs.task.Task.world``), its cost, goal and collision checks, its wall check
+  and its observation.
 
 Each kernel has a numpy (or Python-float) twin that stays the reference: the tests
 check the two against each other, and the twin runs wherever a kernel does not apply.
@@ -33,7 +35,8 @@ import os
 import numpy as np
 
 __all__ = ["ENABLED", "rows_eval", "rows_fill", "rows_fill_metric", "rows_values_metric",
-           "shield_fill", "residual", "prefilter", "crossed", "all_finite", "to_action",
+           "shield_fill", "residual", "prefilter", "crossed", "signed_min", "neg_sum_min",
+           "all_finite", "to_action",
            "outside", "encode", "clip_saturate", "unicycle_advance"]
 
 
@@ -278,6 +281,44 @@ def crossed(C, bz, sidx, kc, ns, P0, u, dt, h0, arena, Pz, hq, g):  # pragma: no
             if (px >= x0 > qx) or (px <= x1 < qx) or (py >= y0 > qy) or (py <= y1 < qy):
                 return True
     return False
+
+
+@_kernel
+def signed_min(v, idx, sign, k0):  # pragma: no cover - compiled
+    """``min(v[idx] * sign)`` with ``idx`` (intp) and ``sign``, or, for empty ``idx``,
+    ``min(v[k0:])``; ``inf`` when there is nothing to take (a NaN entry is returned).
+    """
+    out = np.inf
+    if idx.shape[0]:
+        for j in range(idx.shape[0]):
+            w = v[idx[j]] * sign[j]
+            if w != w:
+                return w
+            if w < out:
+                out = w
+        return out
+    for j in range(k0, v.shape[0]):
+        if v[j] != v[j]:
+            return v[j]
+        if v[j] < out:
+            out = v[j]
+    return out
+
+
+@_kernel
+def neg_sum_min(v, idx, sign):  # pragma: no cover - compiled
+    """``(sum of the negative entries, min)`` of ``v[idx] * sign`` (``min = inf`` if
+    ``idx`` is empty): Algorithm 2's progress potential and goal test.
+    """
+    tot = 0.0
+    low = np.inf
+    for j in range(idx.shape[0]):
+        w = v[idx[j]] * sign[j]
+        if w < 0.0:
+            tot += w
+        if w < low or w != w:
+            low = w
+    return tot, low
 
 
 @_kernel

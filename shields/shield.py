@@ -246,19 +246,17 @@ class CBFQP:
         self._last = (x, safety, P, prob)  # would_violate reuses P and h at x
         t1 = time.perf_counter()
         res = prob.solve(self.solver, u_ref, lb, ub, self.relax, zero_ref=u_nom is None or bad)
-        d = res.u - u_ref
-        corr = math.sqrt(float(d @ d))
         if bad:
             corr = math.sqrt(float(res.u @ res.u))
-        return ShieldResult(
-            u=res.u.reshape(n, 2),
-            u_nom=u_ref.reshape(n, 2),
-            qp=res,
-            correction=corr,
-            intervened=bad or corr > self.intervention_tol,
-            fallback=bad or res.rung == "fallback",
-            build_seconds=t1 - t0,
-            message=message,
+        elif res.extra.get("path") == "skip":  # res.u is a copy of u_ref
+            corr = 0.0
+        else:
+            d = res.u - u_ref
+            corr = math.sqrt(float(d @ d))
+        return ShieldResult(  # (positional: about half the cost of keywords per step)
+            res.u.reshape(n, 2), u_ref.reshape(n, 2), res, corr,
+            bad or corr > self.intervention_tol, bad or res.rung == "fallback", t1 - t0,
+            message,
         )
 
     def would_violate(
