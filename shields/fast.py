@@ -313,21 +313,23 @@ class RowSet:
 
     def values_metric(self, P: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """``(metric_from(P, h, k), h)`` with ``h = values(P)`` (value mode): one kernel
-        call when every row is on the compact form and the first ``k`` are discs or
-        ellipses.
+        call when every row is on the compact form (rows whose metric does not follow
+        from ``h`` then use their own :meth:`Barrier.metric_value`).
         """
-        if self.jit and self.pure and not self.metric and self.kq:
+        if self.jit and self.pure and not self.metric and self.kq and P.dtype == np.float64:
             if k not in self._mplan:
                 self.metric_from(P, np.zeros(self.k), k)  # (builds the plan once)
-            idx, inv, sc, _, whole = self._mplan[k]
+            idx, inv, sc, gen, _ = self._mplan[k]
             dense = self._dense_form(P.size + 2)
-            if whole and dense is not None and P.dtype == np.float64:
+            if dense is not None:
                 C, bz, sidx, kc, _, ns = dense
-                sc_ = self._scratch.get("vm")
-                if sc_ is None:
-                    sc_ = self._scratch["vm"] = (np.empty(P.size + 2), np.empty(bz.size))
+                tmp = self._scratch.get("vm")
+                if tmp is None:
+                    tmp = self._scratch["vm"] = (np.empty(P.size + 2), np.empty(bz.size))
                 h, met = np.empty(self.k), np.empty(k)
-                jit.rows_values_metric(C, bz, sidx, kc, ns, P, *sc_, h, inv, sc, met)
+                jit.rows_values_metric(C, bz, sidx, kc, ns, P, *tmp, h, idx, inv, sc, met)
+                for b, r0, kk in gen:
+                    met[r0 : r0 + kk] = b.metric_value(P)[:kk]
                 return met, h
         h = self.values(P)
         return self.metric_from(P, h, k), h

@@ -164,10 +164,10 @@ def shield_fill(P, x, uni, om_idx, box_hi, box_lo, walls, alpha, C, bz, sidx, kc
 
 
 @_kernel
-def rows_values_metric(C, bz, sidx, kc, ns, P, Pz, g, h, inv, sc, met):  # pragma: no cover
-    """``h`` of every row at the points ``P`` (N, 2), and the metric of the first
-    ``len(met)`` rows from it: ``sc (1 - sqrt(max(1 - h inv, 0)))`` (disc and ellipse
-    rows, :meth:`shields.fast.RowSet.metric_from`). ``Pz``, ``g``: scratch.
+def rows_values_metric(C, bz, sidx, kc, ns, P, Pz, g, h, midx, inv, sc, met):  # pragma: no cover
+    """``h`` of every row at the points ``P`` (N, 2), and the metric of the rows
+    ``midx`` from it: ``met[midx[j]] = sc[j] (1 - sqrt(max(1 - h inv[j], 0)))`` (disc and
+    ellipse rows, :meth:`shields.fast.RowSet.metric_from`). ``Pz``, ``g``: scratch.
     """
     n = P.shape[0]
     for a in range(n):
@@ -176,11 +176,11 @@ def rows_values_metric(C, bz, sidx, kc, ns, P, Pz, g, h, inv, sc, met):  # pragm
     Pz[2 * n] = 0.0
     Pz[2 * n + 1] = 1.0
     rows_eval(C, bz, sidx, kc, ns, Pz, h, g)
-    for r in range(met.shape[0]):
-        q = 1.0 - h[r] * inv[r]
+    for j in range(midx.shape[0]):
+        q = 1.0 - h[midx[j]] * inv[j]
         if q < 0.0:
             q = 0.0
-        met[r] = sc[r] - sc[r] * math.sqrt(q)
+        met[midx[j]] = sc[j] - sc[j] * math.sqrt(q)
 
 
 # -- the QP's first tries -----------------------------------------------------------------
