@@ -32,7 +32,8 @@ samples, robust to bursts of other load on a shared machine -- ``.median_all`` a
   is the median of the 5 per-group ratios of medians;
 * ``vector8.shielded_robot_steps_per_s`` / ``vector64...``: ``gymnasium.vector.
   SyncVectorEnv`` of ``ShieldWrapper(gym.make("cbf_envs/Surveillance-v0"))`` copies;
-* ``machine.*`` (cpu, cores, python, numpy, backends) and ``commit``.
+* ``machine.*`` (cpu, cores, python, numpy, numba, backends; ``machine.jit``: whether the
+  compiled kernels of ``shields.jit`` ran) and ``commit``.
 """
 
 from __future__ import annotations
@@ -89,7 +90,10 @@ def _machine() -> dict:
     out["machine.cores"] = os.cpu_count() or 0
     out["machine.python"] = platform.python_version()
     out["machine.numpy"] = np.__version__
-    for mod in ("daqp", "piqp", "qpsolvers", "quadprog", "cvxopt", "gymnasium"):
+    from shields import jit
+
+    out["machine.jit"] = bool(jit.ENABLED)  # the shields.jit kernels (CBF_ENVS_JIT=0: off)
+    for mod in ("numba", "daqp", "piqp", "qpsolvers", "quadprog", "cvxopt", "gymnasium"):
         try:
             from importlib.metadata import version
 

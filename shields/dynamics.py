@@ -45,10 +45,11 @@ __all__ = ["Dynamics", "SingleIntegrator", "Unicycle", "make_dynamics", "SMALL_T
 _COS8 = math.cos(math.pi / 8.0)
 _S2 = math.sqrt(0.5)
 _PI, _TWO_PI = math.pi, 2.0 * math.pi
-# Teams of at most SMALL_TEAM robots take per-robot scalar paths (``math`` on Python
-# floats): on arrays of a few numbers numpy's per-call overhead (0.3-1 us a call)
-# dominates, and a scalar robot update is a few hundred ns. Larger teams are vectorised.
-# Both paths compute the same formulas (tests/test_dynamics.py checks they agree).
+# With the kernels of shields.jit off (CBF_ENVS_JIT=0), teams of at most SMALL_TEAM
+# robots take per-robot scalar paths (``math`` on Python floats): on arrays of a few
+# numbers numpy's per-call overhead (0.3-1 us a call) dominates, and a scalar robot
+# update is a few hundred ns. Larger teams are vectorised. The kernels, the scalar and
+# the vectorised paths compute the same formulas (tests check they agree).
 SMALL_TEAM = 8
 
 

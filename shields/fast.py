@@ -41,8 +41,13 @@ For a team size, all gradient entries of all rows are then one matrix-vector pro
 number of terms, instead of one per step of the formula (on arrays of a few numbers
 numpy's cost is per call, not per entry). ``L`` has ``rows x slots x (2N + 2)``
 entries; above :data:`DENSE_MAX` entries (large teams with N^2 pair rows) the
-elementwise path above is used. Tests check both paths against
-:meth:`Barrier.evaluate`.
+elementwise path above is used.
+
+**Compact form (the kernels).** With :mod:`shields.jit` on (the default), the same
+polynomial is stored per gradient entry as its at most four slot coefficients and a
+constant (``C``, ``(rows x slots, slots + 1)``), and one compiled call evaluates every
+row and writes its gradient into the QP's matrix (:func:`shields.jit.rows_fill`); it
+has no size cap. Tests check all three paths against :meth:`Barrier.evaluate`.
 """
 
 from __future__ import annotations
