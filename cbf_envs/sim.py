@@ -130,7 +130,7 @@ class Simulation:
         if len(P) <= SMALL_TEAM:
             x0, x1, y0, y1 = self.scenario.arena
             return not all(x0 <= px <= x1 and y0 <= py <= y1 for px, py in P.tolist())
-        return bool(((P < self._lo) | (P > self._hi)).any())
+        return not bool(((P >= self._lo) & (P <= self._hi)).all())  # (NaN: outside)
 
     def trajectory(self) -> dict[str, np.ndarray]:
         """The DESIGN.md trajectory arrays (row 0 is the initial state)."""

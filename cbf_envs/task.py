@@ -90,7 +90,8 @@ class Task:
         # a literal is +-1 times its proposition, in h and in the metric alike.
         self._sigma_names = [tuple(str(lit) for lit in sorted(o.sigma)) for o in self.objectives]
         pbars = [self._prop_bar[p] for p in self.props]
-        self._world_h = RowSet(pbars + ([col] if col is not None else []))
+        self._jit = jit.ENABLED
+        self._world_h = RowSet(pbars + ([col] if col is not None else []), kernels=self._jit)
         pidx = {p: k for k, p in enumerate(self.props)}
 
         def select(lits):
@@ -101,7 +102,6 @@ class Task:
         self._sigma_sel = [select(o.sigma) for o in self.objectives]
         self._gamma_sel = [select(o.gamma) for o in self.objectives]
         self._n_props = len(self.props)
-        self._jit = jit.ENABLED
         self._no_idx, self._no_sign = np.zeros(0, dtype=np.intp), np.zeros(0)
         self._stall_steps = scenario.cbf.stall_steps
         self._wP: np.ndarray | None = None

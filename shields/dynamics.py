@@ -138,7 +138,7 @@ class Dynamics:
                                   self._inv_lw, out)
             if r >= 0:
                 return out if r else u
-            return self._saturate_vec(x, u)  # (non-finite entries: as the numpy path)
+            # non-finite entries: exactly what the path without kernels returns
         if u.shape[0] <= SMALL_TEAM:
             g = self._gauges(x, u.tolist())
             if max(g) <= 1.0:

@@ -102,9 +102,14 @@ class RowSet:
         Terms in row order (row ``r`` of the set is the ``r``-th row of the stacked terms).
     metric : bool
         Evaluate the distance-like :meth:`Barrier.metric` (goal rows) instead of ``h``.
+    kernels : bool, optional
+        Use the compiled kernels of :mod:`shields.jit` (default: ``shields.jit.ENABLED``
+        when the set is built).
     """
 
-    def __init__(self, barriers: Sequence[Barrier], metric: bool = False):
+    def __init__(
+        self, barriers: Sequence[Barrier], metric: bool = False, kernels: bool | None = None
+    ):
         self.barriers = tuple(barriers)
         self.metric = bool(metric)
         names: list[str] = []
@@ -166,7 +171,8 @@ class RowSet:
         self._place: dict[tuple[int, int, int], np.ndarray] = {}
         self._q = q
         self._dense: dict[int, tuple | None] = {}
-        self.jit = jit.ENABLED  # compiled kernels on the compact form (shields.jit)
+        # compiled kernels on the compact form (shields.jit)
+        self.jit = jit.ENABLED if kernels is None else bool(kernels)
         self._scratch: dict[str, tuple] = {}
 
     # -- dense compiled form ----------------------------------------------------------

@@ -81,7 +81,8 @@ class Problem:
         m = 2 * n
         self.n, self.m = n, m
         bars = [t.barrier for t in safety]
-        self.srows = RowSet(bars)
+        self.jit = qp._jit  # (the kernels of shields.jit, as the CBFQP was built)
+        self.srows = RowSet(bars, kernels=self.jit)
         ks = self.srows.k
         self.names = self.srows.names
         if ks:
@@ -103,7 +104,7 @@ class Problem:
                     f"unknown formulation {goal.formulation!r}: expected 'composite' or "
                     "'individual'"
                 )
-            self.grows = RowSet(goal.terms, metric=True)
+            self.grows = RowSet(goal.terms, metric=True, kernels=self.jit)
             kt = self.grows.k
             self.gamma, self.rho = float(goal.gamma), float(goal.rho)
             self.composite = goal.formulation == "composite"
@@ -160,7 +161,6 @@ class Problem:
             xmin, xmax, ymin, ymax = qp.arena
             self.ahi = class_k(np.array([xmax, ymax]), qp.alpha, "linear")
             self.alo = class_k(np.array([xmin, ymin]), qp.alpha, "linear")
-        self.jit = jit.ENABLED
         self.jrows = self._jit_rows() if self.jit else None
         self._jfill = self._jit_fill_args() if self.jrows is not None else None
 
