@@ -9,6 +9,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from cbf_envs import kernels
 from cbf_envs.observation import ObservationBuilder
 from cbf_envs.scenario import Scenario, load_scenario
 from cbf_envs.sim import Simulation
@@ -178,7 +179,7 @@ class LassoEnv(gym.Env):
         """The normalised action (2N,) float32 that applies velocities ``u`` (N, 2)."""
         if self._jit and u.dtype == np.float64 and u.ndim == 2:
             out = np.empty(u.size, dtype=np.float32)
-            jit.to_action(u, 1.0 / self.scenario.max_speed, out)
+            kernels.to_action(u, 1.0 / self.scenario.max_speed, out)
             return out
         a = np.asarray(u, dtype=float).reshape(-1) * (1.0 / self.scenario.max_speed)
         np.maximum(a, -1.0, out=a)

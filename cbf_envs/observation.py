@@ -29,6 +29,7 @@ import math
 
 import numpy as np
 
+from cbf_envs import kernels
 from cbf_envs.task import Task
 from shields import jit
 from shields.dynamics import SMALL_TEAM
@@ -183,7 +184,7 @@ class ObservationBuilder:
         if self.jit and P.dtype == x.dtype == np.float64:
             c = t.cycles
             o = np.empty(self.size, dtype=np.float32)
-            jit.encode(self._templates[t.index], self._aff_col, self._aff_val, self._aff_c,
+            kernels.encode(self._templates[t.index], self._aff_col, self._aff_val, self._aff_c,
                        self._aff_idx, P, self._met_idx, t.world(P)[0], x, self.unicycle,
                        self._cs_idx, (1.0 if t.prefix_done else 0.0, c / (1.0 + c), t.phi),
                        self._lo, self._hi, o)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from cbf_envs import kernels
 from cbf_envs.scenario import Scenario
 from cbf_envs.task import StepEvents, Task
 from shields import jit
@@ -126,7 +127,7 @@ class Simulation:
     def _outside(self, P: np.ndarray) -> bool:
         """Whether a labelled point is outside the arena."""
         if self._jit and P.dtype == np.float64:
-            return jit.outside(P, self._arena)
+            return kernels.outside(P, self._arena)
         if len(P) <= SMALL_TEAM:
             x0, x1, y0, y1 = self.scenario.arena
             return not all(x0 <= px <= x1 and y0 <= py <= y1 for px, py in P.tolist())

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cbf_envs import kernels
 from cbf_envs.lasso import Lasso, Objective
 from cbf_envs.scenario import Scenario
 from cbf_envs.spec import Literal
@@ -166,7 +167,7 @@ class Task:
         """Whether two robots are closer than the collision distance (by over 1e-9)."""
         h = self.world(P)[1]
         if self._jit:
-            return bool(jit.signed_min(h, self._no_idx, self._no_sign, self._n_props) < -1e-9)
+            return bool(kernels.signed_min(h, self._no_idx, self._no_sign, self._n_props) < -1e-9)
         col = h[self._n_props :]
         return bool(len(col)) and float(col[col.argmin()]) < -1e-9
 
@@ -198,7 +199,7 @@ class Task:
             return 0.0, ()
         h = self.world(P)[1]
         if self._jit:
-            if jit.signed_min(h, idx, sign, 0) >= -VIOLATION_TOL:
+            if kernels.signed_min(h, idx, sign, 0) >= -VIOLATION_TOL:
                 return 0.0, ()
         v = h[idx] * sign
         if v[v.argmin()] >= -VIOLATION_TOL:  # (argmin: cheaper than a reduction)
@@ -220,7 +221,7 @@ class Task:
         # goal distances: same sign as h (see shields.barriers: metric); a few numbers
         if self._jit:
             idx, sign = self._gamma_sel[self.index]
-            phi, low = jit.neg_sum_min(self.world(P)[0], idx, sign)
+            phi, low = kernels.neg_sum_min(self.world(P)[0], idx, sign)
             holds = len(idx) > 0 and low >= 0
         else:
             d = self.goal_distances(P).tolist()

@@ -12,13 +12,14 @@ costs forty calls. The kernels here do one such stage in one call of compiled co
   itself, the projection onto the one violated row or onto the box, each checked
   against the stacked rows;
 * :func:`crossed` -- the pre-filter check of :meth:`shields.shield.CBFQP.would_violate`;
-* :func:`clip_saturate`, :func:`to_action` and :func:`unicycle_advance` -- the action
-  mapping both ways, the input limits and the unicycle's exact step
-  (:mod:`shields.dynamics`);
-* :func:`rows_values_metric`, :func:`signed_min`, :func:`neg_sum_min`,
-  :func:`outside` and :func:`encode` -- the env's world evaluation
-  (``cbf_envs.task.Task.world``), its cost, goal and collision checks, its wall check
-  and its observation.
+* :func:`clip_saturate` and :func:`unicycle_advance` -- the input limits and the
+  unicycle's exact step (:mod:`shields.dynamics`);
+* :func:`rows_values_metric` -- every row's value and metric at once (an environment's
+  evaluation of its propositions);
+* :func:`all_finite`.
+
+:func:`kernel` is the decorator, for kernels of the layers above (an environment's
+observation, say).
 
 Each kernel has a numpy (or Python-float) twin that stays the reference: the tests
 check the two against each other, and the twin runs wherever a kernel does not apply.
@@ -34,10 +35,9 @@ import os
 
 import numpy as np
 
-__all__ = ["ENABLED", "rows_eval", "rows_fill", "rows_fill_metric", "rows_values_metric",
-           "shield_fill", "residual", "prefilter", "crossed", "signed_min", "neg_sum_min",
-           "all_finite", "to_action",
-           "outside", "encode", "clip_saturate", "unicycle_advance"]
+__all__ = ["ENABLED", "kernel", "rows_eval", "rows_fill", "rows_fill_metric",
+           "rows_values_metric", "shield_fill", "residual", "prefilter", "crossed",
+           "all_finite", "clip_saturate", "unicycle_advance"]
 
 
 def _numba_njit():
@@ -55,7 +55,7 @@ _njit = _numba_njit()
 ENABLED: bool = _njit is not None
 
 
-def _kernel(f):
+def kernel(f):
     """``numba.njit(cache=True)`` when enabled; the plain function otherwise."""
     if _njit is None:
         return f
@@ -63,7 +63,7 @@ def _kernel(f):
 
 
 # -- barrier rows -------------------------------------------------------------------------
-@_kernel
+@kernel
 def rows_eval(C, bz, sidx, kc, ns, Pz, hq, g):  # pragma: no cover - compiled
     """Polynomial value ``hq[r]`` of every row and its gradient entries ``g`` (kq * ns).
 
@@ -83,7 +83,7 @@ def rows_eval(C, bz, sidx, kc, ns, Pz, hq, g):  # pragma: no cover - compiled
         hq[r] = 0.5 * acc + kc[r]
 
 
-@_kernel
+@kernel
 def rows_fill(C, bz, sidx, kc, ns, Pz, idx, Gflat, sign, hq):  # pragma: no cover - compiled
     """:func:`rows_eval`, writing ``sign * g[i]`` to ``Gflat[idx[i]]`` (value mode)."""
     for r in range(kc.shape[0]):
@@ -99,7 +99,7 @@ def rows_fill(C, bz, sidx, kc, ns, Pz, idx, Gflat, sign, hq):  # pragma: no cove
         hq[r] = 0.5 * acc + kc[r]
 
 
-@_kernel
+@kernel
 def rows_fill_metric(C, bz, sidx, kc, ns, Pz, idx, Gflat, sign, sc0, hq):  # pragma: no cover
     """Metric mode of :func:`rows_fill`: the polynomial is ``q = d^T M' d``, the value
     ``sc0 (1 - sqrt(q))`` and the gradient ``-sc0 grad(q) / (2 sqrt(q))`` (0 at the centre).
@@ -122,7 +122,7 @@ def rows_fill_metric(C, bz, sidx, kc, ns, Pz, idx, Gflat, sign, sc0, hq):  # pra
         hq[r] = sc0[r] - sc0[r] * rq
 
 
-@_kernel
+@kernel
 def shield_fill(P, x, uni, om_idx, box_hi, box_lo, walls, alpha, C, bz, sidx, kc, ns, idx,
                 margin, buf, hx, K, k0, Pz, h0, lo, hi):  # pragma: no cover - compiled
     """:meth:`shields.problem.Problem.fill` of a shield problem (no goal rows, linear
@@ -163,7 +163,7 @@ def shield_fill(P, x, uni, om_idx, box_hi, box_lo, walls, alpha, C, bz, sidx, kc
             hx[k0 + r] = alpha * h0[r] - margin[r]
 
 
-@_kernel
+@kernel
 def rows_values_metric(C, bz, sidx, kc, ns, P, Pz, g, h, midx, inv, sc, met):  # pragma: no cover
     """``h`` of every row at the points ``P`` (N, 2), and the metric of the rows
     ``midx`` from it: ``met[midx[j]] = sc[j] (1 - sqrt(max(1 - h inv[j], 0)))`` (disc and
@@ -184,7 +184,7 @@ def rows_values_metric(C, bz, sidx, kc, ns, P, Pz, g, h, midx, inv, sc, met):  #
 
 
 # -- the QP's first tries -----------------------------------------------------------------
-@_kernel
+@kernel
 def residual(Gx, hx, u):  # pragma: no cover - compiled
     """``max_i (Gx u - hx)_i`` (NaN if a row is NaN)."""
     R, m = Gx.shape
@@ -200,7 +200,7 @@ def residual(Gx, hx, u):  # pragma: no cover - compiled
     return res
 
 
-@_kernel
+@kernel
 def prefilter(Gx, hx, K, u_ref, lb, ub, tol, out):  # pragma: no cover - compiled
     """``(path, residual)``: 0 = ``u_ref`` meets every row; 1 = the closed-form point
     (half-space or box projection) written to ``out`` meets them to ``tol``; 2 = neither
@@ -252,7 +252,7 @@ def prefilter(Gx, hx, K, u_ref, lb, ub, tol, out):  # pragma: no cover - compile
     return 2, 0.0
 
 
-@_kernel
+@kernel
 def crossed(C, bz, sidx, kc, ns, P0, u, dt, h0, arena, Pz, hq, g):  # pragma: no cover
     """Whether the points ``P0 + u dt`` leave a row with ``h0 >= 0`` (``h0`` at ``P0``),
     or cross an arena wall (``arena = (xmin, xmax, ymin, ymax)``, empty: none), or ``u``
@@ -283,45 +283,7 @@ def crossed(C, bz, sidx, kc, ns, P0, u, dt, h0, arena, Pz, hq, g):  # pragma: no
     return False
 
 
-@_kernel
-def signed_min(v, idx, sign, k0):  # pragma: no cover - compiled
-    """``min(v[idx] * sign)`` with ``idx`` (intp) and ``sign``, or, for empty ``idx``,
-    ``min(v[k0:])``; ``inf`` when there is nothing to take (a NaN entry is returned).
-    """
-    out = np.inf
-    if idx.shape[0]:
-        for j in range(idx.shape[0]):
-            w = v[idx[j]] * sign[j]
-            if w != w:
-                return w
-            if w < out:
-                out = w
-        return out
-    for j in range(k0, v.shape[0]):
-        if v[j] != v[j]:
-            return v[j]
-        if v[j] < out:
-            out = v[j]
-    return out
-
-
-@_kernel
-def neg_sum_min(v, idx, sign):  # pragma: no cover - compiled
-    """``(sum of the negative entries, min)`` of ``v[idx] * sign`` (``min = inf`` if
-    ``idx`` is empty): Algorithm 2's progress potential and goal test.
-    """
-    tot = 0.0
-    low = np.inf
-    for j in range(idx.shape[0]):
-        w = v[idx[j]] * sign[j]
-        if w < 0.0:
-            tot += w
-        if w < low or w != w:
-            low = w
-    return tot, low
-
-
-@_kernel
+@kernel
 def all_finite(a):  # pragma: no cover - compiled
     """Whether every entry of the flat array ``a`` is finite."""
     for j in range(a.shape[0]):
@@ -330,55 +292,8 @@ def all_finite(a):  # pragma: no cover - compiled
     return True
 
 
-@_kernel
-def to_action(u, inv_scale, out):  # pragma: no cover - compiled
-    """``out`` (float32, flat) = ``clip(u * inv_scale, -1, 1)`` for ``u`` (N, 2)."""
-    for i in range(u.shape[0]):
-        for c in range(2):
-            out[2 * i + c] = min(max(u[i, c] * inv_scale, -1.0), 1.0)
-
-
-@_kernel
-def outside(P, arena):  # pragma: no cover - compiled
-    """Whether a point of ``P`` (N, 2) is outside ``arena = (xmin, xmax, ymin, ymax)``."""
-    for a in range(P.shape[0]):
-        px, py = P[a, 0], P[a, 1]
-        if not (arena[0] <= px <= arena[1] and arena[2] <= py <= arena[3]):
-            return True
-    return False
-
-
-@_kernel
-def encode(tmpl, aff_col, aff_val, aff_c, aff_idx, P, met_idx, met, x, uni, cs_idx,
-           prog, lo, hi, out):  # pragma: no cover - compiled
-    """``cbf_envs.observation.ObservationBuilder.encode`` into ``out`` (float32): the
-    objective's template; entries ``aff_val * P.flat[aff_col] + aff_c`` at ``aff_idx``;
-    the metrics at ``met_idx``; for a unicycle the heading's cos, sin at ``cs_idx``; the
-    three progress entries last; clipped to ``[lo, hi]``.
-    """
-    k = out.shape[0]
-    for j in range(k):
-        out[j] = tmpl[j]
-    for r in range(aff_idx.shape[0]):
-        c = aff_col[r]
-        out[aff_idx[r]] = aff_val[r] * P[c // 2, c % 2] + aff_c[r]
-    for r in range(met_idx.shape[0]):
-        out[met_idx[r]] = met[r]
-    if uni:
-        for i in range(x.shape[0]):
-            out[cs_idx[2 * i]] = math.cos(x[i, 2])
-            out[cs_idx[2 * i + 1]] = math.sin(x[i, 2])
-    for j in range(3):
-        out[k - 3 + j] = prog[j]
-    for j in range(k):
-        if out[j] > hi[j]:
-            out[j] = hi[j]
-        if out[j] < lo[j]:
-            out[j] = lo[j]
-
-
 # -- dynamics -----------------------------------------------------------------------------
-@_kernel
+@kernel
 def clip_saturate(a, lim, scale, x, uni, inv_a, inv_lw, out):  # pragma: no cover - compiled
     """``out`` (N, 2) = ``clip(a, -lim, lim) * scale`` (``a`` flat, 2N), each robot
     scaled into its input limits along its own direction (``Dynamics.saturate``).
@@ -414,7 +329,7 @@ def clip_saturate(a, lim, scale, x, uni, inv_a, inv_lw, out):  # pragma: no cove
     return scaled
 
 
-@_kernel
+@kernel
 def unicycle_advance(x, u, dt, l, x1, P1):  # pragma: no cover - compiled
     """Exact unicycle step (see ``Unicycle.step``): state ``x1`` (N, 3), points ``P1``."""
     k = -dt / l

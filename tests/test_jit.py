@@ -1,4 +1,5 @@
-"""The compiled kernels of ``shields.jit`` against their numpy twins.
+"""The compiled kernels of ``shields.jit`` and ``cbf_envs.kernels`` against their
+numpy twins.
 
 Every kernel-backed function is run twice on the same inputs: once by objects built and
 run with the kernels (``shields.jit.ENABLED`` True) and once by objects built *and run*
@@ -20,6 +21,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+import cbf_envs.kernels as EK
 import shields.jit as J
 
 if not J.ENABLED:
@@ -43,7 +45,7 @@ from shields.shield import CBFQP, GoalSpec, SafetyTerm  # noqa: E402
 
 DT = 0.033
 ARENA = (-1.0, 1.0, -1.0, 1.0)
-KERNELS = [k for k in J.__all__ if k != "ENABLED"]
+KERNELS = [k for k in J.__all__ if k not in ("ENABLED", "kernel")] + list(EK.__all__)
 TIMING = {"solve_seconds", "build_seconds"}
 
 
@@ -68,15 +70,17 @@ def pair(factory):
 
 
 class _JitSpy:
-    """Stands in for ``shields.jit`` in the modules that call it and counts each kernel
-    call (kernels calling kernels inside compiled code are not counted); anything else
-    (``ENABLED``) is read from the real module."""
+    """Stands in for a kernel module (``shields.jit``, ``cbf_envs.kernels``) in the
+    modules that call it and counts each kernel call (kernels calling kernels inside
+    compiled code are not counted); anything else (``ENABLED``) is read from the real
+    module."""
 
-    def __init__(self, counts):
+    def __init__(self, counts, module):
         self._counts = counts
+        self._module = module
 
     def __getattr__(self, name):
-        f = getattr(J, name)
+        f = getattr(self._module, name)
         if name not in KERNELS:
             return f
         counts = self._counts
@@ -93,11 +97,12 @@ class _JitSpy:
 def calls(monkeypatch):
     """Counts of the Python-level calls of each ``shields.jit`` kernel (a spy)."""
     counts: collections.Counter = collections.Counter()
-    spy = _JitSpy(counts)
+    spies = {"jit": (J, _JitSpy(counts, J)), "kernels": (EK, _JitSpy(counts, EK))}
     for name, mod in list(sys.modules.items()):
         if name.split(".")[0] in ("shields", "cbf_envs", "agents") and "." in name:
-            if vars(mod).get("jit") is J:
-                monkeypatch.setattr(mod, "jit", spy)
+            for attr, (real, spy) in spies.items():
+                if vars(mod).get(attr) is real:
+                    monkeypatch.setattr(mod, attr, spy)
     return counts
 
 

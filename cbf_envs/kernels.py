@@ -1,0 +1,107 @@
+"""Compiled kernels of the environment's step (see :mod:`shields.jit`).
+
+* :func:`to_action` -- velocities back to a normalised float32 action
+  (``LassoEnv.action_from_velocity``);
+* :func:`outside` -- the arena wall check of ``Simulation.step``;
+* :func:`signed_min` and :func:`neg_sum_min` -- the task's cost, collision and goal
+  checks (:class:`cbf_envs.task.Task`);
+* :func:`encode` -- the joint observation (``ObservationBuilder.encode``).
+
+Each has a numpy twin at its call site, which runs with ``CBF_ENVS_JIT=0`` or without
+numba (``shields.jit.ENABLED``); ``tests/test_jit.py`` checks the two against each other.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from shields.jit import kernel
+
+__all__ = ["signed_min", "neg_sum_min", "to_action", "outside", "encode"]
+
+
+@kernel
+def signed_min(v, idx, sign, k0):  # pragma: no cover - compiled
+    """``min(v[idx] * sign)`` with ``idx`` (intp) and ``sign``, or, for empty ``idx``,
+    ``min(v[k0:])``; ``inf`` when there is nothing to take (a NaN entry is returned).
+    """
+    out = np.inf
+    if idx.shape[0]:
+        for j in range(idx.shape[0]):
+            w = v[idx[j]] * sign[j]
+            if w != w:
+                return w
+            if w < out:
+                out = w
+        return out
+    for j in range(k0, v.shape[0]):
+        if v[j] != v[j]:
+            return v[j]
+        if v[j] < out:
+            out = v[j]
+    return out
+
+
+@kernel
+def neg_sum_min(v, idx, sign):  # pragma: no cover - compiled
+    """``(sum of the negative entries, min)`` of ``v[idx] * sign`` (``min = inf`` if
+    ``idx`` is empty): Algorithm 2's progress potential and goal test.
+    """
+    tot = 0.0
+    low = np.inf
+    for j in range(idx.shape[0]):
+        w = v[idx[j]] * sign[j]
+        if w < 0.0:
+            tot += w
+        if w < low or w != w:
+            low = w
+    return tot, low
+
+
+@kernel
+def to_action(u, inv_scale, out):  # pragma: no cover - compiled
+    """``out`` (float32, flat) = ``clip(u * inv_scale, -1, 1)`` for ``u`` (N, 2)."""
+    for i in range(u.shape[0]):
+        for c in range(2):
+            out[2 * i + c] = min(max(u[i, c] * inv_scale, -1.0), 1.0)
+
+
+@kernel
+def outside(P, arena):  # pragma: no cover - compiled
+    """Whether a point of ``P`` (N, 2) is outside ``arena = (xmin, xmax, ymin, ymax)``."""
+    for a in range(P.shape[0]):
+        px, py = P[a, 0], P[a, 1]
+        if not (arena[0] <= px <= arena[1] and arena[2] <= py <= arena[3]):
+            return True
+    return False
+
+
+@kernel
+def encode(tmpl, aff_col, aff_val, aff_c, aff_idx, P, met_idx, met, x, uni, cs_idx,
+           prog, lo, hi, out):  # pragma: no cover - compiled
+    """:meth:`cbf_envs.observation.ObservationBuilder.encode` into ``out`` (float32): the
+    objective's template; entries ``aff_val * P.flat[aff_col] + aff_c`` at ``aff_idx``;
+    the metrics at ``met_idx``; for a unicycle the heading's cos, sin at ``cs_idx``; the
+    three progress entries last; clipped to ``[lo, hi]``.
+    """
+    k = out.shape[0]
+    for j in range(k):
+        out[j] = tmpl[j]
+    for r in range(aff_idx.shape[0]):
+        c = aff_col[r]
+        out[aff_idx[r]] = aff_val[r] * P[c // 2, c % 2] + aff_c[r]
+    for r in range(met_idx.shape[0]):
+        out[met_idx[r]] = met[r]
+    if uni:
+        for i in range(x.shape[0]):
+            out[cs_idx[2 * i]] = math.cos(x[i, 2])
+            out[cs_idx[2 * i + 1]] = math.sin(x[i, 2])
+    for j in range(3):
+        out[k - 3 + j] = prog[j]
+    for j in range(k):
+        if out[j] > hi[j]:
+            out[j] = hi[j]
+        if out[j] < lo[j]:
+            out[j] = lo[j]
