@@ -63,40 +63,40 @@ def kernel(f):
 
 
 # -- barrier rows -------------------------------------------------------------------------
+_NO_IDX = np.zeros(0, dtype=np.intp)
+
+
+@kernel
+def _row(C, bz, sidx, kc, ns, Pz, r, out, idx, sign):  # pragma: no cover - compiled
+    """Row ``r`` of the compact form: ``sign * g[i]`` into ``out[idx[i]]`` (``out[i]``
+    for an empty ``idx``) for its entries ``i = r*ns + t``, where
+    ``g[i] = C[i, :ns] . Pz[sidx[r*ns : r*ns+ns]] + C[i, ns]``; returns its polynomial
+    value ``(g + bz)[r*ns : r*ns+ns] . Pz[sidx[...]] / 2 + kc[r]``.
+    """
+    b = r * ns
+    acc = 0.0
+    for t in range(ns):
+        i = b + t
+        s = C[i, ns]
+        for v in range(ns):
+            s += C[i, v] * Pz[sidx[b + v]]
+        out[idx[i] if idx.shape[0] else i] = sign * s
+        acc += (s + bz[i]) * Pz[sidx[i]]
+    return 0.5 * acc + kc[r]
+
+
 @kernel
 def rows_eval(C, bz, sidx, kc, ns, Pz, hq, g):  # pragma: no cover - compiled
-    """Polynomial value ``hq[r]`` of every row and its gradient entries ``g`` (kq * ns).
-
-    ``g[i] = C[i, :ns] . Pz[sidx[r*ns : r*ns+ns]] + C[i, ns]`` for entry ``i = r*ns + t``;
-    ``hq[r] = (g + bz)[r*ns : r*ns+ns] . Pz[sidx[...]] / 2 + kc[r]``.
-    """
+    """Polynomial value ``hq[r]`` of every row and its gradient entries ``g`` (kq * ns)."""
     for r in range(kc.shape[0]):
-        b = r * ns
-        acc = 0.0
-        for t in range(ns):
-            i = b + t
-            s = C[i, ns]
-            for v in range(ns):
-                s += C[i, v] * Pz[sidx[b + v]]
-            g[i] = s
-            acc += (s + bz[i]) * Pz[sidx[i]]
-        hq[r] = 0.5 * acc + kc[r]
+        hq[r] = _row(C, bz, sidx, kc, ns, Pz, r, g, _NO_IDX, 1.0)
 
 
 @kernel
 def rows_fill(C, bz, sidx, kc, ns, Pz, idx, Gflat, sign, hq):  # pragma: no cover - compiled
     """:func:`rows_eval`, writing ``sign * g[i]`` to ``Gflat[idx[i]]`` (value mode)."""
     for r in range(kc.shape[0]):
-        b = r * ns
-        acc = 0.0
-        for t in range(ns):
-            i = b + t
-            s = C[i, ns]
-            for v in range(ns):
-                s += C[i, v] * Pz[sidx[b + v]]
-            Gflat[idx[i]] = sign * s
-            acc += (s + bz[i]) * Pz[sidx[i]]
-        hq[r] = 0.5 * acc + kc[r]
+        hq[r] = _row(C, bz, sidx, kc, ns, Pz, r, Gflat, idx, sign)
 
 
 @kernel
@@ -105,20 +105,11 @@ def rows_fill_metric(C, bz, sidx, kc, ns, Pz, idx, Gflat, sign, sc0, hq):  # pra
     ``sc0 (1 - sqrt(q))`` and the gradient ``-sc0 grad(q) / (2 sqrt(q))`` (0 at the centre).
     """
     for r in range(kc.shape[0]):
-        b = r * ns
-        acc = 0.0
-        for t in range(ns):
-            i = b + t
-            s = C[i, ns]
-            for v in range(ns):
-                s += C[i, v] * Pz[sidx[b + v]]
-            Gflat[idx[i]] = s
-            acc += (s + bz[i]) * Pz[sidx[i]]
-        q = 0.5 * acc + kc[r]
+        q = _row(C, bz, sidx, kc, ns, Pz, r, Gflat, idx, 1.0)
         rq = math.sqrt(q) if q > 0.0 else 0.0
         f = 0.0 if rq <= 1e-12 else (-0.5 * sign) * sc0[r] / rq
         for t in range(ns):
-            Gflat[idx[b + t]] *= f
+            Gflat[idx[r * ns + t]] *= f
         hq[r] = sc0[r] - sc0[r] * rq
 
 
