@@ -132,10 +132,11 @@ class Dynamics:
 
         Returns ``u`` itself when every robot is inside its limits.
         """
-        if self.jit and u.dtype == np.float64 and u.flags.c_contiguous:
+        if (self.jit and type(u) is np.ndarray and u.ndim == 2 and u.shape[1] == 2
+                and u.dtype == np.float64 and u.flags.c_contiguous and self._headings(x, u)):
             out = np.empty(u.shape)
-            r = jit.clip_saturate(u.reshape(-1), math.inf, 1.0, x, self._uni, self._inv_a,
-                                  self._inv_lw, out)
+            r = jit.clip_saturate(u.reshape(-1), math.inf, 1.0, x if self._uni else u,
+                                  self._uni, self._inv_a, self._inv_lw, out)
             if r >= 0:
                 return out if r else u
             # non-finite entries: exactly what the path without kernels returns
@@ -151,9 +152,16 @@ class Dynamics:
         velocities (N, 2) an env applies for a normalised action (a new array), or None
         if an entry of ``a`` is not finite.
         """
-        if self.jit and a.dtype == np.float64 and a.flags.c_contiguous:
-            out = np.empty((a.shape[0] // 2, 2))
-            r = jit.clip_saturate(a, 1.0, scale, x, self._uni, self._inv_a, self._inv_lw, out)
+        n = x.shape[0]
+        if a.shape != (2 * n,):
+            raise ValueError(
+                f"the action must have 2 entries per robot, {2 * n} for {n} robots; "
+                f"got shape {a.shape}"
+            )
+        if self.jit and a.dtype == np.float64 and a.flags.c_contiguous and self._headings(x, a):
+            out = np.empty((n, 2))
+            r = jit.clip_saturate(a, 1.0, scale, x if self._uni else out, self._uni,
+                                  self._inv_a, self._inv_lw, out)
             return None if r < 0 else out
         if not np.isfinite(a).all():
             return None
@@ -161,6 +169,15 @@ class Dynamics:
         np.minimum(u, 1.0, out=u)
         u *= scale
         return self.saturate(x, u)
+
+    def _headings(self, x, u: np.ndarray) -> bool:
+        """Whether the kernel can read a heading ``x[i, 2]`` for every robot of ``u`` (or
+        needs none).
+        """
+        if not self._uni:
+            return True
+        return (type(x) is np.ndarray and x.ndim == 2 and x.shape[1] >= 3
+                and 2 * x.shape[0] == u.size)
 
     def _saturate_vec(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """:meth:`saturate`, vectorised over robots."""

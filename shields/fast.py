@@ -173,7 +173,7 @@ class RowSet:
         self._dense: dict[int, tuple | None] = {}
         # compiled kernels on the compact form (shields.jit)
         self.jit = jit.ENABLED if kernels is None else bool(kernels)
-        self._scratch: dict[str, tuple] = {}
+        self._scratch: dict[int, tuple] = {}
 
     # -- dense compiled form ----------------------------------------------------------
     def _compile_dense(self, size: int) -> tuple | None:
@@ -227,8 +227,24 @@ class RowSet:
         try:
             return self._dense[size]
         except KeyError:
+            self._check_robots((size - 2) // 2)
             d = self._dense[size] = self._compile_dense(size) if self.kq else None
             return d
+
+    def _check_robots(self, n: int) -> None:
+        """Raise ``ValueError`` if a row refers to a robot outside a team of ``n``."""
+        if not self.kq:
+            return
+        q = self._q
+        used = np.concatenate([q[:, 0], q[q[:, 2] != 0, 1]]).astype(np.intp)
+        bad = used[(used < 0) | (used >= n)]
+        if len(bad):
+            r = int(np.flatnonzero((q[:, 0] == bad[0]) | ((q[:, 2] != 0) & (q[:, 1] == bad[0])))[0])
+            name = self.names[int(self.qrow[r])]
+            raise ValueError(
+                f"barrier row {name!r} refers to robot {int(bad[0])}, but the team has {n} "
+                f"robots (indices 0..{n - 1})"
+            )
 
     def _dense_eval(self, dense: tuple, Pz: np.ndarray):
         """``(polynomial values (kq,), gradient entries (kq * ns,))`` at ``Pz``."""
@@ -334,9 +350,9 @@ class RowSet:
             dense = self._dense_form(P.size + 2)
             if dense is not None:
                 C, bz, sidx, kc, _, ns = dense
-                tmp = self._scratch.get("vm")
+                tmp = self._scratch.get(P.size)  # (scratch per team size)
                 if tmp is None:
-                    tmp = self._scratch["vm"] = (np.empty(P.size + 2), np.empty(bz.size))
+                    tmp = self._scratch[P.size] = (np.empty(P.size + 2), np.empty(bz.size))
                 h, met = np.empty(self.k), np.empty(k)
                 jit.rows_values_metric(C, bz, sidx, kc, ns, P, *tmp, h, idx, inv, sc, met)
                 for b, r0, kk in gen:

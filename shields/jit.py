@@ -56,10 +56,15 @@ ENABLED: bool = _njit is not None
 
 
 def kernel(f):
-    """``numba.njit(cache=True)`` when enabled; the plain function otherwise."""
+    """``numba.njit(cache=True)`` when enabled (without the disk cache where numba finds
+    no writable place for it); the plain function otherwise.
+    """
     if _njit is None:
         return f
-    return _njit(cache=True, nogil=True, error_model="numpy")(f)
+    try:
+        return _njit(cache=True, nogil=True, error_model="numpy")(f)
+    except RuntimeError:  # "cannot cache function ...: no locator available"
+        return _njit(nogil=True, error_model="numpy")(f)
 
 
 # -- barrier rows -------------------------------------------------------------------------
@@ -106,7 +111,7 @@ def rows_fill_metric(C, bz, sidx, kc, ns, Pz, idx, Gflat, sign, sc0, hq):  # pra
     """
     for r in range(kc.shape[0]):
         q = _row(C, bz, sidx, kc, ns, Pz, r, Gflat, idx, 1.0)
-        rq = math.sqrt(q) if q > 0.0 else 0.0
+        rq = math.sqrt(q) if q > 0.0 else (0.0 if q <= 0.0 else q)  # (NaN stays NaN)
         f = 0.0 if rq <= 1e-12 else (-0.5 * sign) * sc0[r] / rq
         for t in range(ns):
             Gflat[idx[r * ns + t]] *= f
@@ -140,10 +145,15 @@ def shield_fill(P, x, uni, om_idx, box_hi, box_lo, walls, alpha, C, bz, sidx, kc
     arena = walls.shape[0] == 4
     for j in range(m):
         up, dn = box_hi[j], box_lo[j]
-        if arena:
-            up = min(up, walls[j % 2] - alpha * Pz[j])
-            dn = max(dn, walls[2 + j % 2] - alpha * Pz[j])
-            dn = min(dn, up)  # outside the arena: brake inwards
+        if arena:  # (written so that a NaN point gives NaN bounds, as np.minimum does)
+            w = walls[j % 2] - alpha * Pz[j]
+            if not (up <= w):
+                up = w
+            w = walls[2 + j % 2] - alpha * Pz[j]
+            if not (dn >= w):
+                dn = w
+            if not (dn <= up):  # outside the arena: brake inwards
+                dn = up
         hi[j] = up
         lo[j] = dn
         hx[K + j] = up

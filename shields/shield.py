@@ -241,7 +241,14 @@ class CBFQP:
                 message = "non-finite u_nom replaced by braking (u_nom = 0)"
                 u_ref = np.zeros(2 * n)
         prob = self._problem(x, safety, goal)
-        P = self.dynamics.point(x) if points is None else points
+        if points is None:
+            P = self.dynamics.point(x)
+        else:
+            P = np.asarray(points, dtype=float)
+            if P.shape != (n, 2):
+                raise ValueError(
+                    f"points must be the labelled points of x, shape ({n}, 2); got {P.shape}"
+                )
         lb, ub = prob.fill(x, P)
         self._last = (x, safety, P, prob)  # would_violate reuses P and h at x
         t1 = time.perf_counter()
@@ -269,6 +276,8 @@ class CBFQP:
         input limits, as the env applies it (``saturated=True``: it already is).
         """
         u = np.asarray(u, dtype=float)
+        if u.shape != (x.shape[0], 2):
+            raise ValueError(f"u must have shape ({x.shape[0]}, 2) (m/s per robot); got {u.shape}")
         dyn = self.dynamics
         last = self._last
         # the last projection's points and h, if made at this very (read-only) state
@@ -277,6 +286,8 @@ class CBFQP:
         if reuse and last[3].jrows is not None and type(dyn) in _POINT_EXACT:
             prob = last[3]  # one kernel call (finite, rows, walls)
             if not saturated:
+                if not jit.all_finite(u.reshape(-1)):
+                    return True
                 u = dyn.saturate(x, u)
             return jit.crossed(*prob.jrows, last[2], u, self.dt, prob.h0, self._arena_arr,
                                *prob.jscratch)
