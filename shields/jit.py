@@ -55,23 +55,25 @@ _njit = _numba_njit()
 ENABLED: bool = _njit is not None
 
 
-def kernel(f):
+def kernel(f=None, **options):
     """``numba.njit(cache=True)`` when enabled (without the disk cache where numba finds
     no writable place for it); the plain function otherwise.
     """
+    if f is None:  # @kernel(inline="always") and the like: numba.njit options
+        return lambda g: kernel(g, **options)
     if _njit is None:
         return f
     try:
-        return _njit(cache=True, nogil=True, error_model="numpy")(f)
+        return _njit(cache=True, nogil=True, error_model="numpy", **options)(f)
     except RuntimeError:  # "cannot cache function ...: no locator available"
-        return _njit(nogil=True, error_model="numpy")(f)
+        return _njit(nogil=True, error_model="numpy", **options)(f)
 
 
 # -- barrier rows -------------------------------------------------------------------------
 _NO_IDX = np.zeros(0, dtype=np.intp)
 
 
-@kernel
+@kernel(inline="always")  # (a call per row would cost more than the row)
 def _row(C, bz, sidx, kc, ns, Pz, r, out, idx, sign):  # pragma: no cover - compiled
     """Row ``r`` of the compact form: ``sign * g[i]`` into ``out[idx[i]]`` (``out[i]``
     for an empty ``idx``) for its entries ``i = r*ns + t``, where
