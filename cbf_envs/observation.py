@@ -181,7 +181,8 @@ class ObservationBuilder:
         clipped to :meth:`bounds` (a new float32 array; written block by block).
         """
         t = self.task
-        if self.jit and P.dtype == x.dtype == np.float64:
+        if (self.jit and P.dtype == x.dtype == np.float64 and P.shape == (self.n, 2)
+                and x.shape == (self.n, 3 if self.unicycle else 2)):
             c = t.cycles
             o = np.empty(self.size, dtype=np.float32)
             kernels.encode(self._templates[t.index], self._aff_col, self._aff_val, self._aff_c,

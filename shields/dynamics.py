@@ -321,11 +321,18 @@ class Unicycle(Dynamics):
         With ``u`` held, ``psi = theta - atan2(u_y, u_x)`` obeys
         ``psi_dot = -(|u| / l) sin(psi)``, so ``tan(psi'/2) = tan(psi/2) exp(-|u| dt / l)``.
         """
-        if self.jit and x.dtype == u.dtype == np.float64:
+        if self._jit_step(x, u):
             return self._step_jit(x, u, dt)[0]
         if x.shape[0] <= SMALL_TEAM:
             return self._step_small(x, u, dt)
         return self._step_vec(x, u, dt)
+
+    def _jit_step(self, x: np.ndarray, u: np.ndarray) -> bool:
+        """Whether the kernel applies: float arrays x (N, 3), u (N, 2) (anything else
+        takes the numpy path, which raises on a mismatch; the kernel would read past u).
+        """
+        return (self.jit and x.dtype == u.dtype == np.float64 and x.ndim == 2
+                and x.shape[1] == 3 and u.shape == (x.shape[0], 2))
 
     def _step_jit(self, x: np.ndarray, u: np.ndarray, dt: float):
         """:meth:`advance` by the kernel :func:`shields.jit.unicycle_advance`."""
@@ -356,7 +363,7 @@ class Unicycle(Dynamics):
         return self.state_from_point(p, theta)
 
     def advance(self, x: np.ndarray, u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        if self.jit and x.dtype == u.dtype == np.float64:
+        if self._jit_step(x, u):
             return self._step_jit(x, u, dt)
         if x.shape[0] <= SMALL_TEAM:
             return self._step_small(x, u, dt, points=True)

@@ -301,15 +301,11 @@ class RowSet:
             return self.sc0 - self.sc0 * hq
         return hq
 
-    def metric_from(self, P: np.ndarray, h: np.ndarray, k: int | None = None) -> np.ndarray:
-        """The metric (:meth:`Barrier.metric` values) of rows ``:k`` (default all) of a
-        value-mode set, given their ``h`` at ``P`` (from :meth:`values`).
-
-        Disc and ellipse rows need no second evaluation: ``d^T M' d = 1 - s h / c0``
-        (``M' = M / c0``), so their metric is ``s scale (1 - sqrt(1 - s h / c0))``;
-        other rows use their own :meth:`Barrier.metric_value`.
+    def _metric_plan(self, k: int) -> tuple:
+        """``(idx, inv, sc, generic, whole)`` of :meth:`metric_from` for rows ``:k``:
+        the rows whose metric follows from ``h`` with their factors, the other terms,
+        and whether the first are exactly rows ``0..k-1`` (built once per ``k``).
         """
-        k = self.k if k is None else k
         plan = self._mplan.get(k)
         if plan is None:
             der = [r for r in self._derive if r[0] < k]
@@ -324,7 +320,18 @@ class RowSet:
                 idx, np.array([r[1] for r in der]), np.array([r[2] for r in der]), gen,
                 len(idx) == k and bool(np.all(idx == np.arange(k))),
             )
-        idx, inv, sc, gen, whole = plan
+        return plan
+
+    def metric_from(self, P: np.ndarray, h: np.ndarray, k: int | None = None) -> np.ndarray:
+        """The metric (:meth:`Barrier.metric` values) of rows ``:k`` (default all) of a
+        value-mode set, given their ``h`` at ``P`` (from :meth:`values`).
+
+        Disc and ellipse rows need no second evaluation: ``d^T M' d = 1 - s h / c0``
+        (``M' = M / c0``), so their metric is ``s scale (1 - sqrt(1 - s h / c0))``;
+        other rows use their own :meth:`Barrier.metric_value`.
+        """
+        k = self.k if k is None else k
+        idx, inv, sc, gen, whole = self._metric_plan(k)
         q = h[:k] if whole else h[idx]
         q = 1.0 - q * inv
         np.maximum(q, 0.0, out=q)
@@ -344,9 +351,7 @@ class RowSet:
         from ``h`` then use their own :meth:`Barrier.metric_value`).
         """
         if self.jit and self.pure and not self.metric and self.kq and P.dtype == np.float64:
-            if k not in self._mplan:
-                self.metric_from(P, np.zeros(self.k), k)  # (builds the plan once)
-            idx, inv, sc, gen, _ = self._mplan[k]
+            idx, inv, sc, gen, _ = self._metric_plan(k)
             dense = self._dense_form(P.size + 2)
             if dense is not None:
                 C, bz, sidx, kc, _, ns = dense

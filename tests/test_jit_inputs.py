@@ -131,3 +131,21 @@ def test_import_works_where_numba_cannot_cache():
     assert out.returncode == 0, out.stderr
     assert out.stdout.split()[0] in ("True", "False")
     assert "0.130656" in out.stdout  # 0.2 cos(pi/8) / sqrt(2): the octagon's corner
+
+
+def test_a_unicycle_step_with_inputs_for_another_team_is_refused(kernels):
+    x = np.zeros((3, 3))
+    with pytest.raises(ValueError):
+        Unicycle().step(x, np.zeros((2, 2)), DT)
+    with pytest.raises(ValueError):
+        Unicycle().advance(x, np.zeros((2, 2)), DT)
+
+
+def test_observation_of_points_for_another_team_is_refused(kernels):
+    env = LassoEnv("surveillance")
+    env.reset(seed=0)
+    x = np.asarray(env.sim.x)
+    with pytest.raises((ValueError, IndexError)):
+        env.obs_builder.encode(x, np.zeros((2, 2)))
+    with pytest.raises((ValueError, IndexError)):
+        env.obs_builder.encode(x[:2], np.asarray(env.sim.points())[:2])
