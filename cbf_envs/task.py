@@ -28,7 +28,10 @@ It knows the state only through the labelled points ``P`` (N, 2). Everything a s
 needs at the new points -- cost, goal distances, the observation's region and named
 values, the collision flag -- comes from one evaluation of every proposition
 (:meth:`Task.world`: ``h`` and the distance-like metric of each proposition, plus the
-inter-robot distance rows), cached for the points of the last :meth:`Task.update`.
+inter-robot distance rows), kept as the :class:`World` of the last points evaluated. The
+cache is keyed on the points' values (shape, dtype and bytes), not on the array object:
+an equal copy is served the same values, and an array changed in place is evaluated
+afresh (so a caller never gets values of points it no longer holds).
 """
 
 from __future__ import annotations
@@ -46,9 +49,33 @@ from shields.barriers import Barrier
 from shields.fast import RowSet
 from shields.shield import GoalSpec, SafetyTerm
 
-__all__ = ["Task", "StepEvents", "VIOLATION_TOL"]
+__all__ = ["Task", "StepEvents", "World", "VIOLATION_TOL"]
 
 VIOLATION_TOL = 1e-9  # h below -VIOLATION_TOL counts as a violation (float rounding only)
+
+
+class World:
+    """Every proposition evaluated once at one set of labelled points (see :meth:`Task.world`).
+
+    ``metric`` (n_props,) m and ``h`` (n_props + n_pairs,) are read-only (shared by every
+    caller at these points); ``key`` is ``(shape, dtype, bytes)`` of the points, and
+    ``lasso`` memoises :meth:`Task.lasso_potential` per ``(index, next_weight)``.
+    """
+
+    __slots__ = ("key", "metric", "h", "lasso")
+
+    def __init__(self, key: tuple, metric: np.ndarray, h: np.ndarray):
+        metric.flags.writeable = h.flags.writeable = False
+        self.key, self.metric, self.h = key, metric, h
+        self.lasso: dict[tuple[int, float], float] = {}
+
+    @staticmethod
+    def key_of(P: np.ndarray) -> tuple:
+        """What identifies the points: equal keys mean bit-identical input."""
+        return (P.shape, P.dtype.str, P.tobytes())
+
+
+_NO_WORLD = World(((), "", b""), np.zeros(0), np.zeros(0))
 
 
 @dataclass
@@ -129,9 +156,8 @@ class Task:
         self.diag = float(np.hypot(xmax - xmin, ymax - ymin))
         self._plan_lasso(pidx)
         self.next_weight = 0.5
-        self._wP: np.ndarray | None = None
         self._problem_qp, self._problems = None, {}  # Task.problem
-        self._w: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))
+        self._world: World = _NO_WORLD  # the last points evaluated (Task.at)
         self.reset()
 
     def __getstate__(self):  # the compiled problems are rebuilt on first use
@@ -204,22 +230,29 @@ class Task:
         return self._bar[lit]
 
     # -- evaluation ---------------------------------------------------------------------
+    def at(self, P: np.ndarray) -> World:
+        """The :class:`World` at the points ``P`` (N, 2), m: one evaluation of every
+        proposition, reused while the points keep the same values (shape, dtype and
+        bytes: :meth:`World.key_of`), whichever array holds them.
+        """
+        w = self._world
+        shape, dtype, data = w.key
+        if P.shape == shape and P.tobytes() == data and P.dtype.str == dtype:
+            return w
+        m, h = self._world_h.values_metric(P, self._n_props)
+        w = self._world = World(World.key_of(P), m, h)
+        return w
+
     def world(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(metric, h)`` at the points ``P``: the distance-like value (m) of every
         proposition (:meth:`Scenario.propositions` order), and ``h`` of every
         proposition followed by the inter-robot distance rows
         (``|p_i - p_j|^2 - d^2``, pairs in ``PairDistance.all_pairs`` order).
 
-        Cached for the last read-only ``P`` evaluated (:meth:`Simulation.points`
-        returns read-only arrays, so a cached array cannot change under the cache).
+        Read-only arrays, evaluated once per set of point values (:meth:`at`).
         """
-        if P is self._wP:
-            return self._w
-        w = self._world_h.values_metric(P, self._n_props)
-        if not P.flags.writeable:
-            w[0].flags.writeable = w[1].flags.writeable = False  # shared: read-only
-            self._w, self._wP = w, P
-        return w
+        w = self.at(P)
+        return w.metric, w.h
 
     def collision_values(self, P: np.ndarray) -> np.ndarray:
         """``|p_i - p_j|^2 - d^2`` of every robot pair (empty without collision rows)."""
@@ -310,8 +343,6 @@ class Task:
                     share[t, r] = 1.0 / len(rs)
             self._lasso_terms.append((idx, sign, kind, share))
             self._targets.append((cur, nxt))
-        self._lpP: np.ndarray | None = None
-        self._lp = (-1, 0.0)
 
     @property
     def next_weight(self) -> float:
@@ -330,7 +361,6 @@ class Task:
         self._plans_lp = [list(zip(t[0].tolist(), t[1].tolist(), wt.tolist(), strict=True))
                           for t, wt in zip(self._lasso_terms, self._weights, strict=True)]
         self._bound = max((self.diag * float(wt.sum()) for wt in self._weights), default=0.0)
-        self._lpP = None
 
     def _lasso_weights(self, i: int) -> np.ndarray:
         return self._weights[i]
@@ -359,17 +389,19 @@ class Task:
         goal.
         """
         i = self.index if index is None else index
-        if P is self._lpP and self._lp[0] == i:  # (read-only points: see world)
-            return self._lp[1]
-        m = self.world(P)[0]
+        world = self.at(P)
+        key = (i, self._next_weight)
+        out = world.lasso.get(key)
+        if out is not None:
+            return out
+        m = world.metric
         lo = -self.diag
         out = 0.0
         for k, sg, w in self._plans_lp[i]:
             v = float(m[k]) * sg
             if v < 0.0:
                 out += w * (v if v > lo else lo)
-        if not P.flags.writeable:
-            self._lpP, self._lp = P, (i, out)
+        world.lasso[key] = out
         return out
 
     def targets(self, index: int | None = None) -> tuple[list[str | None], list[str | None]]:

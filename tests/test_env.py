@@ -283,15 +283,55 @@ def test_env_observation_matches_the_documented_blocks(name):
             np.testing.assert_allclose(obs, _reference_observation(env), rtol=0, atol=2e-6)
 
 
-def test_task_world_cache_only_trusts_read_only_points():
+def _count_evaluations(task):
+    """Wrap the task's one evaluation of every proposition with a call counter."""
+    calls = []
+    inner = task._world_h.values_metric
+
+    def counted(P, n):
+        calls.append(1)
+        return inner(P, n)
+
+    task._world_h.values_metric = counted
+    return calls
+
+
+def test_task_world_keyed_on_point_values_not_identity():
     env = LassoEnv("surveillance")
     env.reset(seed=0)
     task = env.sim.task
+    calls = _count_evaluations(task)
     P = env.sim.points()
-    assert not P.flags.writeable  # the simulation's points cannot be changed in place
-    m, h = task.world(P)
-    assert task.world(P)[1] is h and not h.flags.writeable
-    Q = P.copy()  # a caller's writeable array: evaluated every time
+    m, h = task.world(P)  # (evaluated by the reset already)
+    assert task.world(P)[1] is h and not h.flags.writeable and not m.flags.writeable
+    assert len(calls) == 0
+    Q = np.array(P)  # an equal copy (writeable): the same values, no second evaluation
+    assert Q is not P and Q.flags.writeable
+    mq, hq = task.world(Q)
+    assert mq is m and hq is h and len(calls) == 0
+    assert task.lasso_potential(Q) == task.lasso_potential(P) and len(calls) == 0
     c0 = task.cost(Q)
-    Q[2] = env.scenario.regions["O"].center  # r3 into the danger zone
+    lp0 = task.lasso_potential(Q)
+    Q[2] = env.scenario.regions["O"].center  # changed in place: r3 into the danger zone
     assert task.cost(Q) != c0 and "!r3.O" in task.cost(Q)[1]
+    assert len(calls) == 1  # evaluated once at the new values, not served stale
+    fresh = task._world_h.values_metric(np.array(Q), len(task.props))
+    np.testing.assert_array_equal(task.world(Q)[1], fresh[1])
+    assert task.lasso_potential(Q) != lp0
+    # back at the simulation's points: the values of P again, bit for bit
+    m2, h2 = task.world(P)
+    np.testing.assert_array_equal(m2, m)
+    np.testing.assert_array_equal(h2, h)
+
+
+def test_task_world_same_values_as_a_fresh_task():
+    """The world served along an episode is what a fresh evaluation gives, bit for bit."""
+    env = LassoEnv("surveillance")
+    env.reset(seed=1)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+        task, P = env.sim.task, env.sim.points()
+        m, h = task._world_h.values_metric(np.array(P), len(task.props))
+        np.testing.assert_array_equal(task.world(P)[0], m)
+        np.testing.assert_array_equal(task.world(P)[1], h)
