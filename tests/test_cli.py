@@ -232,3 +232,10 @@ def test_cli_show_prints_the_bounds(capsys):
     assert "# bounds of the numeric keys" in out
     assert "#   dt                  [0.0001, 0.5] s" in out
     assert "#   alpha * dt < 1" in out and "#   at most 128 robots" in out
+
+
+def test_cli_parser_description_is_the_module_docstring_line():
+    """The parser lives in agents.cli_parser; its --help line is still agents.cli's."""
+    from agents import cli
+
+    assert cli.build_parser().description == cli.__doc__.split("\n\n")[0]
