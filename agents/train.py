@@ -26,18 +26,26 @@ logs (SB3's own scalars and those of :class:`agents.callbacks.SafetyCallback`),
 interventions, episodes) and its logged history.
 """
 
-from __future__ import annotations
-
-import functools
-import json
-import platform
 import sys
 import time
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
+
+from agents.run_files import (  # noqa: F401  (re-exported: agents.train is the public face)
+    _VERSIONED,
+    _jsonable,
+    _versions,
+    _write_json,
+    scenario_dict,
+)
+from agents.train_envs import (  # noqa: F401
+    _curriculum_env,
+    _make_joint_vec,
+    make_env,
+    resolve_scenario,
+)
 
 __all__ = [
     "train",
@@ -84,110 +92,6 @@ DEFAULT_POLICY_KWARGS: dict[str, dict[str, Any]] = {
 #: Algorithm 2 3; 3000 steps left PPO no suffix cycle at all).
 DEFAULT_TRAIN_EPISODE_STEPS = 6000
 
-_VERSIONED = (
-    "cbf-envs", "stable-baselines3", "torch", "gymnasium", "pettingzoo", "numpy",
-    "supersuit", "qpsolvers", "daqp", "piqp",
-)
-
-
-# -- environments ------------------------------------------------------------------------
-def resolve_scenario(scenario: str) -> tuple[str, dict[str, Any]]:
-    """Gymnasium id and kwargs for ``scenario``: a built-in name, a TOML path or
-    ``"random"`` (``cbf_envs/RandomLasso-v0``). Raises ``ValueError`` otherwise.
-    """
-    import cbf_envs  # noqa: F401  (registers the ids)
-    from cbf_envs.registration import env_id
-    from cbf_envs.scenario import builtin_scenarios
-
-    s = str(scenario)
-    if s == "random":
-        return "cbf_envs/RandomLasso-v0", {}
-    if s == "trap":  # issue 12: maps where local controllers deadlock
-        return "cbf_envs/TrapLasso-v0", {}
-    if s in builtin_scenarios():
-        return env_id(s), {}
-    p = Path(s)
-    if p.suffix == ".toml" or p.exists():
-        if not p.exists():
-            raise ValueError(f"scenario file {s!r} does not exist")
-        return "cbf_envs/Lasso-v0", {"scenario": str(p.resolve())}
-    raise ValueError(
-        f"unknown scenario {s!r}: use a built-in name ({', '.join(builtin_scenarios())}), "
-        "a TOML path, 'random' or 'trap'"
-    )
-
-
-def make_env(
-    scenario: str,
-    shield: bool = True,
-    max_episode_steps: int | None = None,
-    env_kwargs: dict[str, Any] | None = None,
-    include_reach: bool = False,
-    correction_penalty: float = 0.0,
-    render_mode: str | None = None,
-    reward: str = "env",
-    residual: str | None = None,
-) -> gym.Env:
-    """One Gymnasium env for ``scenario`` (see :func:`resolve_scenario`), shielded if asked.
-
-    ``max_episode_steps`` overrides the registry's time limit (for a TOML path it can
-    only shorten the scenario's ``max_steps``); ``env_kwargs`` go to the env (e.g.
-    ``bonus``, ``shaping``, ``discount``, ``cost_weight``, ``check`` for RandomLasso);
-    ``reward`` is ``"env"`` (the env's own reward, ``cbf_envs.rewards``) or ``"progress"``
-    (the env's ``reward="progress"``, :class:`cbf_envs.rewards.ProgressReward`);
-    ``residual`` names a nominal controller (:data:`agents.residual.NOMINALS`) whose
-    action is added to the agent's before the shield (:class:`agents.residual.ResidualAction`).
-    """
-    if reward not in ("env", "progress"):
-        raise ValueError(f"reward must be 'env' or 'progress', got {reward!r}")
-    env_id, kw = resolve_scenario(scenario)
-    kw = {**kw, **(env_kwargs or {})}
-    if reward == "progress":  # the env computes it (cbf_envs.rewards.ProgressReward)
-        kw.setdefault("reward", "progress")
-    if render_mode is not None:
-        kw["render_mode"] = render_mode
-    if max_episode_steps is not None:
-        env = gym.make(env_id, max_episode_steps=int(max_episode_steps), **kw)
-    else:
-        env = gym.make(env_id, **kw)
-    if shield:
-        from shields.wrappers import ShieldWrapper
-
-        env = ShieldWrapper(env, include_reach=include_reach,
-                            correction_penalty=correction_penalty)
-    if residual is not None:
-        from agents.residual import ResidualAction
-
-        env = ResidualAction(env, residual)
-    return env
-
-
-def scenario_dict(scenario: str) -> dict[str, Any]:
-    """The TOML-shaped dict of ``scenario`` for ``config.json`` (for ``"random"``: the
-    generator and its first map, seed 0).
-    """
-    if scenario == "trap":
-        import numpy as np
-
-        from cbf_envs.trap_maps import trap_scenario
-
-        return {
-            "generator": "cbf_envs.trap_maps.trap_scenario (map k = default_rng(k))",
-            "example_map_seed0": trap_scenario(np.random.default_rng(0)).to_dict(),
-        }
-    if scenario == "random":
-        import numpy as np
-
-        from cbf_envs.random_maps import random_scenario
-
-        return {
-            "generator": "cbf_envs.random_maps.random_scenario (new map per reset seed)",
-            "example_map_seed0": random_scenario(np.random.default_rng(0)).to_dict(),
-        }
-    from cbf_envs.scenario import load_scenario
-
-    return load_scenario(scenario).to_dict()
-
 
 def default_out(
     scenario: str, algo: str, shield: bool, seed: int, residual: str | None = None
@@ -197,65 +101,6 @@ def default_out(
     res = f"-res{residual}" if residual else ""
     return Path("runs") / f"{name}-{algo}{res}-{'shield' if shield else 'noshield'}-s{seed}"
 
-
-def _versions() -> dict[str, str]:
-    out = {"python": sys.version.split()[0], "platform": platform.platform()}
-    for pkg in _VERSIONED:
-        try:
-            out[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            out[pkg] = "not installed"
-    return out
-
-
-def _curriculum_env(first_length=None, seed=None, **kwargs) -> gym.Env:
-    """:func:`make_env` with :class:`agents.curriculum.StaggeredStart`, monitored."""
-    from stable_baselines3.common.monitor import Monitor
-
-    from agents.curriculum import StaggeredStart
-
-    env = make_env(**kwargs)
-    if first_length is not None:
-        env = StaggeredStart(env, first_length)
-    if seed is not None:
-        env.action_space.seed(seed)
-    return Monitor(env)
-
-
-def _make_joint_vec(scenario, shield, n_envs, vec, seed, max_episode_steps, env_kwargs,
-                    include_reach, correction_penalty, reward, residual=None, stagger=False):
-    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
-
-    from agents.curriculum import stagger_lengths
-
-    if vec == "batched":  # one compiled step for all envs (agents/batched.py)
-        from agents.batched import make_batched_vec
-
-        return make_batched_vec(scenario, shield, n_envs, seed, max_episode_steps, env_kwargs,
-                                include_reach, correction_penalty, reward, residual, stagger)
-
-    first: list[int | None] = [None] * n_envs
-    if stagger and n_envs > 1:
-        env_id, kw = resolve_scenario(scenario)
-        T = max_episode_steps or gym.spec(env_id).max_episode_steps
-        if T is None:  # Lasso-v0 (a TOML path): the scenario's own max_steps
-            from cbf_envs.scenario import load_scenario
-
-            T = load_scenario(kw["scenario"]).max_steps
-        first = list(stagger_lengths(int(T), n_envs))
-    fns = [
-        functools.partial(
-            _curriculum_env, first_length=first[k], seed=seed + k, scenario=scenario, shield=shield,
-            max_episode_steps=max_episode_steps, env_kwargs=env_kwargs,
-            include_reach=include_reach, correction_penalty=correction_penalty, reward=reward,
-            residual=residual,
-        )
-        for k in range(n_envs)
-    ]
-    cls = SubprocVecEnv if vec == "subproc" else DummyVecEnv
-    venv = cls(fns)
-    venv.seed(seed)  # env k: reset(seed=seed + k) on the first reset
-    return venv, 1
 
 
 # -- training ----------------------------------------------------------------------------
@@ -359,6 +204,66 @@ def train(
         (unless ``env_kwargs`` sets it), as potential-based shaping requires.
     """
     algo = algo.lower()
+    _check_train_args(algo, mode, vec, timesteps, n_envs, scenario, max_episode_steps, residual)
+    import torch
+    from stable_baselines3 import PPO, SAC
+
+    if torch_threads is not None:
+        torch.set_num_threads(int(torch_threads))
+    out = Path(out) if out is not None else default_out(scenario, algo, shield, seed, residual)
+    out.mkdir(parents=True, exist_ok=True)
+    hyper, gamma_info = _hyperparameters(algo, algo_kwargs, gamma, scenario, residual)
+    env_kwargs = dict(env_kwargs or {})
+    if reward == "env":
+        env_kwargs.setdefault("discount", float(hyper["gamma"]))
+    if random_stage:
+        env_kwargs.setdefault("start_stage", "random")
+    if policy_kwargs is None:
+        policy_kwargs = dict(DEFAULT_POLICY_KWARGS[algo])
+    if max_episode_steps is not None:
+        max_episode_steps = min(int(max_episode_steps), _registry_limit(scenario))
+    venv, agents_per_env = _vec_env(
+        mode, residual, stagger, scenario=scenario, shield=shield, n_envs=int(n_envs), vec=vec,
+        seed=int(seed), max_episode_steps=max_episode_steps, env_kwargs=env_kwargs,
+        include_reach=include_reach, correction_penalty=float(correction_penalty),
+        reward=reward,
+    )
+    config: dict[str, Any] = {
+        "scenario": str(scenario), "env_id": resolve_scenario(scenario)[0], "algo": algo,
+        "shield": bool(shield), "timesteps": int(timesteps), "n_envs": int(n_envs),
+        "vec": vec, "seed": int(seed), "mode": mode, "agents_per_env": agents_per_env,
+        "checkpoint_freq": int(checkpoint_freq), "include_reach": bool(include_reach),
+        "correction_penalty": float(correction_penalty), "reward": reward,
+        "residual": residual, "stagger": bool(stagger) and mode == "joint",
+        "random_stage": bool(random_stage), "gamma_auto": gamma_info, "device": device,
+        "policy": "MlpPolicy", "policy_kwargs": policy_kwargs or {}, "algo_kwargs": hyper,
+        "max_episode_steps": max_episode_steps, "env_kwargs": env_kwargs or {},
+        "log_every": int(log_every), "torch_threads": torch_threads, "command": sys.argv,
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "versions": _versions(),
+        "scenario_dict": scenario_dict(str(scenario)), "status": "running",
+    }
+    _write_json(out / "config.json", config)
+    model = (PPO if algo == "ppo" else SAC)(
+        "MlpPolicy", venv, seed=int(seed), device=device, verbose=0,
+        tensorboard_log=str(out / "tb"), policy_kwargs=policy_kwargs, **hyper,
+    )
+    if residual is not None:
+        from agents.residual import mark_residual, zero_action_head
+
+        zero_action_head(model)  # start exactly at the nominal's behaviour
+        mark_residual(model, residual)  # saved in model.zip (and every checkpoint)
+    wall = _learn(model, venv, out, algo, int(timesteps), int(checkpoint_freq), log_every,
+                  agents_per_env, progress)
+    model.save(out / "model.zip")
+    config.update(status="done", wall_seconds=wall, finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                  final_timesteps=int(model.num_timesteps))
+    _write_json(out / "config.json", config)
+    return out
+
+
+def _check_train_args(algo, mode, vec, timesteps, n_envs, scenario, max_episode_steps,
+                      residual) -> None:
+    """:func:`train`'s argument checks (a ``ValueError`` naming the bad one)."""
     if algo not in DEFAULT_ALGO_KWARGS:
         raise ValueError(f"algo must be 'ppo' or 'sac', got {algo!r}")
     if mode not in ("joint", "shared"):
@@ -380,16 +285,12 @@ def train(
         if mode != "joint":
             raise ValueError("residual training needs mode='joint' (the joint action)")
 
-    import torch
-    from stable_baselines3 import PPO, SAC
-    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
 
-    from agents.callbacks import SafetyCallback
 
-    if torch_threads is not None:
-        torch.set_num_threads(int(torch_threads))
-    out = Path(out) if out is not None else default_out(scenario, algo, shield, seed, residual)
-    out.mkdir(parents=True, exist_ok=True)
+def _hyperparameters(algo, algo_kwargs, gamma, scenario, residual) -> tuple[dict, Any]:
+    """The algorithm's arguments (defaults, ``algo_kwargs``, ``gamma``) and, for
+    ``gamma="auto"``, what :func:`agents.curriculum.horizon_gamma` measured.
+    """
     hyper = {**DEFAULT_ALGO_KWARGS[algo], **(algo_kwargs or {})}
     gamma_info = None
     if gamma == "auto":
@@ -402,29 +303,15 @@ def train(
         if not 0.0 < g <= 1.0:
             raise ValueError(f"gamma must be in (0, 1] or 'auto', got {gamma!r}")
         hyper["gamma"] = g
-    env_kwargs = dict(env_kwargs or {})
-    if reward == "env":
-        env_kwargs.setdefault("discount", float(hyper["gamma"]))
-    if random_stage:
-        env_kwargs.setdefault("start_stage", "random")
     if residual is not None and algo == "sac" and "learning_starts" not in (algo_kwargs or {}):
         hyper["learning_starts"] = 0  # SAC's warm-up acts uniformly at random: skip it
-    if policy_kwargs is None:
-        policy_kwargs = dict(DEFAULT_POLICY_KWARGS[algo])
-    if max_episode_steps is not None:
-        spec = gym.spec(resolve_scenario(scenario)[0])
-        limit = spec.max_episode_steps
-        if limit is None:  # Lasso-v0 (a TOML path): the scenario's own max_steps
-            from cbf_envs.scenario import load_scenario
+    return hyper, gamma_info
 
-            limit = load_scenario(resolve_scenario(scenario)[1]["scenario"]).max_steps
-        max_episode_steps = min(int(max_episode_steps), int(limit))
-    env_args = dict(
-        scenario=scenario, shield=shield, n_envs=int(n_envs), vec=vec, seed=int(seed),
-        max_episode_steps=max_episode_steps, env_kwargs=env_kwargs,
-        include_reach=include_reach, correction_penalty=float(correction_penalty),
-        reward=reward,
-    )
+
+def _vec_env(mode: str, residual, stagger, **env_args):
+    """The training vector env of ``mode`` (joint: :func:`_make_joint_vec`; shared:
+    :func:`agents.shared.make_shared_vec`) and its agent slots per env.
+    """
     if residual is not None:
         env_args["residual"] = residual
     if mode == "joint":
@@ -433,53 +320,29 @@ def train(
         from agents.shared import make_shared_vec as builder
     else:
         builder = _make_joint_vec
-    venv, agents_per_env = builder(**env_args)
+    return builder(**env_args)
 
-    config: dict[str, Any] = {
-        "scenario": str(scenario),
-        "env_id": resolve_scenario(scenario)[0],
-        "algo": algo,
-        "shield": bool(shield),
-        "timesteps": int(timesteps),
-        "n_envs": int(n_envs),
-        "vec": vec,
-        "seed": int(seed),
-        "mode": mode,
-        "agents_per_env": agents_per_env,
-        "checkpoint_freq": int(checkpoint_freq),
-        "include_reach": bool(include_reach),
-        "correction_penalty": float(correction_penalty),
-        "reward": reward,
-        "residual": residual,
-        "stagger": bool(stagger) and mode == "joint",
-        "random_stage": bool(random_stage),
-        "gamma_auto": gamma_info,
-        "device": device,
-        "policy": "MlpPolicy",
-        "policy_kwargs": policy_kwargs or {},
-        "algo_kwargs": hyper,
-        "max_episode_steps": max_episode_steps,
-        "env_kwargs": env_kwargs or {},
-        "log_every": int(log_every),
-        "torch_threads": torch_threads,
-        "command": sys.argv,
-        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "versions": _versions(),
-        "scenario_dict": scenario_dict(str(scenario)),
-        "status": "running",
-    }
-    _write_json(out / "config.json", config)
 
-    cls = PPO if algo == "ppo" else SAC
-    model = cls(
-        "MlpPolicy", venv, seed=int(seed), device=device, verbose=0,
-        tensorboard_log=str(out / "tb"), policy_kwargs=policy_kwargs, **hyper,
-    )
-    if residual is not None:
-        from agents.residual import mark_residual, zero_action_head
+def _registry_limit(scenario) -> int:
+    """The time limit of ``scenario``'s registered id (a TOML path: its ``max_steps``)."""
+    spec = gym.spec(resolve_scenario(scenario)[0])
+    limit = spec.max_episode_steps
+    if limit is None:  # Lasso-v0 (a TOML path): the scenario's own max_steps
+        from cbf_envs.scenario import load_scenario
 
-        zero_action_head(model)  # start exactly at the nominal's behaviour
-        mark_residual(model, residual)  # saved in model.zip (and every checkpoint)
+        limit = load_scenario(resolve_scenario(scenario)[1]["scenario"]).max_steps
+    return int(limit)
+
+
+def _learn(model, venv, out: Path, algo: str, timesteps: int, checkpoint_freq: int,
+           log_every: int, agents_per_env: int, progress: bool) -> float:
+    """``model.learn`` with the safety callback (and checkpoints); ``metrics.json`` is
+    written and the vector env closed even if training stops early. The wall seconds.
+    """
+    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
+
+    from agents.callbacks import SafetyCallback
+
     safety = SafetyCallback(log_every=log_every, agents_per_env=agents_per_env)
     callbacks = [safety]
     if checkpoint_freq and checkpoint_freq > 0:
@@ -501,27 +364,4 @@ def train(
         metrics["timesteps"] = int(model.num_timesteps)
         _write_json(out / "metrics.json", metrics)
         venv.close()
-    model.save(out / "model.zip")
-    config.update(status="done", wall_seconds=wall, finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-                  final_timesteps=int(model.num_timesteps))
-    _write_json(out / "config.json", config)
-    return out
-
-
-def _write_json(path: Path, data: dict) -> None:
-    path.write_text(json.dumps(data, indent=2, default=_jsonable) + "\n")
-
-
-def _jsonable(o: Any):
-    try:
-        import numpy as np
-
-        if isinstance(o, np.generic):
-            return o.item()
-        if isinstance(o, np.ndarray):
-            return o.tolist()
-    except ImportError:  # pragma: no cover
-        pass
-    if isinstance(o, Path):
-        return str(o)
-    return repr(o)
+    return wall
