@@ -40,9 +40,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
-import subprocess
 import sys
 import time
 import warnings
@@ -50,70 +47,18 @@ from collections.abc import Callable
 
 import numpy as np
 
+from agents.bench_qp import (  # noqa: F401  (re-exported: agents.bench is the public face)
+    _instances,
+    _qp_arrays,
+    _reference,
+    _solvers,
+    robotarium_reference,
+)
+from agents.bench_stats import CHUNKS, _machine, _stats  # noqa: F401
+
 __all__ = ["run_bench", "format_bench", "main"]
 
 SCENARIOS = ("surveillance", "surveillance_rect", "swarm10", "swarm20")  # (_rect: rectangles)
-
-
-# -- helpers ---------------------------------------------------------------------------
-CHUNKS = 5  # a timing series is cut into this many consecutive chunks (see _stats)
-
-
-def _stats(key: str, seconds, out: dict) -> None:
-    """``key.median``: the lowest of the medians of :data:`CHUNKS` consecutive chunks of
-    the series (like ``timeit``'s best of repeats: on a shared machine a burst of other
-    load inflates a chunk, never deflates one); ``key.median_all``: the median of every
-    sample; ``key.p99``: the 99th percentile of every sample. Microseconds.
-    """
-    a = np.asarray(seconds, dtype=float) * 1e6
-    if not len(a):
-        out[f"{key}.median"] = out[f"{key}.median_all"] = out[f"{key}.p99"] = float("nan")
-        return
-    chunks = [c for c in np.array_split(a, min(CHUNKS, len(a))) if len(c)]
-    out[f"{key}.median"] = float(min(np.median(c) for c in chunks))
-    out[f"{key}.median_all"] = float(np.median(a))
-    out[f"{key}.p99"] = float(np.percentile(a, 99))
-
-
-def _machine() -> dict:
-    out = {}
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    out["machine.cpu"] = cpu
-    out["machine.cores"] = os.cpu_count() or 0
-    out["machine.python"] = platform.python_version()
-    out["machine.numpy"] = np.__version__
-    from shields import jit
-
-    out["machine.jit"] = bool(jit.ENABLED)  # the shields.jit kernels (CBF_ENVS_JIT=0: off)
-    for mod in ("numba", "daqp", "piqp", "qpsolvers", "quadprog", "cvxopt", "gymnasium"):
-        try:
-            from importlib.metadata import version
-
-            out[f"machine.{mod}"] = version(mod)
-        except Exception:  # not installed
-            out[f"machine.{mod}"] = ""
-    try:
-        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-        out["commit"] = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=5,
-        ).stdout.strip()
-        dirty = subprocess.run(  # the measured code only (not e.g. docs/bench.json)
-            ["git", "status", "--porcelain", "--untracked-files=no", "--",
-             "shields", "cbf_envs", "agents", "pyproject.toml"], cwd=root,
-            capture_output=True, text=True, timeout=5,
-        ).stdout.strip()
-        out["commit_dirty"] = bool(dirty)  # uncommitted changes to the measured code
-    except Exception:
-        out["commit"] = ""
-    return out
 
 
 def _env_id(name: str) -> str:
@@ -220,202 +165,6 @@ def _vector(copies: int, steps: int, out: dict) -> None:
         venv.close()
     out[f"vector{copies}.shielded_env_steps_per_s"] = copies * steps / dt
     out[f"vector{copies}.shielded_robot_steps_per_s"] = copies * n * steps / dt
-
-
-# -- QP instances, backends and the Robotarium-style reference -------------------------
-def _instances(name: str, count: int, seed: int = 0) -> tuple:
-    """Shield QPs ``(x, u_nom, safety)`` at states of a random rollout where ``u_nom``
-    violates some row (so that every backend has work to do).
-    """
-    from cbf_envs.env import LassoEnv
-
-    env = LassoEnv(name)
-    env.reset(seed=seed)
-    rng = np.random.default_rng(seed)
-    qp = env.shield_qp
-    inst = []
-    steps = 0
-    while len(inst) < count and steps < 50 * count:
-        steps += 1
-        a = rng.uniform(-1, 1, env.action_space.shape)
-        if steps % 25 < 12:  # persistent pushes reach the boundaries
-            a = np.sign(a)
-        x, terms = env.shield_state().copy(), env.shield_terms()
-        u_nom = env.velocity_from_action(a)
-        res = qp.project(x, u_nom, terms)
-        if res.rung == "hard" and res.qp.extra.get("path") != "skip":
-            inst.append((x, u_nom.copy(), terms))
-        env.step(env.action_from_velocity(res.u))
-    return env, inst
-
-
-def _qp_arrays(qp, x, u_nom, terms) -> tuple:
-    lb, ub, Gh, hh, Gs, hs, _w, _n = qp._build(x, terms, None)
-    G = np.vstack([Gh, Gs])
-    h = np.concatenate([hh, hs])
-    m = len(lb)
-    return 2.0 * np.eye(m), -2.0 * u_nom.reshape(-1), G, h, lb, ub
-
-
-def _solvers(inst_env, inst, out: dict, budget_s: float) -> None:
-    from shields.qp import QPSolver, available_solvers, residual
-
-    qp = inst_env.shield_qp
-    probs = [_qp_arrays(qp, *i) for i in inst]
-    sols: dict[str, list] = {}
-    for name in available_solvers():
-        s = QPSolver(name)
-        ts, us = [], []
-        t_start = time.perf_counter()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            for P, q, G, h, lb, ub in probs:
-                t0 = time.perf_counter()
-                u = s._impl(P, q, G, h, lb, ub)  # raw backend: its own point, unchecked
-                ts.append(time.perf_counter() - t0)
-                us.append(None if u is None else np.asarray(u, dtype=float))
-                if time.perf_counter() - t_start > budget_s:
-                    break
-        sols[name] = us
-        _stats(f"solver.{name}.solve_us", ts, out)
-        out[f"solver.{name}.instances"] = len(us)
-    # the shield's own path on the same instances
-    ts, us = [], []
-    for x, u_nom, terms in inst[: len(probs)]:
-        prob = qp._problem(x, terms, None)
-        lb, ub = prob.fill(x, qp.dynamics.point(x))
-        t0 = time.perf_counter()
-        r = prob.solve(qp.solver, u_nom.reshape(-1), lb.copy(), ub.copy(), qp.relax)
-        ts.append(time.perf_counter() - t0)
-        us.append(r.u)
-    sols["fast_path"] = us
-    _stats("solver.fast_path.solve_us", ts, out)
-    out["solver.fast_path.instances"] = len(us)
-    # violations and distance to the best point
-    best = []
-    for k, (P, q, G, h, lb, ub) in enumerate(probs):
-        cands = []
-        for us in sols.values():
-            if k < len(us) and us[k] is not None and residual(G, h, lb, ub, us[k]) <= 1e-9:
-                u = us[k]
-                cands.append((0.5 * u @ P @ u + q @ u, u))
-        best.append(min(cands, key=lambda c: c[0])[1] if cands else None)
-    for name, us in sols.items():
-        viol, dist, fails = 0.0, 0.0, 0
-        for k, u in enumerate(us):
-            P, q, G, h, lb, ub = probs[k]
-            if u is None or not np.all(np.isfinite(u)):
-                fails += 1
-                continue
-            viol = max(viol, residual(G, h, lb, ub, u))
-            if best[k] is not None:
-                dist = max(dist, float(np.linalg.norm(u - best[k])))
-        out[f"solver.{name}.max_violation"] = viol
-        out[f"solver.{name}.dist_to_best"] = dist
-        out[f"solver.{name}.failures"] = fails
-
-
-def robotarium_reference(qp, x, u_nom, terms) -> tuple[np.ndarray, float]:
-    """The shield QP built row by row in Python and solved by cvxopt with the Robotarium
-    barrier-certificate settings; returns ``(u, seconds)`` (build + solve).
-
-    Same rows as :class:`shields.shield.CBFQP` (ZCBF rows with the discrete margin,
-    input-limit rows, speed and wall bounds written as rows, as the Robotarium does).
-    """
-    from cvxopt import matrix, solvers
-
-    from shields.barriers import PairDistance
-    from shields.cbf import class_k, discrete_margin
-
-    t0 = time.perf_counter()
-    dyn = qp.dynamics
-    n = x.shape[0]
-    m = 2 * n
-    P = dyn.point(x)
-    rows, rhs = [], []
-    for t in terms:
-        b = t.barrier
-        marg = (discrete_margin(b.curvature, b.robots_per_row, dyn.max_speed, qp.dt)
-                if qp.discrete else np.zeros(b.k)) + qp.tighten
-        if isinstance(b, PairDistance):  # the Robotarium's double loop over robot pairs
-            for r, (i, j) in enumerate(b.pairs):
-                e = P[i] - P[j]
-                hr = float(e[0] * e[0] + e[1] * e[1]) - b.distance**2
-                row = [0.0] * m
-                row[2 * i], row[2 * i + 1] = -2.0 * e[0], -2.0 * e[1]
-                row[2 * j], row[2 * j + 1] = 2.0 * e[0], 2.0 * e[1]
-                rows.append(row)
-                rhs.append(float(class_k(hr, qp.alpha, qp.alpha_kind)) - float(marg[r]))
-            continue
-        hv, J = b.evaluate(P)
-        for r in range(b.k):
-            rows.append([-float(v) for v in J[r].reshape(-1)])
-            rhs.append(float(class_k(hv[r], qp.alpha, qp.alpha_kind)) - float(marg[r]))
-    A, bl = dyn.limit_rows(x)
-    for i in range(n):
-        for r in range(A.shape[1]):
-            row = [0.0] * m
-            row[2 * i], row[2 * i + 1] = float(A[i, r, 0]), float(A[i, r, 1])
-            rows.append(row)
-            rhs.append(float(bl[i, r]))
-    if qp.arena is not None:
-        xmin, xmax, ymin, ymax = qp.arena
-        for i in range(n):
-            for c, lo, hi in ((0, xmin, xmax), (1, ymin, ymax)):
-                for sgn, v in ((1.0, hi - P[i, c]), (-1.0, P[i, c] - lo)):
-                    row = [0.0] * m
-                    row[2 * i + c] = sgn
-                    rows.append(row)
-                    rhs.append(float(class_k(v, qp.alpha, qp.alpha_kind)))
-    H = matrix(2.0 * np.eye(m))
-    f = matrix(-2.0 * np.asarray(u_nom, dtype=float).reshape(-1))
-    G = matrix(np.array(rows, dtype=float))
-    h = matrix(np.array(rhs, dtype=float))
-    solvers.options["show_progress"] = False
-    solvers.options["reltol"] = 1e-2
-    solvers.options["feastol"] = 1e-2
-    solvers.options["maxiters"] = 50
-    sol = solvers.qp(H, f, G, h)
-    u = np.array(sol["x"]).reshape(-1)
-    return u, time.perf_counter() - t0
-
-
-def _reference(name: str, inst_env, inst, out: dict) -> None:
-    from shields.qp import residual
-
-    qp = inst_env.shield_qp
-    # In CHUNKS groups of instances, each method in its own loop over the group
-    # (interleaved per instance, each would be timed with caches flushed by the other);
-    # the ratio is the median of the per-group ratios, so slow drifts of other load
-    # on the machine hit both sides of each ratio alike.
-    tr, ts, ref_u, our_u, ratios = [], [], [], [], []
-    for group in np.array_split(np.arange(len(inst)), min(CHUNKS, len(inst))):
-        gr, gs = [], []
-        for k in group:
-            x, u_nom, terms = inst[k]
-            u, sec = robotarium_reference(qp, x, u_nom, terms)
-            gr.append(sec)
-            ref_u.append(u)
-        for k in group:
-            x, u_nom, terms = inst[k]
-            t0 = time.perf_counter()
-            res = qp.project(x, u_nom, terms)
-            gs.append(time.perf_counter() - t0)
-            our_u.append(res.u.reshape(-1))
-        if len(group):
-            ratios.append(float(np.median(gr) / np.median(gs)))
-        tr += gr
-        ts += gs
-    viol, dist = 0.0, 0.0
-    for (x, _u_nom, terms), u, v in zip(inst, ref_u, our_u, strict=True):
-        lb, ub, Gh, hh, Gs, hs, _w, _n = qp._build(x, terms, None)
-        viol = max(viol, residual(np.vstack([Gh, Gs]), np.concatenate([hh, hs]), lb, ub, u))
-        dist = max(dist, float(np.linalg.norm(u - v)))
-    _stats(f"reference.{name}.robotarium_cvxopt_us", tr, out)
-    _stats(f"reference.{name}.shield_us", ts, out)
-    out[f"reference.{name}.max_violation"] = viol
-    out[f"reference.{name}.dist_to_shield"] = dist
-    out[f"ratio.{name}.shield_vs_reference"] = float(np.median(ratios))
 
 
 # -- public ----------------------------------------------------------------------------
