@@ -58,24 +58,27 @@ class World:
     """Every proposition evaluated once at one set of labelled points (see :meth:`Task.world`).
 
     ``metric`` (n_props,) m and ``h`` (n_props + n_pairs,) are read-only (shared by every
-    caller at these points); ``key`` is ``(shape, dtype, bytes)`` of the points, and
-    ``lasso`` memoises :meth:`Task.lasso_potential` per ``(index, next_weight)``.
+    caller at these points); ``shape``, ``dtype`` and ``data`` (the bytes) identify the
+    points, and ``lasso`` memoises :meth:`Task.lasso_potential` per objective index (the task
+    clears it when ``next_weight`` changes).
     """
 
-    __slots__ = ("key", "metric", "h", "lasso")
+    __slots__ = ("shape", "dtype", "data", "metric", "h", "lasso")
 
-    def __init__(self, key: tuple, metric: np.ndarray, h: np.ndarray):
+    def __init__(self, P: np.ndarray, metric: np.ndarray, h: np.ndarray):
         metric.flags.writeable = h.flags.writeable = False
-        self.key, self.metric, self.h = key, metric, h
-        self.lasso: dict[tuple[int, float], float] = {}
+        self.shape, self.dtype, self.data = P.shape, P.dtype, P.tobytes()
+        self.metric, self.h = metric, h
+        self.lasso: dict[int, float] = {}
 
-    @staticmethod
-    def key_of(P: np.ndarray) -> tuple:
-        """What identifies the points: equal keys mean bit-identical input."""
-        return (P.shape, P.dtype.str, P.tobytes())
+    def holds(self, P: np.ndarray) -> bool:
+        """Whether ``P`` has these points' values: same bytes, shape and dtype (so the
+        same evaluation, bit for bit), whichever array holds them.
+        """
+        return P.tobytes() == self.data and P.shape == self.shape and P.dtype is self.dtype
 
 
-_NO_WORLD = World(((), "", b""), np.zeros(0), np.zeros(0))
+_NO_WORLD = World(np.zeros((0, 0)), np.zeros(0), np.zeros(0))  # (matches no points)
 
 
 @dataclass
@@ -233,14 +236,13 @@ class Task:
     def at(self, P: np.ndarray) -> World:
         """The :class:`World` at the points ``P`` (N, 2), m: one evaluation of every
         proposition, reused while the points keep the same values (shape, dtype and
-        bytes: :meth:`World.key_of`), whichever array holds them.
+        bytes: :meth:`World.holds`), whichever array holds them.
         """
         w = self._world
-        shape, dtype, data = w.key
-        if P.shape == shape and P.tobytes() == data and P.dtype.str == dtype:
+        if w.holds(P):
             return w
         m, h = self._world_h.values_metric(P, self._n_props)
-        w = self._world = World(World.key_of(P), m, h)
+        w = self._world = World(P, m, h)
         return w
 
     def world(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -361,6 +363,8 @@ class Task:
         self._plans_lp = [list(zip(t[0].tolist(), t[1].tolist(), wt.tolist(), strict=True))
                           for t, wt in zip(self._lasso_terms, self._weights, strict=True)]
         self._bound = max((self.diag * float(wt.sum()) for wt in self._weights), default=0.0)
+        if hasattr(self, "_world"):
+            self._world.lasso.clear()  # (memoised under the old weight)
 
     def _lasso_weights(self, i: int) -> np.ndarray:
         return self._weights[i]
@@ -390,8 +394,7 @@ class Task:
         """
         i = self.index if index is None else index
         world = self.at(P)
-        key = (i, self._next_weight)
-        out = world.lasso.get(key)
+        out = world.lasso.get(i)
         if out is not None:
             return out
         m = world.metric
@@ -401,7 +404,7 @@ class Task:
             v = float(m[k]) * sg
             if v < 0.0:
                 out += w * (v if v > lo else lo)
-        world.lasso[key] = out
+        world.lasso[i] = out
         return out
 
     def targets(self, index: int | None = None) -> tuple[list[str | None], list[str | None]]:
@@ -434,7 +437,8 @@ class Task:
         self.steps += 1
         previous = self.index
         n_col = 0.0
-        if self._jit and kernels.signed_min(self.world(P)[1], *self._safe_sel[self.index],
+        w = self.at(P)  # the step's world: every proposition, evaluated once
+        if self._jit and kernels.signed_min(w.h, *self._safe_sel[self.index],
                                             0) >= -VIOLATION_TOL:
             cost, bad = 0.0, ()  # every literal of Sigma_i and every pair distance holds
         else:
@@ -447,7 +451,7 @@ class Task:
         # goal distances: same sign as h (see shields.barriers: metric); a few numbers
         if self._jit:
             idx, sign = self._gamma_sel[self.index]
-            phi, low = kernels.neg_sum_min(self.world(P)[0], idx, sign)
+            phi, low = kernels.neg_sum_min(w.metric, idx, sign)
             holds = len(idx) > 0 and low >= 0
         else:
             d = self.goal_distances(P).tolist()

@@ -318,6 +318,11 @@ def test_task_world_keyed_on_point_values_not_identity():
     fresh = task._world_h.values_metric(np.array(Q), len(task.props))
     np.testing.assert_array_equal(task.world(Q)[1], fresh[1])
     assert task.lasso_potential(Q) != lp0
+    lp1 = task.lasso_potential(Q)  # memoised per objective; a new next_weight recomputes
+    task.next_weight = 2.0
+    assert task.lasso_potential(Q) != lp1
+    task.next_weight = 0.5
+    assert task.lasso_potential(Q) == lp1
     # back at the simulation's points: the values of P again, bit for bit
     m2, h2 = task.world(P)
     np.testing.assert_array_equal(m2, m)
