@@ -18,8 +18,6 @@ figure manager) is never imported, so ``MPLBACKEND`` and ``DISPLAY`` do not matt
 
 from __future__ import annotations
 
-import os
-import sys
 from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
@@ -27,6 +25,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Patch, Rectangle
 
+from cbf_envs.render_window import WindowMixin
 from cbf_envs.scenario import Region, Scenario
 from cbf_envs.spec import Literal
 from cbf_envs.task import Task
@@ -116,7 +115,7 @@ def _arena_axes(ax, scenario: Scenario, pad: float = 0.04) -> None:
     )
 
 
-class Renderer:
+class Renderer(WindowMixin):
     """Frames of a scenario's world for ``render()`` (``rgb_array``) and ``human`` mode.
 
     Parameters
@@ -277,8 +276,23 @@ class Renderer:
             raise ValueError(f"stage {stage} out of range 0..{len(task.objectives) - 1}")
         P = self._dynamics.point(x)
         hist = np.asarray(points_history[-self.trail:] if self.trail else [], dtype=float)
-        hist = hist.reshape(-1, sc.n, 2)
-        for i in range(sc.n):
+        self._move_robots(x, P, hist.reshape(-1, sc.n, 2))
+        self._move_links(P)
+        self._set_title(task, stage)
+        bg = self._background(task, stage)
+        self._canvas.restore_region(bg)
+        for a in self._animated:
+            self._ax.draw_artist(a)
+        self._fig.draw_artist(self._title)
+        self._fig.draw_artist(self._clock_text)
+        img = np.asarray(self._canvas.buffer_rgba())[:, :, :3]
+        return np.ascontiguousarray(img[: self.size[1], : self.size[0]])
+
+    def _move_robots(self, x: np.ndarray, P: np.ndarray, hist: np.ndarray) -> None:
+        """Each robot's trail (``hist`` (K, N, 2) then ``P``), body, heading tick
+        (unicycles) and name at its labelled point.
+        """
+        for i in range(self.scenario.n):
             pi = P[i]
             if len(hist):
                 tr = np.vstack([hist[:, i], pi[None]])
@@ -291,6 +305,9 @@ class Renderer:
                 tip = pi + 1.9 * self._body * np.array([np.cos(th), np.sin(th)])
                 self._heads[i].set_data([pi[0], tip[0]], [pi[1], tip[1]])
             self._names[i].set_position((pi[0] + 0.8 * self._body, pi[1] + 0.8 * self._body))
+
+    def _move_links(self, P: np.ndarray) -> None:
+        """Each connectivity proposition's line and ``h`` label (green iff ``h >= 0``)."""
         for p, (ln, tx) in self._conn.items():
             b = self._named[p]
             hv = float(b.value(P)[0])
@@ -302,6 +319,9 @@ class Renderer:
             tx.set_position((m[0], m[1]))
             tx.set_text(f"{p} {hv:+.2f}")
             tx.set_color(col)
+
+    def _set_title(self, task: Task, stage: int) -> None:
+        """The objective line (prefix, suffix cycle or hold) and the clock."""
         o = task.objectives[stage]
         if not o.in_suffix:
             where = "prefix"
@@ -310,16 +330,7 @@ class Renderer:
         else:
             where = "hold"
         self._title.set_text(f"{o.name}: Gamma = {o.goal_text}  ({where})")
-        self._clock_text.set_text(f"t = {task.steps * sc.dt:.1f} s")
-
-        bg = self._background(task, stage)
-        self._canvas.restore_region(bg)
-        for a in self._animated:
-            self._ax.draw_artist(a)
-        self._fig.draw_artist(self._title)
-        self._fig.draw_artist(self._clock_text)
-        img = np.asarray(self._canvas.buffer_rgba())[:, :, :3]
-        return np.ascontiguousarray(img[: self.size[1], : self.size[0]])
+        self._clock_text.set_text(f"t = {task.steps * self.scenario.dt:.1f} s")
 
     def pixel(self, x: float, y: float) -> tuple[int, int]:
         """``(row, column)`` of the frame pixel at the arena point ``(x, y)``, m."""
@@ -329,63 +340,6 @@ class Renderer:
             self._ax.apply_aspect()
         u, v = self._ax.transData.transform((x, y))
         return int(self.size[1] - v), int(u)
-
-    # -- human mode ---------------------------------------------------------------------
-    def _warn_once(self, msg: str) -> None:
-        if msg not in self._warned:
-            self._warned.add(msg)
-            from gymnasium import logger
-
-            logger.warn(msg)
-
-    def show(self, frame: np.ndarray, fps: float | None = None) -> None:
-        """Show a frame in a window (``human`` render mode) with pygame.
-
-        Headless, set ``SDL_VIDEODRIVER=dummy`` (as Gymnasium's own pygame envs need) to
-        draw to an off-screen window. Without pygame, or on Linux without
-        ``DISPLAY``/``WAYLAND_DISPLAY``/a dummy SDL driver, it warns once
-        through ``gymnasium.logger`` and does nothing; it never raises for that.
-        """
-        if self._window is False:
-            return
-        os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
-        try:
-            import pygame
-        except ImportError:
-            self._warn_once(
-                "render_mode='human' needs pygame (pip install pygame); frames are not shown. "
-                "Use render_mode='rgb_array' for images."
-            )
-            self._window = False
-            return
-        if sys.platform.startswith("linux") and not (
-            os.environ.get("DISPLAY")
-            or os.environ.get("WAYLAND_DISPLAY")
-            or os.environ.get("SDL_VIDEODRIVER") in ("dummy", "offscreen")
-        ):
-            self._warn_once(
-                "render_mode='human': no display (DISPLAY is not set); frames are not shown. "
-                "Use render_mode='rgb_array' for images."
-            )
-            self._window = False
-            return
-        img = np.asarray(frame, dtype=np.uint8)
-        if self._window is None:
-            try:
-                pygame.display.init()  # not pygame.init(): no audio device needed
-                self._window = pygame.display.set_mode((img.shape[1], img.shape[0]))
-                pygame.display.set_caption(f"cbf-envs: {self.scenario.name}")
-                self._clock = pygame.time.Clock()
-            except pygame.error as e:
-                self._warn_once(f"render_mode='human': cannot open a window ({e}); not shown")
-                self._window = False
-                return
-        surf = pygame.surfarray.make_surface(np.transpose(img, (1, 0, 2)))
-        self._window.blit(surf, (0, 0))
-        pygame.event.pump()
-        pygame.display.flip()
-        if fps:
-            self._clock.tick(fps)
 
     def close(self) -> None:
         """Release the figure and any window; :meth:`frame` refuses afterwards."""
