@@ -33,7 +33,6 @@ what to upload (main.py alone).
 
 from __future__ import annotations
 
-import ast
 import base64
 import hashlib
 import io
@@ -43,79 +42,18 @@ from pathlib import Path
 
 import numpy as np
 
+from agents.export_vendor import (  # noqa: F401  (re-exported: agents.export is the public face)
+    _PACKAGES,
+    _SEEDS,
+    FORBIDDEN,
+    _imports,
+    _module_file,
+    _packages,
+    _root,
+    vendored_modules,
+)
+
 __all__ = ["export_robotarium", "vendored_modules", "mlp_from_model", "FORBIDDEN"]
-
-_PACKAGES = ("cbf_envs", "shields", "agents")
-_SEEDS = ("agents.rps_controller", "agents.greedy", "cbf_envs.observation", "cbf_envs.sim")
-#: Modules a bundle may not import at module level (rps's dependencies only).
-FORBIDDEN = ("numba", "daqp", "piqp", "qpsolvers", "gymnasium", "pettingzoo", "torch",
-             "stable_baselines3", "pygame", "imageio")
-
-
-def _root() -> Path:
-    """The directory holding the packages ``cbf_envs``, ``shields``, ``agents``."""
-    import cbf_envs.sim
-
-    return Path(cbf_envs.sim.__file__).resolve().parent.parent
-
-
-def _module_file(root: Path, name: str) -> Path | None:
-    p = root.joinpath(*name.split("."))
-    if (p / "__init__.py").exists():
-        return p / "__init__.py"
-    f = p.with_suffix(".py")
-    return f if f.exists() else None
-
-
-def _imports(tree: ast.AST) -> list[tuple[str, bool]]:
-    """``(module, at_module_level)`` of every import in ``tree`` (absolute names; for
-    ``from pkg import name`` both ``pkg`` and ``pkg.name``).
-    """
-    out = []
-    top = set()
-    for node in tree.body:  # module level, also inside a module-level if/try
-        for sub in ast.walk(node) if not isinstance(node, (ast.FunctionDef, ast.ClassDef,
-                                                           ast.AsyncFunctionDef)) else ():
-            top.add(id(sub))
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            out += [(a.name, id(node) in top) for a in node.names]
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            out.append((node.module, id(node) in top))
-            out += [(f"{node.module}.{a.name}", id(node) in top) for a in node.names]
-    return out
-
-
-def vendored_modules(seeds=_SEEDS) -> dict[str, str]:
-    """The project modules (name -> source) the bundle's controller imports.
-
-    Follows every import (also those inside functions) from ``seeds`` within
-    ``cbf_envs``, ``shields`` and ``agents``; the packages' ``__init__`` are replaced by
-    empty ones (the real ones import gymnasium). Raises ValueError if a module imports
-    one of :data:`FORBIDDEN` at module level.
-    """
-    root = _root()
-    todo, seen, out = list(seeds), set(), {}
-    while todo:
-        name = todo.pop()
-        if name in seen or name.split(".")[0] not in _PACKAGES or name in _PACKAGES:
-            continue
-        seen.add(name)
-        f = _module_file(root, name)
-        if f is None:  # `from pkg import function` names no module
-            continue
-        src = f.read_text()
-        for mod, top in _imports(ast.parse(src, str(f))):
-            if top and mod.split(".")[0] in FORBIDDEN:
-                raise ValueError(
-                    f"{name} imports {mod} at module level; a Robotarium bundle can only "
-                    "use rps and its dependencies (numpy, scipy, matplotlib, cvxopt)"
-                )
-            todo.append(mod)
-        out[name] = src
-    for pkg in _PACKAGES:
-        out[pkg] = f'"""{pkg} (vendored into a Robotarium bundle: submodules only)."""\n'
-    return dict(sorted(out.items()))
 
 
 def mlp_from_model(model):
@@ -284,33 +222,8 @@ def export_robotarium(
     steps = sc.max_steps if steps is None else int(steps)
     if steps <= 0:
         raise ValueError(f"steps must be a positive number of control periods, got {steps}")
-    weights, kind, residual = "", policy, None
-    if policy.endswith(".zip"):
-        if not Path(policy).exists():
-            raise ValueError(f"no model file {policy!r}")
-        from agents.evaluate import load_model
-        from agents.residual import residual_of
-
-        model = load_model(policy)
-        residual = residual_of(model, policy)  # a residual model adds its nominal
-        from cbf_envs.env import LassoEnv
-
-        want = LassoEnv(sc, plant="exact").observation_space.shape
-        if model.observation_space.shape != want:
-            raise ValueError(f"model {policy} expects observations of shape "
-                             f"{model.observation_space.shape}, scenario {sc.name} gives {want}")
-        buf = io.BytesIO()
-        mlp_from_model(model).save(buf)
-        weights, kind = base64.b64encode(buf.getvalue()).decode("ascii"), "mlp"
-    elif policy not in ("baseline", "greedy", "greedy-preposition"):
-        raise ValueError("export takes --policy baseline, greedy, greedy-preposition or "
-                         f"MODEL.zip, got {policy!r}")
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"{str(out)!r} exists and is not a directory")
-    if out.exists() and any(out.iterdir()) and not force:
-        raise ValueError(f"{str(out)!r} is not empty; pass --force to overwrite its main.py")
-    out.mkdir(parents=True, exist_ok=True)
+    weights, kind, residual = _policy_weights(sc, policy)
+    out = _out_dir(out_dir, force)
     data = _scenario_data(sc)
     sources = vendored_modules()
     command = (f"cbf-envs export {scenario} --robotarium {out_dir} --policy {policy}"
@@ -333,14 +246,44 @@ def export_robotarium(
     return main
 
 
-def _packages(sources: dict[str, str]) -> tuple[str, ...]:
-    """The vendored names that are packages (the top ones and any subpackage, e.g.
-    ``cbf_envs.shapes``), so that the bundle's import hook lets them hold submodules.
+def _policy_weights(sc, policy: str) -> tuple[str, str, str | None]:
+    """``(weights, kind, residual)`` of ``policy``: a MODEL.zip's MLP as base64 (kind
+    ``"mlp"``, its residual nominal if any), or a built-in controller's name (no weights).
     """
-    root = _root()
-    sub = tuple(n for n in sources if n not in _PACKAGES
-                and (f := _module_file(root, n)) is not None and f.name == "__init__.py")
-    return _PACKAGES + sub
+    if policy.endswith(".zip"):
+        if not Path(policy).exists():
+            raise ValueError(f"no model file {policy!r}")
+        from agents.evaluate import load_model
+        from agents.residual import residual_of
+
+        model = load_model(policy)
+        residual = residual_of(model, policy)  # a residual model adds its nominal
+        from cbf_envs.env import LassoEnv
+
+        want = LassoEnv(sc, plant="exact").observation_space.shape
+        if model.observation_space.shape != want:
+            raise ValueError(f"model {policy} expects observations of shape "
+                             f"{model.observation_space.shape}, scenario {sc.name} gives {want}")
+        buf = io.BytesIO()
+        mlp_from_model(model).save(buf)
+        return base64.b64encode(buf.getvalue()).decode("ascii"), "mlp", residual
+    if policy not in ("baseline", "greedy", "greedy-preposition"):
+        raise ValueError("export takes --policy baseline, greedy, greedy-preposition or "
+                         f"MODEL.zip, got {policy!r}")
+    return "", policy, None
+
+
+def _out_dir(out_dir, force: bool) -> Path:
+    """The submission directory, created; a file or a non-empty one without ``force``
+    is refused.
+    """
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{str(out)!r} exists and is not a directory")
+    if out.exists() and any(out.iterdir()) and not force:
+        raise ValueError(f"{str(out)!r} is not empty; pass --force to overwrite its main.py")
+    out.mkdir(parents=True, exist_ok=True)
+    return out
 
 
 def _scenario_data(sc) -> dict:
