@@ -64,12 +64,13 @@ class World:
     clears it when ``next_weight`` changes).
     """
 
-    __slots__ = ("shape", "dtype", "data", "metric", "h", "lasso")
+    __slots__ = ("shape", "dtype", "data", "metric", "h", "pair", "lasso")
 
     def __init__(self, P: np.ndarray, metric: np.ndarray, h: np.ndarray):
         metric.flags.writeable = h.flags.writeable = False
         self.shape, self.dtype, self.data = P.shape, P.dtype, P.tobytes()
         self.metric, self.h = metric, h
+        self.pair = (metric, h)  # what Task.world returns
         self.lasso: dict[int, float] = {}
 
     def holds(self, P: np.ndarray) -> bool:
@@ -240,7 +241,7 @@ class Task(LassoTerms):
         bytes: :meth:`World.holds`), whichever array holds them.
         """
         w = self._world
-        if w.holds(P):
+        if P.tobytes() == w.data and P.shape == w.shape and P.dtype is w.dtype:  # (holds)
             return w
         m, h = self._world_h.values_metric(P, self._n_props)
         w = self._world = World(P, m, h)
@@ -254,8 +255,7 @@ class Task(LassoTerms):
 
         Read-only arrays, evaluated once per set of point values (:meth:`at`).
         """
-        w = self.at(P)
-        return w.metric, w.h
+        return self.at(P).pair
 
     def collision_values(self, P: np.ndarray) -> np.ndarray:
         """``|p_i - p_j|^2 - d^2`` of every robot pair (empty without collision rows)."""
