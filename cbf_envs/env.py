@@ -15,7 +15,6 @@ from cbf_envs.observation import ObservationBuilder
 from cbf_envs.rewards import make_reward
 from cbf_envs.scenario import Scenario, load_scenario
 from cbf_envs.sim import Simulation
-from shields import jit
 from shields.shield import CBFQP, GoalSpec, InfoDict, SafetyTerm
 
 __all__ = ["LassoEnv"]
@@ -179,7 +178,6 @@ class LassoEnv(gym.Env):
         self.sim = Simulation(sc, formulation=self.formulation, record=False,
                               plant=getattr(self, "plant", None))
         self.obs_builder = ObservationBuilder(self.sim.task, self._n_stages)
-        self._jit = jit.ENABLED
         lo, hi = self.obs_builder.bounds()
         if not hasattr(self, "observation_space") or self.observation_space.shape != lo.shape:
             self.observation_space = spaces.Box(lo, hi, dtype=np.float32)
@@ -230,14 +228,10 @@ class LassoEnv(gym.Env):
 
     def action_from_velocity(self, u: np.ndarray) -> np.ndarray:
         """The normalised action (2N,) float32 that applies velocities ``u`` (N, 2)."""
-        if self._jit and u.dtype == np.float64 and u.ndim == 2:
-            out = np.empty(u.size, dtype=np.float32)
-            kernels.to_action(u, 1.0 / self.scenario.max_speed, out)
-            return out
-        a = np.asarray(u, dtype=float).reshape(-1) * (1.0 / self.scenario.max_speed)
-        np.maximum(a, -1.0, out=a)
-        np.minimum(a, 1.0, out=a)
-        return a.astype(np.float32)
+        u = np.asarray(u, dtype=float).reshape(-1, 2)
+        out = np.empty(u.size, dtype=np.float32)
+        kernels.to_action(u, 1.0 / self.scenario.max_speed, out)
+        return out
 
     # -- gymnasium API ------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):

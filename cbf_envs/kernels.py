@@ -7,8 +7,9 @@
   checks (:class:`cbf_envs.task.Task`);
 * :func:`encode` -- the joint observation (``ObservationBuilder.encode``).
 
-Each has a numpy twin at its call site, which runs with ``CBF_ENVS_JIT=0`` or without
-numba (``shields.jit.ENABLED``); ``tests/test_jit.py`` checks the two against each other.
+Each is the one implementation of its step (no numpy twin at the call site; run them
+as Python with ``NUMBA_DISABLE_JIT=1``, see :mod:`shields.jit`); ``tests/test_kernels.py``
+checks them against plain statements of what they compute.
 """
 
 from __future__ import annotations

@@ -40,7 +40,7 @@ import numpy as np
 from cbf_envs import kernels
 from cbf_envs.task import Task
 from shields import jit
-from shields.dynamics import SMALL_TEAM, dynamics_class
+from shields.dynamics import dynamics_class
 
 __all__ = ["ObservationBuilder"]
 
@@ -85,7 +85,7 @@ class ObservationBuilder:
         lo, hi = self.bounds()
         self._lo, self._hi = lo, hi
         self._compile()
-        self.jit = jit.ENABLED  # the shields.jit kernel for encode
+        self.jit = jit.ENABLED  # (compiled kernels: the batched env reads it)
 
     def _compile(self) -> None:
         """Index plans for :meth:`encode`: a template per objective (static entries),
@@ -210,34 +210,19 @@ class ObservationBuilder:
         clipped to :meth:`bounds` (a new float32 array; written block by block).
         """
         t = self.task
-        col, val, const, idx, A = self._plans[t.index]
+        col, val, const, idx, _ = self._plans[t.index]
+        P = np.ascontiguousarray(P, dtype=float)
+        x = np.ascontiguousarray(x, dtype=float)
+        if P.shape != (self.n, 2) or x.shape != (self.n, 3 if self.unicycle else 2):
+            raise ValueError(f"encode needs the state ({self.n}, {3 if self.unicycle else 2})"
+                             f" and points ({self.n}, 2) of the team; got {x.shape}, {P.shape}")
         D = t.lasso_bound
         prog = (1.0 if t.prefix_done else 0.0,
                 1.0 + t.lasso_potential(P) / D if D > 0 else 1.0, t.phi)
-        if (self.jit and P.dtype == x.dtype == np.float64 and P.shape == (self.n, 2)
-                and x.shape == (self.n, 3 if self.unicycle else 2)):
-            o = np.empty(self.size, dtype=np.float32)
-            kernels.encode(self._templates[t.index], col, val, const, idx, P, self._met_idx,
-                           t.world(P)[0], x, self.unicycle, self._cs_idx, prog, self._lo,
-                           self._hi, o)
-            return o
-        o = self._templates[t.index].copy()
-        aff = A @ P.reshape(-1)
-        aff += const
-        o[idx] = aff
-        o[self._met_idx] = t.world(P)[0]  # robot.region propositions, then named ones
-        if self.unicycle:
-            if self.n <= SMALL_TEAM:
-                cs = []
-                for th in x[:, 2].tolist():
-                    cs += (math.cos(th), math.sin(th))
-            else:
-                th = x[:, 2]
-                cs = np.column_stack([np.cos(th), np.sin(th)]).reshape(-1)
-            o[self._cs_idx] = cs
-        o[-3:] = prog
-        np.minimum(o, self._hi, out=o)
-        np.maximum(o, self._lo, out=o)
+        o = np.empty(self.size, dtype=np.float32)
+        kernels.encode(self._templates[t.index], col, val, const, idx, P, self._met_idx,
+                       t.world(P)[0], x, self.unicycle, self._cs_idx, prog, self._lo,
+                       self._hi, o)
         return o
 
     def encode_agent(

@@ -13,8 +13,6 @@ import numpy as np
 from cbf_envs import kernels
 from cbf_envs.scenario import Scenario
 from cbf_envs.task import StepEvents, Task
-from shields import jit
-from shields.dynamics import SMALL_TEAM
 from shields.shield import CBFQP, ShieldResult
 
 __all__ = ["Simulation"]
@@ -61,7 +59,6 @@ class Simulation:
         a = scenario.arena
         self._lo, self._hi = np.array([a[0], a[2]]), np.array([a[1], a[3]])
         self._arena = np.array(a, dtype=float)  # (xmin, xmax, ymin, ymax)
-        self._jit = jit.ENABLED
         self.reset()
 
     @property
@@ -138,13 +135,8 @@ class Simulation:
         return ev
 
     def _outside(self, P: np.ndarray) -> bool:
-        """Whether a labelled point is outside the arena."""
-        if self._jit and P.dtype == np.float64:
-            return kernels.outside(P, self._arena)
-        if len(P) <= SMALL_TEAM:
-            x0, x1, y0, y1 = self.scenario.arena
-            return not all(x0 <= px <= x1 and y0 <= py <= y1 for px, py in P.tolist())
-        return not bool(((P >= self._lo) & (P <= self._hi)).all())  # (NaN: outside)
+        """Whether a labelled point is outside the arena (NaN: outside)."""
+        return kernels.outside(np.asarray(P, dtype=float), self._arena)
 
     def trajectory(self) -> dict[str, np.ndarray]:
         """The DESIGN.md trajectory arrays (row 0 is the initial state)."""

@@ -228,10 +228,7 @@ class Task:
     def collided(self, P: np.ndarray) -> bool:
         """Whether two robots are closer than the collision distance (by over 1e-9)."""
         h = self.world(P)[1]
-        if self._jit:
-            return bool(kernels.signed_min(h, self._no_idx, self._no_sign, self._n_props) < -1e-9)
-        col = h[self._n_props :]
-        return bool(len(col)) and float(col[col.argmin()]) < -1e-9
+        return bool(kernels.signed_min(h, self._no_idx, self._no_sign, self._n_props) < -1e-9)
 
     def literal_values(self, P: np.ndarray) -> dict[Literal, float]:
         return {lit: float(b.value(P)[0]) for lit, b in self._bar.items()}
@@ -384,12 +381,9 @@ class Task:
         if not len(idx):
             return 0.0, ()
         h = self.world(P)[1]
-        if self._jit:
-            if kernels.signed_min(h, idx, sign, 0) >= -VIOLATION_TOL:
-                return 0.0, ()
-        v = h[idx] * sign
-        if v[v.argmin()] >= -VIOLATION_TOL:  # (argmin: cheaper than a reduction)
+        if kernels.signed_min(h, idx, sign, 0) >= -VIOLATION_TOL:
             return 0.0, ()
+        v = h[idx] * sign
         low = np.flatnonzero(v < -VIOLATION_TOL)
         names = self._sigma_names[i]
         bad = tuple(names[j] for j in low)
@@ -402,8 +396,8 @@ class Task:
         self.steps += 1
         previous = self.index
         n_col = 0.0
-        if self._jit and kernels.signed_min(self.world(P)[1], *self._safe_sel[self.index],
-                                            0) >= -VIOLATION_TOL:
+        if kernels.signed_min(self.world(P)[1], *self._safe_sel[self.index],
+                              0) >= -VIOLATION_TOL:
             cost, bad = 0.0, ()  # every literal of Sigma_i and every pair distance holds
         else:
             cost, bad = self.cost(P)
@@ -413,14 +407,9 @@ class Task:
         switched = cycle = prefix = False
         reached = None
         # goal distances: same sign as h (see shields.barriers: metric); a few numbers
-        if self._jit:
-            idx, sign = self._gamma_sel[self.index]
-            phi, low = kernels.neg_sum_min(self.world(P)[0], idx, sign)
-            holds = len(idx) > 0 and low >= 0
-        else:
-            d = self.goal_distances(P).tolist()
-            phi = float(sum(v for v in d if v < 0.0))
-            holds = bool(d) and min(d) >= 0
+        idx, sign = self._gamma_sel[self.index]
+        phi, low = kernels.neg_sum_min(self.world(P)[0], idx, sign)
+        holds = len(idx) > 0 and low >= 0
         if not holds:
             self._armed = True
         if holds and self._armed:

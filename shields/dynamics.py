@@ -65,21 +65,20 @@ import numpy as np
 
 from shields import jit
 
-__all__ = ["Dynamics", "SingleIntegrator", "Unicycle", "make_dynamics", "SMALL_TEAM",
-           "ROBOTARIUM", "ROBOTARIUM_CLEARANCE", "robotarium_unicycle", "LIMITS",
-           "DYNAMICS", "register_dynamics", "available_dynamics", "dynamics_class",
-           "HeadingLimits"]
+__all__ = ["Dynamics", "SingleIntegrator", "Unicycle", "make_dynamics", "ROBOTARIUM",
+           "ROBOTARIUM_CLEARANCE", "robotarium_unicycle", "LIMITS", "DYNAMICS",
+           "register_dynamics", "available_dynamics", "dynamics_class", "HeadingLimits"]
 
 _COS8 = math.cos(math.pi / 8.0)
-_S2 = math.sqrt(0.5)
-_PI, _TWO_PI = math.pi, 2.0 * math.pi
-# With the kernels of shields.jit off (CBF_ENVS_JIT=0), teams of at most SMALL_TEAM
-# robots take per-robot scalar paths (``math`` on Python floats): on arrays of a few
-# numbers numpy's per-call overhead (0.3-1 us a call) dominates, and a scalar robot
-# update is a few hundred ns. Larger teams are vectorised. The kernels, the scalar and
-# the vectorised paths compute the same formulas (tests check they agree).
-SMALL_TEAM = 8
 LIMITS = ("ideal", "robotarium")  # the scenario's input-limit kinds
+
+
+def _float_rows(u, name: str) -> np.ndarray:
+    """``u`` as a C-contiguous float array (N, 2) (ValueError naming ``name`` otherwise)."""
+    v = np.ascontiguousarray(u, dtype=float)
+    if v.ndim != 2 or v.shape[1] != 2:
+        raise ValueError(f"{name} must be (N, 2) (m/s per robot); got shape {v.shape}")
+    return v
 
 
 def _octagon(max_speed: float) -> tuple[np.ndarray, np.ndarray]:
@@ -156,7 +155,6 @@ class Dynamics:
         self._oct_A, self._oct_b = _octagon(self.max_speed)
         self._inv_a = 1.0 / (self.max_speed * _COS8)
         self.state_dim = self.STATE_DIM
-        self.jit = jit.ENABLED  # shields.jit kernels (read when the model is built)
         self._bind_limits()
 
     @classmethod
@@ -218,34 +216,33 @@ class Dynamics:
         return A, b
 
     def gauge(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """Gauge (N,) of each robot's input in its limit polytope (<= 1 inside).
-
-        Closed form of ``max_k A[i, k] u_i / b[i, k]`` for the octagon:
-        ``max(|u_x|, |u_y|, (|u_x| + |u_y|) / sqrt(2)) / inradius``.
+        """Gauge (N,) of each robot's input in its limit polytope (<= 1 inside):
+        ``max_k A[i, k] u_i / b[i, k]`` over :meth:`limit_rows`, in closed form
+        (:func:`shields.jit.gauges`: the octagon's
+        ``max(|u_x|, |u_y|, (|u_x| + |u_y|) / sqrt(2)) / inradius`` and the rows of
+        :meth:`heading_limits`).
         """
-        au = np.abs(u)
-        m = np.maximum(np.maximum(au[:, 0], au[:, 1]), (au[:, 0] + au[:, 1]) * _S2)
-        return m * self._inv_a
+        u = _float_rows(u, "u")
+        out = np.empty(u.shape[0])
+        jit.gauges(self._heading_state(x, u), u, self._uni, self._inv_a, self._head_prm,
+                   self._head_inv, out)
+        return out
 
     def saturate(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """Scale each robot's input (N, 2) into its limit polytope along its direction.
+        """Scale each robot's input (N, 2) into its limit polytope along its direction:
+        ``u_i / max(gauge_i, 1)`` (:func:`shields.jit.clip_saturate`; a model that
+        overrides :meth:`gauge` is scaled by its own).
 
         Returns ``u`` itself when every robot is inside its limits.
         """
-        if (self.jit and type(u) is np.ndarray and u.ndim == 2 and u.shape[1] == 2
-                and u.dtype == np.float64 and u.flags.c_contiguous and self._headings(x, u)):
-            out = np.empty(u.shape)
-            r = jit.clip_saturate(u.reshape(-1), math.inf, 1.0, x if self._uni else u,
-                                  self._uni, self._inv_a, self._head_prm, self._head_inv, out)
-            if r >= 0:
-                return out if r else u
-            # non-finite entries: exactly what the path without kernels returns
-        if u.shape[0] <= SMALL_TEAM:
-            g = self._gauges(x, u.tolist())
-            if max(g) <= 1.0:
-                return u
-            return u / np.maximum(g, 1.0)[:, None]
-        return self._saturate_vec(x, u)
+        if type(self).gauge is not Dynamics.gauge:  # a model's own polytope
+            g = self.gauge(x, u)
+            return u if g.max() <= 1.0 else u / np.maximum(g, 1.0)[:, None]
+        v = _float_rows(u, "u")
+        out = np.empty(v.shape)
+        r = jit.clip_saturate(v.reshape(-1), math.inf, 1.0, self._heading_state(x, v),
+                              self._uni, self._inv_a, self._head_prm, self._head_inv, out)
+        return u if r == 0 else out
 
     def clip_saturate(self, x: np.ndarray, a: np.ndarray, scale: float) -> np.ndarray | None:
         """``saturate(x, clip(a, -1, 1) * scale)`` for a flat action ``a`` (2N,): the
@@ -258,42 +255,27 @@ class Dynamics:
                 f"the action must have 2 entries per robot, {2 * n} for {n} robots; "
                 f"got shape {a.shape}"
             )
-        if self.jit and a.dtype == np.float64 and a.flags.c_contiguous and self._headings(x, a):
-            out = np.empty((n, 2))
-            r = jit.clip_saturate(a, 1.0, scale, x if self._uni else out, self._uni,
-                                  self._inv_a, self._head_prm, self._head_inv, out)
-            return None if r < 0 else out
-        if not np.isfinite(a).all():
-            return None
-        u = np.maximum(a, -1.0).reshape(-1, 2)
-        np.minimum(u, 1.0, out=u)
-        u *= scale
-        return self.saturate(x, u)
+        a = np.ascontiguousarray(a, dtype=float)
+        out = np.empty((n, 2))
+        if type(self).gauge is not Dynamics.gauge:  # a model's own polytope
+            if not np.isfinite(a).all():
+                return None
+            return self.saturate(x, np.clip(a, -1.0, 1.0).reshape(n, 2) * scale)
+        r = jit.clip_saturate(a, 1.0, float(scale), self._heading_state(x, out), self._uni,
+                              self._inv_a, self._head_prm, self._head_inv, out)
+        return None if r < 0 else out
 
-    def _headings(self, x, u: np.ndarray) -> bool:
-        """Whether the kernel can read a heading ``x[i, 2]`` for every robot of ``u`` (or
-        needs none).
+    def _heading_state(self, x, u: np.ndarray) -> np.ndarray:
+        """``x`` as the kernels read it: float (N, >= 3) for a model with heading limits
+        (ValueError for another team size); ``u`` itself otherwise (no heading read).
         """
         if not self._uni:
-            return True
-        return (type(x) is np.ndarray and x.ndim == 2 and x.shape[1] >= 3
-                and 2 * x.shape[0] == u.size)
-
-    def _saturate_vec(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """:meth:`saturate`, vectorised over robots."""
-        g = self.gauge(x, u)
-        if g.max() <= 1.0:
             return u
-        return u / np.maximum(g, 1.0)[:, None]
-
-    def _gauges(self, x: np.ndarray, ul: list) -> list[float]:
-        """:meth:`gauge` on Python floats (``ul`` = ``u.tolist()``; small teams)."""
-        inv_a, s2 = self._inv_a, _S2
-        out = []
-        for ux, uy in ul:
-            ax, ay = abs(ux), abs(uy)
-            out.append(max(ax, ay, (ax + ay) * s2) * inv_a)
-        return out
+        x = np.asarray(x, dtype=float)
+        if not (x.ndim == 2 and x.shape[1] >= 3 and 2 * x.shape[0] == u.size):
+            raise ValueError(f"the state must be (N, 3) for the inputs of {u.size // 2} "
+                             f"robots; got shape {x.shape}")
+        return x
 
     def step(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
         """Advance the joint state (N, d) by ``dt`` seconds with point velocities (N, 2)."""

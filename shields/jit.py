@@ -1,4 +1,4 @@
-"""Compiled kernels of the hot path (numba), and the switch that turns them off.
+"""Compiled kernels of the hot path (numba): the one implementation of each stage.
 
 On teams of a few robots the shield's and the env's work is a few dozen numbers, and
 numpy's cost is per call (0.3-1 us), not per entry: a step made of forty numpy calls
@@ -7,13 +7,15 @@ costs forty calls. The kernels here do one such stage in one call of compiled co
 * :func:`rows_eval` / :func:`rows_fill` / :func:`rows_fill_metric` -- every row of a
   :class:`shields.fast.RowSet` (its compact form: each gradient entry is a combination
   of at most four coordinates), writing the gradients into the QP's matrix in place;
-* :func:`shield_fill` -- all of :meth:`shields.problem.Problem.fill` for a shield;
-* :func:`prefilter` -- :meth:`shields.problem.Problem.solve`'s first tries: ``u_ref``
-  itself, the projection onto the one violated row or onto the box, each checked
-  against the stacked rows;
+* :func:`shield_fill` -- the rows and bounds of :meth:`shields.problem.Problem.fill`
+  (its inputs: a :class:`FillTables` bundle), :func:`body_fill`, :func:`zcbf_rhs`,
+  :func:`goal_reach`;
+* :func:`prefilter` / :func:`residual` -- :meth:`shields.problem.Problem.solve`'s first
+  tries: ``u_ref`` itself, the projection onto the one violated row or onto the box,
+  each checked against the stacked rows;
 * :func:`crossed` -- the pre-filter check of :meth:`shields.shield.CBFQP.would_violate`;
-* :func:`clip_saturate` and :func:`unicycle_advance` -- the input limits and the
-  unicycle's exact step (:mod:`shields.dynamics`);
+* :func:`clip_saturate`, :func:`gauges`, :func:`unicycle_advance`, :func:`nid_points`
+  -- the input limits and the unicycle's exact step (:mod:`shields.dynamics`);
 * :func:`rows_values_metric` -- every row's value and metric at once (an environment's
   evaluation of its propositions);
 * :func:`all_finite`.
@@ -21,44 +23,66 @@ costs forty calls. The kernels here do one such stage in one call of compiled co
 :func:`kernel` is the decorator, for kernels of the layers above (an environment's
 observation, say).
 
-Each kernel has a numpy (or Python-float) twin that stays the reference: the tests
-check the two against each other, and the twin runs wherever a kernel does not apply.
-Set ``CBF_ENVS_JIT=0`` to run the twins only (numba is then not imported); without
-numba installed they run too. Kernels compile on first use and are cached on disk
-(numba's ``cache=True``), so a new process loads them in milliseconds.
+**One implementation.** There are no numpy twins: each kernel is the only code of its
+stage, and the tests check it against the readable statements of the maths
+(:mod:`shields.cbf`, :meth:`shields.barriers.Barrier.evaluate`,
+:meth:`shields.dynamics.Dynamics.limit_rows`, the QP definitions of
+:mod:`shields.qp`), never against a second production path. Kernels are written over
+arrays (a team of N robots; the batched env and shield, :mod:`cbf_envs.vector_kernels`
+and :mod:`shields.batch`, call the same functions per env inside their compiled loops).
+
+**Debugging and coverage: ``NUMBA_DISABLE_JIT=1``.** numba then returns every kernel as
+the plain Python function it decorates, so the same code runs interpreted: breakpoints,
+tracebacks and line coverage work inside the kernels (slowly: a shielded step takes
+milliseconds). ``tests/test_kernels.py`` checks that a shielded episode gives the same
+positions both ways. Without numba installed (a Robotarium bundle,
+:mod:`agents.export`) the kernels run as Python in the same way. The former switch
+``CBF_ENVS_JIT=0`` is gone: it only warns. :data:`ENABLED` says whether the kernels
+are compiled. Kernels compile on first use and are cached on disk (numba's
+``cache=True``), so a new process loads them in milliseconds.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import warnings
+from typing import NamedTuple
 
 import numpy as np
 
 __all__ = ["ENABLED", "kernel", "rows_eval", "rows_fill", "rows_fill_metric",
            "rows_values_metric", "shield_fill", "residual", "prefilter", "crossed",
-           "all_finite", "clip_saturate", "unicycle_advance", "head_write", "head_gauge",
-           "body_fill", "head_fill", "goal_reach", "zcbf_rhs"]
+           "all_finite", "clip_saturate", "gauges", "unicycle_advance", "nid_points",
+           "head_write", "head_gauge", "body_fill", "head_fill", "goal_reach", "zcbf_rhs",
+           "FillTables", "fill_shield"]
 
 
 def _numba_njit():
-    if os.environ.get("CBF_ENVS_JIT", "1").strip().lower() in ("0", "false", "no", "off"):
-        return None
+    flag = os.environ.get("CBF_ENVS_JIT")
+    if flag is not None:
+        warnings.warn(
+            f"CBF_ENVS_JIT={flag} is ignored: the compiled kernels are the only "
+            "implementation; set NUMBA_DISABLE_JIT=1 to run them as Python (debugging, "
+            "coverage)", DeprecationWarning, stacklevel=3)
     try:
-        from numba import njit
-    except ImportError:  # pragma: no cover - numba is a dependency
-        return None
-    return njit
+        from numba import config, njit
+    except ImportError:  # pragma: no cover - numba is a dependency (not on a Robotarium)
+        return None, False
+    return njit, not config.DISABLE_JIT
 
 
-_njit = _numba_njit()
-#: Whether the compiled kernels are in use (objects read it when they are built).
-ENABLED: bool = _njit is not None
+_njit, _compiled = _numba_njit()
+#: Whether the kernels are compiled (False with ``NUMBA_DISABLE_JIT=1`` or without
+#: numba: the same functions then run as Python). Read by the batched env to choose
+#: its loop mode; the single env's code paths do not depend on it.
+ENABLED: bool = _compiled
 
 
 def kernel(f=None, **options):
-    """``numba.njit(cache=True)`` when enabled (without the disk cache where numba finds
-    no writable place for it); the plain function otherwise.
+    """``numba.njit(cache=True)`` (without the disk cache where numba finds no writable
+    place for it); the plain function without numba. ``NUMBA_DISABLE_JIT=1``: numba
+    itself returns the plain function.
     """
     if f is None:  # @kernel(inline="always") and the like: numba.njit options
         return lambda g: kernel(g, **options)
@@ -121,48 +145,110 @@ def rows_fill_metric(C, bz, sidx, kc, ns, Pz, idx, Gflat, sign, sc0, hq):  # pra
         hq[r] = sc0[r] - sc0[r] * rq
 
 
+class FillTables(NamedTuple):
+    """The constant inputs of :func:`fill_shield` (one :class:`shields.problem.Problem`;
+    built by ``Problem._fill_tables``): the heading-dependent limit rows (``uni``: one
+    per robot at the flat indices ``om_idx`` of ``buf``, parameters ``prm``, see
+    :func:`head_write`); the speed box ``box_hi``/``box_lo`` (2N,); the walls
+    (``alpha (xmax, ymax, xmin, ymin)`` for a linear ``alpha``, the bounds themselves for
+    the cubic one; empty: no arena); the ZCBF rows in RowSet compact form
+    (``C, bz, sidx, kc, ns``; none: ``kc`` empty), placed at ``idx`` in ``buf``, with
+    their ``margin``; the matrix buffer ``buf``, right-hand sides ``hx``, the number of
+    general rows ``K`` and the first ZCBF row ``k0``; scratch ``Pz`` (2N + 2); the
+    class-K kind (``cubic``: ``alpha h^3``, else ``alpha h``).
+
+    The field order is the flat argument list of :func:`shield_fill` (the call boundary:
+    numba types a tuple argument at each call, about twice the cost of its fields).
+    """
+
+    uni: bool
+    om_idx: np.ndarray
+    prm: np.ndarray
+    box_hi: np.ndarray
+    box_lo: np.ndarray
+    walls: np.ndarray
+    alpha: float
+    C: np.ndarray
+    bz: np.ndarray
+    sidx: np.ndarray
+    kc: np.ndarray
+    ns: int
+    idx: np.ndarray
+    margin: np.ndarray
+    buf: np.ndarray
+    hx: np.ndarray
+    K: int
+    k0: int
+    Pz: np.ndarray
+    cubic: bool
+
+
+@kernel(inline="always")
+def _class_k(h, alpha, cubic):  # pragma: no cover - compiled
+    """``alpha(h)`` of :func:`shields.cbf.class_k`: ``alpha h`` or ``alpha h^3``."""
+    return alpha * h**3 if cubic else alpha * h
+
+
 @kernel
-def shield_fill(P, x, uni, om_idx, prm, box_hi, box_lo, walls, alpha, C, bz, sidx, kc, ns,
-                idx, margin, buf, hx, K, k0, Pz, h0, lo, hi):  # pragma: no cover - compiled
-    """:meth:`shields.problem.Problem.fill` of a shield problem (no goal rows, linear
-    ``alpha``): ``Pz = (P, 0, 1)``; for a unicycle (``uni``) the heading-dependent
-    limit rows (:func:`head_write`, parameters ``prm``) of each heading ``x[:, 2]`` at
-    the flat indices ``om_idx`` (``om_idx.size / N`` per robot) of ``buf``; the
-    bounds ``lo``/``hi`` (2N,) from the speed box and the walls
-    (``walls = alpha (xmax, ymax, xmin, ymin)``, empty: no arena), also written to the
-    ``+-I`` rows of ``hx``; the ZCBF rows (``-grad h`` into ``buf`` at ``idx``, ``h``
-    into ``h0``, ``alpha h - margin`` into ``hx[k0:K]``).
+def fill_shield(P, x, t, h0, lo, hi):  # pragma: no cover - compiled
+    """The rows and bounds of :meth:`shields.problem.Problem.fill` (``t``: its
+    :class:`FillTables`): ``t.Pz = (P, 0, 1)``; for a unicycle (``t.uni``) the
+    heading-dependent limit rows (:func:`head_write`) of each heading ``x[:, 2]``; the
+    bounds ``lo``/``hi`` (2N,) from the speed box and the walls (ZCBF bounds
+    ``-alpha(P - wall_lo) <= u <= alpha(wall_hi - P)``; outside the arena the lower bound
+    is lowered to the upper one: brake inwards), also written to the ``+-I`` rows of
+    ``t.hx``; the ZCBF rows of the compact form (``-grad h`` into ``t.buf``, ``h`` into
+    ``h0``, ``alpha(h) - margin`` into ``t.hx[k0:]``: :func:`shields.cbf.zcbf_rows`).
     """
     n = P.shape[0]
     m = 2 * n
+    Pz = t.Pz
     for a in range(n):
         Pz[2 * a] = P[a, 0]
         Pz[2 * a + 1] = P[a, 1]
     Pz[m] = 0.0
     Pz[m + 1] = 1.0
-    per = om_idx.shape[0] // n if n else 0
-    for a in range(n if uni else 0):
-        head_write(x[a, 2], prm, buf, om_idx, per * a)
-    arena = walls.shape[0] == 4
+    per = t.om_idx.shape[0] // n if n else 0
+    for a in range(n if t.uni else 0):
+        head_write(x[a, 2], t.prm, t.buf, t.om_idx, per * a)
+    arena = t.walls.shape[0] == 4
+    walls, alpha, cubic = t.walls, t.alpha, t.cubic
     for j in range(m):
-        up, dn = box_hi[j], box_lo[j]
+        up, dn = t.box_hi[j], t.box_lo[j]
         if arena:  # (written so that a NaN point gives NaN bounds, as np.minimum does)
-            w = walls[j % 2] - alpha * Pz[j]
+            if cubic:
+                w = alpha * (walls[j % 2] - Pz[j]) ** 3
+            else:
+                w = walls[j % 2] - alpha * Pz[j]
             if not (up <= w):
                 up = w
-            w = walls[2 + j % 2] - alpha * Pz[j]
+            if cubic:
+                w = -(alpha * (Pz[j] - walls[2 + j % 2]) ** 3)
+            else:
+                w = walls[2 + j % 2] - alpha * Pz[j]
             if not (dn >= w):
                 dn = w
             if not (dn <= up):  # outside the arena: brake inwards
                 dn = up
         hi[j] = up
         lo[j] = dn
-        hx[K + j] = up
-        hx[K + m + j] = -dn
-    if kc.shape[0]:
-        rows_fill(C, bz, sidx, kc, ns, Pz, idx, buf, -1.0, h0)
-        for r in range(kc.shape[0]):
-            hx[k0 + r] = alpha * h0[r] - margin[r]
+        t.hx[t.K + j] = up
+        t.hx[t.K + m + j] = -dn
+    if t.kc.shape[0]:
+        rows_fill(t.C, t.bz, t.sidx, t.kc, t.ns, Pz, t.idx, t.buf, -1.0, h0)
+        for r in range(t.kc.shape[0]):
+            t.hx[t.k0 + r] = _class_k(h0[r], alpha, cubic) - t.margin[r]
+
+
+@kernel
+def shield_fill(P, x, uni, om_idx, prm, box_hi, box_lo, walls, alpha, C, bz, sidx, kc, ns,
+                idx, margin, buf, hx, K, k0, Pz, h0, lo, hi, cubic=False):  # pragma: no cover
+    """:func:`fill_shield` with its :class:`FillTables` passed as fields (in the tuple's
+    order; ``Problem.fill`` calls ``shield_fill(P, x, *tables[:-1], h0, lo, hi, cubic)``,
+    the batched shield inside its compiled loop).
+    """
+    fill_shield(P, x, FillTables(uni, om_idx, prm, box_hi, box_lo, walls, alpha, C, bz, sidx,
+                                 kc, ns, idx, margin, buf, hx, K, k0, Pz, cubic), h0, lo, hi)
 
 
 @kernel
@@ -186,15 +272,15 @@ def rows_values_metric(C, bz, sidx, kc, ns, P, Pz, g, h, midx, inv, sc, met):  #
 
 
 @kernel
-def zcbf_rhs(hg, rows, alpha, margin, k0, h0, hx):  # pragma: no cover - compiled
+def zcbf_rhs(hg, rows, alpha, margin, k0, h0, hx, cubic=False):  # pragma: no cover
     """For the rows ``rows`` of a ZCBF set with values ``hg``: ``h0[r] = hg`` and
-    ``hx[k0 + r] = alpha hg - margin[r]`` (the rows on a term's own kernel,
-    :meth:`shields.problem.Problem.fill`).
+    ``hx[k0 + r] = alpha(hg) - margin[r]`` (the rows off the compact form,
+    :meth:`shields.problem.Problem.fill`; :func:`shields.cbf.zcbf_rhs`).
     """
     for j in range(rows.shape[0]):
         r = rows[j]
         h0[r] = hg[j]
-        hx[k0 + r] = alpha * hg[j] - margin[r]
+        hx[k0 + r] = _class_k(hg[j], alpha, cubic) - margin[r]
 
 
 # -- the QP's first tries -----------------------------------------------------------------
@@ -370,39 +456,69 @@ def head_gauge(th, ux, uy, prm, hinv):  # pragma: no cover - compiled
     return g
 
 
+@kernel(inline="always")
+def _gauge(ux, uy, th, uni, inv_a, prm, hinv):  # pragma: no cover - compiled
+    """One robot's gauge in its limit polytope: the octagon's
+    ``max(|u_x|, |u_y|, (|u_x| + |u_y|) / sqrt 2) * inv_a`` and, for a unicycle (``uni``,
+    heading ``th``), its heading-dependent rows (:func:`head_gauge`).
+    """
+    ax, ay = abs(ux), abs(uy)
+    g = max(max(ax, ay), (ax + ay) * math.sqrt(0.5)) * inv_a
+    if uni:
+        gw = head_gauge(th, ux, uy, prm, hinv)
+        if gw > g or gw != gw:
+            g = gw
+    return g
+
+
+@kernel
+def gauges(x, u, uni, inv_a, prm, hinv, out):  # pragma: no cover - compiled
+    """``out[i]`` = the gauge of robot ``i``'s input ``u[i]`` (N, 2) in its limit polytope
+    (``max_k A_k u_i / b_k`` over :meth:`shields.dynamics.Dynamics.limit_rows`; <= 1
+    inside); headings ``x[:, 2]`` for a unicycle (``uni``).
+    """
+    for i in range(u.shape[0]):
+        out[i] = _gauge(u[i, 0], u[i, 1], x[i, 2] if uni else 0.0, uni, inv_a, prm, hinv)
+
+
 @kernel
 def clip_saturate(a, lim, scale, x, uni, inv_a, prm, hinv, out):  # pragma: no cover - compiled
     """``out`` (N, 2) = ``clip(a, -lim, lim) * scale`` (``a`` flat, 2N), each robot
-    scaled into its input limits along its own direction (``Dynamics.saturate``).
-
-    The octagon gauge is ``max(|u_x|, |u_y|, (|u_x| + |u_y|) / sqrt 2) * inv_a``; for a
-    unicycle (``uni``; headings ``x[:, 2]``) also its heading-dependent rows
-    (:func:`head_gauge`; ``prm``, ``hinv`` from the model); a robot with gauge > 1 is
-    divided by it. ``lim = inf`` skips the clip. Returns -1 (``out`` unset) if an entry of
-    ``a`` is not finite, 1 if a robot was scaled, 0 otherwise.
+    divided by its gauge (:func:`gauges`) where that exceeds 1: scaled into its input
+    limits along its own direction (``Dynamics.saturate``); headings ``x[:, 2]`` for a
+    unicycle (``uni``). ``lim = inf`` skips the clip. Returns -1 if an entry of ``a`` is
+    not finite (``out`` then holds ``u / max(gauge, 1)``: NaN for a robot with a NaN
+    entry), 1 if a robot was scaled, 0 otherwise.
     """
     n = out.shape[0]
-    for j in range(2 * n):
-        if not math.isfinite(a[j]):
-            return -1
-    s2 = math.sqrt(0.5)
-    scaled = 0
+    code = 0
     for i in range(n):
-        ux = min(max(a[2 * i], -lim), lim) * scale
-        uy = min(max(a[2 * i + 1], -lim), lim) * scale
-        ax, ay = abs(ux), abs(uy)
-        gmax = max(max(ax, ay), (ax + ay) * s2) * inv_a
-        if uni:
-            gw = head_gauge(x[i, 2], ux, uy, prm, hinv)
-            if gw > gmax:
-                gmax = gw
-        if gmax > 1.0:
-            ux /= gmax
-            uy /= gmax
-            scaled = 1
+        ax, ay = a[2 * i], a[2 * i + 1]
+        ux = min(max(ax, -lim), lim) * scale
+        uy = min(max(ay, -lim), lim) * scale
+        if not (math.isfinite(ax) and math.isfinite(ay)):
+            code = -1
+            if ax != ax or ay != ay:  # (min/max do not propagate NaN)
+                ux = uy = np.nan
+        g = _gauge(ux, uy, x[i, 2] if uni else 0.0, uni, inv_a, prm, hinv)
+        if not (g <= 1.0):
+            ux /= g
+            uy /= g
+            if code == 0:
+                code = 1
         out[i, 0] = ux
         out[i, 1] = uy
-    return scaled
+    return code
+
+
+@kernel
+def nid_points(x, l, out):  # pragma: no cover - compiled
+    """The unicycle's labelled points ``out`` (N, 2) = ``(x, y) + l (cos theta, sin theta)``
+    of the states ``x`` (N, 3).
+    """
+    for i in range(x.shape[0]):
+        out[i, 0] = x[i, 0] + l * math.cos(x[i, 2])
+        out[i, 1] = x[i, 1] + l * math.sin(x[i, 2])
 
 
 @kernel
@@ -434,11 +550,13 @@ def unicycle_advance(x, u, dt, l, x1, P1):  # pragma: no cover - compiled
 
 
 @kernel
-def body_fill(x, P, I, J, beta, ratio, dist, margin, alpha, G, h, k0):  # pragma: no cover
-    """The body-collision rows of :meth:`shields.problem.Problem._body` (linear
-    ``alpha``): row ``k0 + k`` of ``G`` gets ``-g_i`` at robot ``I[k]``'s columns and
-    ``g_j`` at ``J[k]``'s, ``g = e_d - ratio (e_d . n) n``, and ``h[k0 + k] =
-    alpha (|d| - dist) - margin``, with ``d = b_i - b_j``, ``b = p - beta e(theta)``.
+def body_fill(x, P, I, J, beta, ratio, dist, margin, alpha, G, h, k0,
+              cubic=False):  # pragma: no cover - compiled
+    """The body-collision rows of :meth:`shields.problem.Problem._body_setup`: row
+    ``k0 + k`` of ``G`` gets ``-g_i`` at robot ``I[k]``'s columns and ``g_j`` at
+    ``J[k]``'s, ``g = e_d - ratio (e_d . n) n``, and ``h[k0 + k] =
+    alpha(|d| - dist) - margin``, with ``d = b_i - b_j``, ``b = p - beta e(theta)``
+    (``G``'s other entries of those rows stay zero).
     """
     for k in range(I.shape[0]):
         i, j = I[k], J[k]
@@ -459,7 +577,7 @@ def body_fill(x, P, I, J, beta, ratio, dist, margin, alpha, G, h, k0):  # pragma
         G[r, 2 * i + 1] = -(ey - ti * ci)
         G[r, 2 * j] = ex + tj * sj
         G[r, 2 * j + 1] = ey - tj * cj
-        h[r] = alpha * (nd - dist[k]) - margin[k]
+        h[r] = _class_k(nd - dist[k], alpha, cubic) - margin[k]
 
 
 @kernel
@@ -477,7 +595,6 @@ def goal_reach(x, g, uni, inv_a, prm, hinv, frac, out):  # pragma: no cover - co
     the rate along each row the input limits deliver
     (:meth:`shields.problem.Problem._deliverable`; gauge as :func:`clip_saturate`).
     """
-    s2 = math.sqrt(0.5)
     n = g.shape[1] // 2
     for k in range(g.shape[0]):
         acc = 0.0
@@ -486,11 +603,7 @@ def goal_reach(x, g, uni, inv_a, prm, hinv, frac, out):  # pragma: no cover - co
             nr = math.hypot(gx, gy)
             if not nr > 1e-12:
                 continue
-            ux, uy = gx / nr, gy / nr
-            ax, ay = abs(ux), abs(uy)
-            gm = max(max(ax, ay), (ax + ay) * s2) * inv_a
-            if uni:
-                gm = max(gm, head_gauge(x[r, 2], ux, uy, prm, hinv))
+            gm = _gauge(gx / nr, gy / nr, x[r, 2] if uni else 0.0, uni, inv_a, prm, hinv)
             if gm > 0.0:
                 acc += nr / gm
         out[k] = frac * acc

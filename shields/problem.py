@@ -19,7 +19,7 @@ import numpy as np
 
 from shields import jit
 from shields.cbf import _check_gamma_rho as check_gamma_rho
-from shields.cbf import class_k, discrete_margin, zcbf_rhs
+from shields.cbf import class_k, discrete_margin
 from shields.fast import RowSet
 from shields.qp import LadderQP, QPResult, QPSolver, brake, ladder_rungs
 
@@ -79,7 +79,6 @@ class Problem:
         self._args = (qp, np.array(x, dtype=float), list(safety), goal)  # (__reduce__)
         self.qp = qp
         self.n, self.m = x.shape[0], 2 * x.shape[0]
-        self.jit = qp._jit  # (the kernels of shields.jit, as the CBFQP was built)
         self.linear = qp.alpha_kind == "linear"
         self._safety_setup(safety)
         self._goal_setup(goal)
@@ -89,8 +88,8 @@ class Problem:
         self._buffers()
         self._limits_setup(A, b)
         self._arena_setup()
-        self.jrows = self._jit_rows() if self.jit else None
-        self._jfill = self._jit_fill_args() if self.jrows is not None else None
+        self.jrows = self._jit_rows()
+        self.tables = self._fill_tables()
 
     def _safety_setup(self, safety) -> None:
         """The ZCBF rows: one RowSet, slack weights, discrete-time margins."""
@@ -100,7 +99,7 @@ class Problem:
         safety = sorted(safety, key=lambda t: t.barrier.quadratic_rows(False) is None
                         and t.barrier.kernel_rows() is not None)
         bars = [t.barrier for t in safety]
-        self.srows = RowSet(bars, kernels=self.jit)
+        self.srows = RowSet(bars)
         self.ks = ks = self.srows.k
         self.names = self.srows.names
         if ks:
@@ -126,7 +125,7 @@ class Problem:
                 f"unknown formulation {goal.formulation!r}: expected 'composite' or "
                 "'individual'"
             )
-        self.grows = RowSet(goal.terms, metric=True, kernels=self.jit)
+        self.grows = RowSet(goal.terms, metric=True)
         kt, m = self.grows.k, self.m
         self.gamma, self.rho = float(goal.gamma), float(goal.rho)
         self.composite = goal.formulation == "composite"
@@ -203,134 +202,133 @@ class Problem:
         :mod:`shields.jit` (empty arrays without rows), or None when a row is off it.
         """
         srows = self.srows
-        if not self.ks:
-            rows = (np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.intp), np.zeros(0), 2)
-        else:
-            if not (srows.compiled and srows.jit and np.array_equal(srows.qrow,
-                                                                    np.arange(srows.kq))):
-                return None
-            if srows.kq:
-                dense = srows._dense_form(2 * self.n + 2)
-                if dense is None:
-                    return None
-                rows = dense[:4] + (dense[5],)
-            else:
-                rows = (np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.intp), np.zeros(0), 2)
+        none = (np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.intp), np.zeros(0), 2)
+        rows = none
+        if self.ks and not (srows.compiled and srows.jit
+                            and np.array_equal(srows.qrow, np.arange(srows.kq))):
+            rows = None
+        elif self.ks and srows.kq:
+            dense = srows._dense_form(2 * self.n + 2)
+            rows = None if dense is None else dense[:4] + (dense[5],)
         # scratch of shields.jit.crossed: padded points, values, gradient entries
-        self.jscratch = (np.empty(2 * self.n + 2), np.empty(srows.kq), np.empty(rows[1].size))
+        r = none if rows is None else rows
+        self.jscratch = (np.empty(2 * self.n + 2), np.empty(r[3].size), np.empty(r[1].size))
         return rows
 
-    def _jit_fill_args(self) -> tuple | None:
-        """The constant arguments of :func:`shields.jit.shield_fill`, or None where it
-        does not apply (goal rows, a non-linear ``alpha``, state-dependent limits other
-        than the unicycle's).
+    def _fill_tables(self) -> jit.FillTables:
+        """The :class:`shields.jit.FillTables` of :func:`shields.jit.shield_fill` (the
+        compact ZCBF rows :attr:`jrows`; none when a row is off the compact form: then
+        :attr:`srows` fills them all).
         """
         qp, ks = self.qp, self.ks
-        if self.grows is not None or not self.linear or not (self.uni or self.const_limits):
-            return None
-        idx = (self.srows.placement(self.m, self.kg + self.kl, self.buf.size - 1) if ks
-               else np.zeros(0, dtype=np.intp))
-        walls = (np.concatenate([self.ahi, self.alo]) if qp.arena is not None
-                 else np.zeros(0))
+        rows = self.jrows if self.jrows is not None else (
+            np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.intp), np.zeros(0), 2)
+        idx = (self.srows.placement(self.m, self.kg + self.kl, self.buf.size - 1)
+               if ks and self.jrows is not None else np.zeros(0, dtype=np.intp))
+        if qp.arena is None:
+            walls = np.zeros(0)
+        elif self.linear:
+            walls = np.concatenate([self.ahi, self.alo])
+        else:
+            x0, x1, y0, y1 = self.arena
+            walls = np.array([x1, y1, x0, y0], dtype=float)
         om = self.om_idx_flat if self.uni else np.zeros(0, dtype=np.intp)
-        prm = qp.dynamics._head_prm
         margin = np.ascontiguousarray(np.broadcast_to(self.margin, (ks,)), dtype=float)
         self._jmargin = margin
-        return (self.uni, om, prm, np.ascontiguousarray(self.box_hi).reshape(-1),
-                np.ascontiguousarray(self.box_lo).reshape(-1), walls, float(qp.alpha),
-                *self.jrows, idx, margin, self.buf, self.hx, self.K, self.kg + self.kl,
-                np.empty(self.m + 2))
+        self._all_rows = np.arange(ks, dtype=np.intp)
+        return jit.FillTables(
+            bool(self.uni), om, np.asarray(qp.dynamics._head_prm, dtype=float),
+            self.box_hi.reshape(-1), self.box_lo.reshape(-1), walls, float(qp.alpha),
+            *rows, idx, margin, self.buf, self.hx, self.K, self.kg + self.kl,
+            np.empty(self.m + 2), not self.linear)
+
+    @property
+    def _jfill(self) -> jit.FillTables | None:
+        """:attr:`tables` where they are the whole of :meth:`fill` (the batched shield,
+        :mod:`shields.batch`, reads it): no goal rows, a linear ``alpha``, the compact
+        rows, limits constant or the unicycle's; else None.
+        """
+        if (self.grows is not None or not self.linear or self.jrows is None
+                or not (self.uni or self.const_limits)):
+            return None
+        return self.tables
 
     def _kernel_fill(self, Pz: np.ndarray, h0: np.ndarray) -> None:
-        """The ZCBF rows of :class:`~shields.barriers.KernelRows` terms (linear ``alpha``):
-        ``-grad h`` into the matrix, ``h`` into ``h0``, ``alpha h - margin`` into ``h``.
+        """The ZCBF rows of :class:`~shields.barriers.KernelRows` terms: ``-grad h`` into
+        the matrix, ``h`` into ``h0``, ``alpha(h) - margin`` into ``h``.
         """
         k0 = self.kg + self.kl
         alpha, margin = float(self.qp.alpha), self._jmargin
         for grp in self.srows.kern:
             hg = grp.fill(Pz, self.buf, self.m, k0, -1.0, False)
-            jit.zcbf_rhs(hg, grp.rows, alpha, margin, k0, h0, self.hx)
+            jit.zcbf_rhs(hg, grp.rows, alpha, margin, k0, h0, self.hx, not self.linear)
 
     def crossed(self, P0: np.ndarray, u: np.ndarray, dt: float, arena: np.ndarray,
                 h0: np.ndarray | None = None) -> bool:
         """Whether the points ``P0 + u dt`` (``u`` saturated, (N, 2)) leave a ZCBF row
         with ``h0 >= 0`` (its values at ``P0``; default: those of the last fill), or an
-        arena wall (``arena`` empty: none), or ``u`` is not finite (the compiled rows,
-        :attr:`jrows`, must be set).
+        arena wall (``arena`` empty: none), or ``u`` is not finite
+        (:func:`shields.jit.crossed` on the compact rows and the walls; the rows off the
+        compact form by :meth:`RowSet.values`).
         """
         h0 = self.h0 if h0 is None else h0
-        if jit.crossed(*self.jrows, P0, u, dt, h0, arena, *self.jscratch):
-            return True
-        if not self.srows.kern:
+        if self.jrows is None:  # (no compact rows: the kernel checks u and the walls)
+            none = self.tables
+            if jit.crossed(none.C, none.bz, none.sidx, none.kc, none.ns, P0, u, dt, h0,
+                           arena, *self.jscratch):
+                return True
+            groups = [(self.srows, slice(None))]
+        else:
+            if jit.crossed(*self.jrows, P0, u, dt, h0, arena, *self.jscratch):
+                return True
+            groups = [(g, g.rows) for g in self.srows.kern]
+        if not groups or not self.ks:
             return False
-        P1z = RowSet.padded(P0 + u * dt)
-        for grp in self.srows.kern:
-            h1 = grp.values(P1z, False)
-            if h1[h1.argmin()] < 0 and np.any((h1 < 0) & (h0[grp.rows] >= 0)):
+        P1 = P0 + u * dt
+        for grp, rows in groups:
+            h1 = grp.values(RowSet.padded(P1), False) if grp is not self.srows else grp.values(P1)
+            if h1[h1.argmin()] < 0 and np.any((h1 < 0) & (h0[rows] >= 0)):
                 return True
         return False
 
     def _set_limits(self, A, b) -> None:
+        """The limit rows of :meth:`Dynamics.limit_rows` ``(A, b)``: rows ``4:`` into the
+        matrix, the axis rows as the speed box (written in place once it exists: the
+        fill tables hold it).
+        """
         self.buf[self.lim_idx] = A[:, 4:, :].reshape(-1)
         self.h[self.kg : self.kg + self.kl] = b[:, 4:].reshape(-1)
-        self.box_hi = np.ascontiguousarray(b[:, (0, 2)])
-        self.box_lo = np.ascontiguousarray(-b[:, (1, 3)])
+        if not hasattr(self, "box_hi"):
+            self.box_hi = np.empty((self.n, 2))
+            self.box_lo = np.empty((self.n, 2))
+        self.box_hi[:] = b[:, (0, 2)]
+        self.box_lo[:] = -b[:, (1, 3)]
 
     def fill(self, x: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Rewrite the rows at the state ``x`` (points ``P``); return ``(lb, ub)`` views."""
-        if self._jfill is not None:
-            jf = self._jfill
-            h0, lo, hi = np.empty(self.ks), np.empty(self.m), np.empty(self.m)
-            jit.shield_fill(P, x, *jf, h0, lo, hi)
-            self.h0 = h0
-            if self.srows.kern:  # rows on their terms' own kernels, after the quadratic ones
-                self._kernel_fill(jf[-1], h0)
-            if self.kb:  # the body-collision rows (the kernel twin of _body)
-                jit.body_fill(x, P, self.bI, self.bJ, self.b_beta, self.b_ratio, self.b_dist,
-                              self.b_margin, float(self.qp.alpha), self.G, self.h,
-                              self.kg + self.kl + self.ks)
-            return lo, hi
-        qp = self.qp
-        K, m = self.K, self.m
-        Pz = RowSet.padded(P)
-        if self.grows is not None:
-            self._goal(Pz, x)
-        if self.uni:  # the heading-dependent rows of Unicycle.limit_rows, in place
-            if self.jit:
-                jit.head_fill(x, qp.dynamics._head_prm, self.buf, self.om_idx_flat)
-            else:
-                self.buf[self.om_idx_flat] = qp.dynamics.heading_limit_rows(
-                    qp.dynamics.heading(x)).reshape(-1)
-        elif not self.const_limits:
-            self._set_limits(*qp.dynamics.limit_rows(x))
-        hi, lo = self.box_hi, self.box_lo
-        if self.arena is not None:
-            if self.linear:
-                aP = qp.alpha * P
-                hi = np.minimum(hi, self.ahi - aP)
-                lo = np.maximum(lo, self.alo - aP)
-            else:
-                xmin, xmax, ymin, ymax = self.arena
-                ka = qp.alpha, qp.alpha_kind
-                hi = np.minimum(hi, class_k(np.array([xmax, ymax]) - P, *ka))
-                lo = np.maximum(lo, -class_k(P - np.array([xmin, ymin]), *ka))
-            # Outside the arena the wall bound may cross the speed bound: brake inwards.
-            lo = np.minimum(lo, hi)
-        lo, hi = lo.reshape(-1), hi.reshape(-1)
-        hx = self.hx
-        hx[K : K + m] = hi
-        np.negative(lo, out=hx[K + m :])
-        if self.ks:
+        """Rewrite the rows at the state ``x`` (points ``P``); return ``(lb, ub)``.
+
+        One kernel writes the limit rows, the bounds and the compact ZCBF rows
+        (:func:`shields.jit.shield_fill`); the rows off the compact form, the goal rows
+        and the body-collision rows follow.
+        """
+        t = self.tables
+        if not (self.uni or self.const_limits):  # a model's state-dependent limits
+            self._set_limits(*self.qp.dynamics.limit_rows(x))
+        h0, lo, hi = np.empty(self.ks), np.empty(self.m), np.empty(self.m)
+        jit.shield_fill(P, x, *t[:-1], h0, lo, hi, t.cubic)
+        self.h0 = h0
+        if self.ks and self.jrows is None:  # every ZCBF row by its RowSet
             k0 = self.kg + self.kl
-            hs = self.h0 = self.srows.fill(Pz, self.G, self.buf, k0, -1.0)
-            zcbf_rhs(hs, qp.alpha, qp.alpha_kind, self.margin, out=hx[k0 : k0 + self.ks])
-        if self.kb:
-            if self.jit and self.linear:
-                jit.body_fill(x, P, self.bI, self.bJ, self.b_beta, self.b_ratio, self.b_dist,
-                              self.b_margin, float(qp.alpha), self.G, self.h,
-                              self.kg + self.kl + self.ks)
-            else:
-                self._body(x, P)
+            hs = self.srows.fill(t.Pz, self.G, self.buf, k0, -1.0)
+            jit.zcbf_rhs(hs, self._all_rows, t.alpha, self._jmargin, k0, h0, self.hx, t.cubic)
+        elif self.srows.kern:  # rows on their terms' own kernels, after the compact ones
+            self._kernel_fill(t.Pz, h0)
+        if self.grows is not None:
+            self._goal(t.Pz, x)
+        if self.kb:  # the body-collision rows
+            jit.body_fill(x, P, self.bI, self.bJ, self.b_beta, self.b_ratio, self.b_dist,
+                          self.b_margin, t.alpha, self.G, self.h,
+                          self.kg + self.kl + self.ks, t.cubic)
         return lo, hi
 
     # -- body collision (Unicycle.body_collision) ---------------------------------------
@@ -368,33 +366,6 @@ class Problem:
             f"body{k}({a_},{b_})" for k in range(len(bc)) for a_, b_ in zip(i, j, strict=True)
         )
         self.weights = np.concatenate([self.weights, np.full(self.kb, BODY_WEIGHT)])
-
-    def _body(self, x: np.ndarray, P: np.ndarray) -> None:
-        """Fill the body-collision rows at the state ``x`` (points ``P``)."""
-        qp = self.qp
-        th = x[:, 2]
-        c, s = np.cos(th), np.sin(th)
-        E = np.stack([c, s], axis=1)
-        Nv = np.stack([-s, c], axis=1)
-        I, J = self.bI, self.bJ
-        beta = self.b_beta[:, None]
-        d = (P[I] - beta * E[I]) - (P[J] - beta * E[J])
-        nd = np.hypot(d[:, 0], d[:, 1])
-        ed = d / np.where(nd > 1e-12, nd, np.inf)[:, None]
-        gi = ed - (self.b_ratio * np.einsum("kj,kj->k", ed, Nv[I]))[:, None] * Nv[I]
-        gj = ed - (self.b_ratio * np.einsum("kj,kj->k", ed, Nv[J]))[:, None] * Nv[J]
-        k0 = self.kg + self.kl + self.ks
-        rows = np.arange(k0, k0 + self.kb)
-        G = self.G
-        G[k0 : k0 + self.kb] = 0.0
-        G[rows, 2 * I] = -gi[:, 0]
-        G[rows, 2 * I + 1] = -gi[:, 1]
-        G[rows, 2 * J] = gj[:, 0]
-        G[rows, 2 * J + 1] = gj[:, 1]
-        hb = nd - self.b_dist
-        self.hb = hb
-        ka = class_k(hb, qp.alpha, qp.alpha_kind)
-        self.h[k0 : k0 + self.kb] = ka - self.b_margin
 
     def _goal(self, Pz: np.ndarray, x: np.ndarray) -> None:
         """FCBF goal rows: Theorem 1 (eqs. (10)-(11)) or individual (eq. (9)), on unit
@@ -454,21 +425,12 @@ class Problem:
         certainly allow, for rows ``g`` (k, m): ``u_r = t g_r / |g_r|`` per robot, at the
         gauge ``t = 1 / gauge_r(g_r / |g_r|)``.
         """
-        k, n = g.shape[0], self.n
         dyn = self.qp.dynamics
-        if self.jit:
-            out = np.empty(k)
-            jit.goal_reach(x, np.ascontiguousarray(g), dyn._uni, dyn._inv_a, dyn._head_prm,
-                           dyn._head_inv, GOAL_RATE_FRACTION, out)
-            return out
-        gr = g.reshape(k, n, 2)
-        nr = np.hypot(gr[..., 0], gr[..., 1])
-        on = nr > 1e-12
-        U = np.where(on[..., None], gr / np.where(on, nr, 1.0)[..., None], 0.0)
-        X = np.broadcast_to(x, (k,) + x.shape).reshape(k * n, -1)
-        gauge = dyn.gauge(X, U.reshape(k * n, 2)).reshape(k, n)
-        reach = np.where(on, nr / np.where(gauge > 0, gauge, np.inf), 0.0)
-        return GOAL_RATE_FRACTION * reach.sum(axis=1)
+        out = np.empty(g.shape[0])
+        jit.goal_reach(dyn._heading_state(x, np.empty((self.n, 2))), np.ascontiguousarray(g),
+                       dyn._uni, dyn._inv_a, dyn._head_prm, dyn._head_inv,
+                       GOAL_RATE_FRACTION, out)
+        return out
 
     # -- solving ----------------------------------------------------------------------
     def solve(
@@ -479,40 +441,12 @@ class Problem:
         """
         t0 = time.perf_counter()
         Gx, hx, K = self.Gx, self.hx, self.K
-        if self.jit:
-            cand = np.empty(self.m)
-            path, res = jit.prefilter(Gx, hx, K, u_ref, lb, ub, _CLOSED_FORM_TOL, cand)
-            if path == 0:
-                return self._result(cand, t0, "skip", 0.0)
-            if path == 1:
-                return self._result(cand, t0, "closed_form", res)
-            return self._solver_rungs(solver, u_ref, lb, ub, relax, t0)
-        if zero_ref:
-            r = np.negative(hx)
-        else:
-            r = Gx @ u_ref
-            r -= hx
-        i = int(r.argmax())  # (the first NaN, if any)
-        if r[i] <= 0.0:  # u_ref is feasible: it is the minimiser
-            return self._result(u_ref.copy(), t0, "skip", 0.0)
-        cand = None
-        nv = int(np.count_nonzero(~(r <= 0.0)))  # violated rows (a NaN row counts)
-        if nv == 1:  # one row (or bound) violated: the half-space projection
-            g = Gx[i]
-            gg = float(g @ g)
-            ri = float(r[i])
-            if gg > 1e-300 and math.isfinite(ri):
-                cand = u_ref - (ri / gg) * g
-        elif K == 0 or r[:K].max() <= 0.0:  # only bounds violated: the box projection
-            cand = np.minimum(np.maximum(u_ref, lb), ub)
-        if cand is not None:
-            rc = Gx @ cand
-            rc -= hx
-            res = float(rc[rc.argmax()])
-            if res <= _CLOSED_FORM_TOL:
-                # The feasible set lies in the half-space (box): its projection, when
-                # feasible, is the projection onto the feasible set.
-                return self._result(cand, t0, "closed_form", max(res, 0.0))
+        cand = np.empty(self.m)
+        path, res = jit.prefilter(Gx, hx, K, u_ref, lb, ub, _CLOSED_FORM_TOL, cand)
+        if path == 0:
+            return self._result(cand, t0, "skip", 0.0)
+        if path == 1:  # the half-space (box) projection, feasible: the minimiser
+            return self._result(cand, t0, "closed_form", res)
         return self._solver_rungs(solver, u_ref, lb, ub, relax, t0)
 
     def _solver_rungs(self, solver: QPSolver, u_ref, lb, ub, relax: bool, t0) -> QPResult:
@@ -524,12 +458,7 @@ class Problem:
         u = solver.solve(self.P_qp, -2.0 * u_ref, self.G, self.h, lb, ub, check=False)
         if u is not None:  # QPSolver.solve's acceptance test, on the stacked rows
             # (solve returned a finite float vector of shape (m,): the kernel's types)
-            if self.jit:
-                res = jit.residual(Gx, hx, u)
-            else:
-                rc = Gx @ u
-                rc -= hx
-                res = float(rc[rc.argmax()])
+            res = jit.residual(Gx, hx, u)
             if res <= solver.accept_tol(self.h):
                 solver.last_residual = res
                 return self._result(u, t0, "solver", max(res, 0.0))

@@ -39,8 +39,7 @@ compiled once (:class:`shields.problem.Problem`: sparsity pattern, octagon rows,
 axis rows of the speed octagon are variable bounds, not rows. Its ``solve`` tries, in
 order: ``u_ref`` itself (feasible: the minimiser), the closed-form projection onto the
 one violated row or onto the box, then the solver; every candidate is checked against
-the stacked rows. Teams of at most :data:`shields.dynamics.SMALL_TEAM` robots take
-scalar paths for the per-robot ``|omega|`` rows.
+the stacked rows. Each of these stages is one compiled kernel of :mod:`shields.jit`.
 """
 
 from __future__ import annotations
@@ -57,7 +56,7 @@ import numpy as np
 from shields import jit
 from shields.barriers import Barrier
 from shields.cbf import class_k
-from shields.dynamics import SMALL_TEAM, Dynamics
+from shields.dynamics import Dynamics
 from shields.problem import Problem, snapshot, unchanged
 from shields.qp import QPResult, QPSolver, make_solver
 
@@ -291,12 +290,9 @@ class CBFQP:
         self.intervention_tol = intervention_tol
         self.tighten = float(tighten)
         self._cache: dict[tuple, Problem] = {}
-        self._jit = jit.ENABLED
         self._arena_arr = np.zeros(0)  # (xmin, xmax, ymin, ymax) for shields.jit.crossed
         if self.arena is not None:
-            a = self.arena
-            self._arena_lo_hi = (np.array([a[0], a[2]]), np.array([a[1], a[3]]))
-            self._arena_arr = np.array(a, dtype=float)
+            self._arena_arr = np.array(self.arena, dtype=float)
 
     def __getstate__(self):  # compiled problems are rebuilt on first use
         d = dict(self.__dict__)
@@ -329,7 +325,7 @@ class CBFQP:
             u_ref = np.zeros(2 * n)
         else:
             u_ref = np.array(u_nom, dtype=float).reshape(2 * n)
-            if not (jit.all_finite(u_ref) if self._jit else np.isfinite(u_ref).all()):
+            if not jit.all_finite(u_ref):
                 bad = True
                 message = "non-finite u_nom replaced by braking (u_nom = 0)"
                 u_ref = np.zeros(2 * n)
@@ -384,49 +380,26 @@ class CBFQP:
         ``context``: the :attr:`ShieldResult.context` of a projection at ``x`` with these
         ``safety`` terms; its points, problem and ``h`` are reused.
         """
-        u = np.asarray(u, dtype=float)
+        u = np.ascontiguousarray(u, dtype=float)
         if u.shape != (x.shape[0], 2):
             raise ValueError(f"u must have shape ({x.shape[0]}, 2) (m/s per robot); got {u.shape}")
         dyn = self.dynamics
-        reuse = context is not None
-        if reuse and context.points.shape != u.shape:
-            raise ValueError(f"context is of a team of {len(context.points)} robots, u of "
-                             f"{len(u)}")
-        if reuse and context.problem.jrows is not None and dyn.point_exact:
-            # one kernel call (finite, rows, walls)
-            if not saturated:
-                if not jit.all_finite(u.reshape(-1)):
-                    return True
-                u = dyn.saturate(x, u)
-            return context.problem.crossed(context.points, u, self.dt, self._arena_arr,
-                                           context.h)
-        if not np.isfinite(u).all():
-            return True
-        if not saturated:
-            u = dyn.saturate(x, u)
-        P0 = context.points if reuse else dyn.point(x)
-        if dyn.point_exact:  # p' = p + u dt exactly (shields.dynamics docstring)
-            P1 = P0 + u * self.dt
+        if context is not None:
+            if context.points.shape != u.shape:
+                raise ValueError(f"context is of a team of {len(context.points)} robots, u "
+                                 f"of {len(u)}")
+            P0, prob, h0 = context.points, context.problem, context.h
         else:
-            P1 = dyn.point(dyn.step(x, u, self.dt))
-        if safety:
-            prob = context.problem if reuse else self._problem(x, safety, None)
-            h1 = prob.srows.values(P1)
-            if h1[h1.argmin()] < 0:  # (argmin: cheaper than a reduction)
-                h0 = context.h if reuse else prob.srows.values(P0)  # h at x (from the fill)
-                if (h1[h0 >= 0] < 0).any():
-                    return True
-        if self.arena is not None:
-            lo, hi = self._arena_lo_hi
-            if len(P0) <= SMALL_TEAM:  # a wall crossed this step (scalar, small teams)
-                x0, x1, y0, y1 = self.arena
-                for (a, b), (c, d) in zip(P0.tolist(), P1.tolist(), strict=True):
-                    if ((a >= x0 > c) or (a <= x1 < c) or (b >= y0 > d) or (b <= y1 < d)):
-                        return True
-                return False
-            if ((P0 >= lo) & (P1 < lo)).any() or ((P0 <= hi) & (P1 > hi)).any():
+            P0 = dyn.point(x)
+            prob = self._problem(x, safety, None)
+            h0 = prob.srows.values(P0) if prob.ks else prob.h0
+        if not saturated:
+            if not jit.all_finite(u.reshape(-1)):
                 return True
-        return False
+            u = dyn.saturate(x, u)
+        if not dyn.point_exact:  # the points' displacement over the model's own step
+            u = (dyn.advance(x, u, self.dt)[1] - P0) / self.dt
+        return prob.crossed(P0, u, self.dt, self._arena_arr, h0)
 
     # -- building ---------------------------------------------------------------------
     def _problem(self, x: np.ndarray, safety, goal) -> Problem:

@@ -68,12 +68,9 @@ import numpy as np
 from shields import jit
 from shields.dynamics import (
     _NO_HEADING_LIMITS,
-    _PI,
-    _S2,
-    _TWO_PI,
-    SMALL_TEAM,
     Dynamics,
     HeadingLimits,
+    _float_rows,
 )
 
 __all__ = ["Unicycle", "robotarium_unicycle", "ROBOTARIUM", "ROBOTARIUM_CLEARANCE"]
@@ -231,17 +228,19 @@ class Unicycle(Dynamics):
         return x[:, :2] + offset * np.stack([np.cos(th), np.sin(th)], axis=1)
 
     def point(self, x: np.ndarray) -> np.ndarray:
-        l = self.projection_distance
-        if x.shape[0] <= SMALL_TEAM:
-            cos, sin = math.cos, math.sin
-            return np.array([(a + l * cos(t), b + l * sin(t)) for a, b, t in x.tolist()],
-                            dtype=float).reshape(-1, 2)
+        x = self._states(x)
         out = np.empty((x.shape[0], 2))
-        th = x[:, 2]
-        np.multiply(np.cos(th), l, out=out[:, 0])
-        np.multiply(np.sin(th), l, out=out[:, 1])
-        out += x[:, :2]
+        jit.nid_points(x, self.projection_distance, out)
         return out
+
+    @staticmethod
+    def _states(x) -> np.ndarray:
+        """``x`` as a C-contiguous float array (N, 3) (ValueError otherwise)."""
+        v = np.ascontiguousarray(x, dtype=float)
+        if v.ndim != 2 or v.shape[1] != 3:
+            raise ValueError(f"a unicycle state is (N, 3) (x, y, theta per robot); got "
+                             f"shape {v.shape}")
+        return v
 
     def state_from_point(self, p: np.ndarray, heading: np.ndarray | None = None) -> np.ndarray:
         p = np.asarray(p, dtype=float)
@@ -252,43 +251,6 @@ class Unicycle(Dynamics):
         out[:, 1] = p[:, 1] - l * np.sin(th)
         out[:, 2] = th
         return out
-
-    def gauge(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """Octagon gauge, and the heading-dependent rows' ``max_k A_k u / b_k`` (rows
-        ``8:`` of limit_rows: ``|omega|`` over the step, the wheels).
-        """
-        A = self._head_A(x[:, 2])
-        g = np.einsum("nkj,nj->nk", A, np.asarray(u, dtype=float)) * self._head_inv
-        return np.maximum(super().gauge(x, u), g.max(axis=1))
-
-    def _gauges(self, x: np.ndarray, ul: list) -> list[float]:
-        inv_a, s2 = self._inv_a, _S2
-        out = []
-        for (ux, uy), th in zip(ul, x[:, 2].tolist(), strict=True):
-            ax, ay = abs(ux), abs(uy)
-            out.append(max(max(ax, ay, (ax + ay) * s2) * inv_a,
-                           self._head_gauge(th, ux, uy)))
-        return out
-
-    def _head_gauge(self, th: float, ux: float, uy: float) -> float:
-        """:func:`shields.jit.head_gauge` on Python floats (the twin)."""
-        hinv = self._head_inv.tolist()
-        sn, cs = math.sin(th), math.cos(th)
-        q, v = cs * uy - sn * ux, cs * ux + sn * uy
-        g = abs(q) * hinv[0]
-        k = 2
-        if self._om_c > 0:
-            g = max(g, (abs(q) - self._om_c * v) * hinv[2])
-            k = 4
-        wk = self._wk
-        heads = (() if not self._nhead else (th,) if self._nhead == 1
-                 else (th - self._delta, th + self._delta))
-        for ph in heads:
-            sp, cp = math.sin(ph), math.cos(ph)
-            v2, q2 = cp * ux + sp * uy, cp * uy - sp * ux
-            g = max(g, max(abs(v2 + wk * q2), abs(v2 - wk * q2)) * hinv[k])
-            k += 4
-        return g
 
     def g(self, x: np.ndarray) -> np.ndarray:
         th = x[2]
@@ -321,86 +283,20 @@ class Unicycle(Dynamics):
         """Exact closed-loop step: ``p' = p + u dt``; heading in closed form.
 
         With ``u`` held, ``psi = theta - atan2(u_y, u_x)`` obeys
-        ``psi_dot = -(|u| / l) sin(psi)``, so ``tan(psi'/2) = tan(psi/2) exp(-|u| dt / l)``.
+        ``psi_dot = -(|u| / l) sin(psi)``, so ``tan(psi'/2) = tan(psi/2) exp(-|u| dt / l)``
+        (``psi = +-pi``, driving backwards, is an equilibrium and stays; ``u = 0`` keeps
+        the heading). One kernel, :func:`shields.jit.unicycle_advance`.
         """
-        if self._jit_step(x, u):
-            return self._step_jit(x, u, dt)[0]
-        if x.shape[0] <= SMALL_TEAM:
-            return self._step_small(x, u, dt)
-        return self._step_vec(x, u, dt)
+        return self.advance(x, u, dt)[0]
 
-    def _jit_step(self, x: np.ndarray, u: np.ndarray) -> bool:
-        """Whether the kernel applies: float arrays x (N, 3), u (N, 2) (anything else
-        takes the numpy path, which raises on a mismatch; the kernel would read past u).
-        """
-        return (self.jit and x.dtype == u.dtype == np.float64 and x.ndim == 2
-                and x.shape[1] == 3 and u.shape == (x.shape[0], 2))
-
-    def _step_jit(self, x: np.ndarray, u: np.ndarray, dt: float):
-        """:meth:`advance` by the kernel :func:`shields.jit.unicycle_advance`."""
+    def advance(self, x: np.ndarray, u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        x = self._states(x)
+        u = _float_rows(u, "u")
+        if u.shape[0] != x.shape[0]:
+            raise ValueError(f"u has inputs for {u.shape[0]} robots, the state {x.shape[0]}")
         x1, P1 = np.empty(x.shape), np.empty((x.shape[0], 2))
         jit.unicycle_advance(x, u, float(dt), self.projection_distance, x1, P1)
         return x1, P1
-
-    def _step_vec(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
-        """:meth:`step`, vectorised over robots."""
-        l = self.projection_distance
-        p = self.point(x)
-        p += u * dt
-        ux, uy = u[:, 0], u[:, 1]
-        speed = np.hypot(ux, uy)
-        phi = np.arctan2(uy, ux)
-        psi = np.mod(x[:, 2] - phi + np.pi, 2 * np.pi) - np.pi
-        decay = np.exp(speed * (-dt / l))
-        psi_new = 2.0 * np.arctan(np.tan(0.5 * psi) * decay)
-        # psi = +-pi (driving backwards) is an unstable equilibrium: it stays.
-        back = np.abs(np.abs(psi) - np.pi) < 1e-12
-        if back.any():
-            psi_new[back] = psi[back]
-        theta = phi + psi_new
-        still = speed == 0
-        if still.any():
-            theta[still] = x[still, 2]
-        theta = np.mod(theta + np.pi, 2 * np.pi) - np.pi
-        return self.state_from_point(p, theta)
-
-    def advance(self, x: np.ndarray, u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        if self._jit_step(x, u):
-            return self._step_jit(x, u, dt)
-        if x.shape[0] <= SMALL_TEAM:
-            return self._step_small(x, u, dt, points=True)
-        x1 = self._step_vec(x, u, dt)
-        return x1, self.point(x1)
-
-    def _step_small(self, x: np.ndarray, u: np.ndarray, dt: float, points: bool = False):
-        """:meth:`step` robot by robot on Python floats (small teams; same formulas).
-        With ``points``: ``(state, labelled points)`` (the points are ``p + u dt``).
-        """
-        l = self.projection_distance
-        k = -dt / l
-        cos, sin, atan2 = math.cos, math.sin, math.atan2
-        atan, tan, exp = math.atan, math.tan, math.exp
-        pi, two_pi = _PI, _TWO_PI
-        rows, pts = [], []
-        for (bx, by, th), (ux, uy) in zip(x.tolist(), u.tolist(), strict=True):
-            px = bx + l * cos(th) + ux * dt
-            py = by + l * sin(th) + uy * dt
-            speed = math.hypot(ux, uy)
-            if speed == 0:
-                theta = th
-            else:
-                phi = atan2(uy, ux)
-                psi = (th - phi + pi) % two_pi - pi
-                if abs(abs(psi) - pi) >= 1e-12:  # psi = +-pi (backwards) stays
-                    psi = 2.0 * atan(tan(0.5 * psi) * exp(speed * k))
-                theta = phi + psi
-            theta = (theta + pi) % two_pi - pi
-            rows.append((px - l * cos(theta), py - l * sin(theta), theta))
-            pts.append((px, py))
-        x1 = np.array(rows, dtype=float).reshape(-1, 3)
-        if points:
-            return x1, np.array(pts, dtype=float).reshape(-1, 2)
-        return x1
 
 
 #: The Robotarium's constants (the stricter of the PyPI release and the upstream

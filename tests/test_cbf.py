@@ -296,9 +296,11 @@ def test_cbfqp_without_discrete_margin_dips_below_zero_on_concave_set(kind):
     assert min(hmin_d.values()) >= 0.0, hmin_d
 
 
-def test_zcbf_rows_state_the_rows_the_shield_fills():
+@pytest.mark.parametrize("kind", ["linear", "cubic"])
+def test_zcbf_rows_state_the_rows_the_shield_fills(kind, kernels):
     """shields.cbf.zcbf_rows is the statement of production's ZCBF rows: the compiled
-    problem's filled rows (kernel and numpy paths) equal it at random states."""
+    problem's filled rows (shields.jit.shield_fill; the RowSet's compact rows or its
+    own, ``kernels``) equal it at random states, for both class-K functions."""
     from cbf_envs.scenario import load_scenario
     from cbf_envs.sim import Simulation
     from shields import CBFQP
@@ -307,9 +309,8 @@ def test_zcbf_rows_state_the_rows_the_shield_fills():
     sc = load_scenario("surveillance_rect")
     sim = Simulation(sc, record=False)
     rng = np.random.default_rng(0)
-    for kernels in (True, False):
-        qp = CBFQP(sim.dynamics, sc.dt, sc.cbf.alpha, arena=sc.arena)
-        qp._jit = kernels and qp._jit
+    for _ in range(1):
+        qp = CBFQP(sim.dynamics, sc.dt, sc.cbf.alpha, kind, arena=sc.arena)
         for i in range(len(sim.task.objectives)):
             terms = sim.task.safety_terms(i)
             for _ in range(10):
@@ -326,6 +327,6 @@ def test_zcbf_rows_state_the_rows_the_shield_fills():
                 curv = np.concatenate([b.curvature for b in bars])
                 rpr = np.concatenate([b.robots_per_row for b in bars])
                 margin = discrete_margin(curv, rpr, sim.dynamics.max_speed, sc.dt) + qp.tighten
-                G, hq = zcbf_rows(h, Lg, sc.cbf.alpha, margin=margin)
+                G, hq = zcbf_rows(h, Lg, sc.cbf.alpha, kind, margin=margin)
                 np.testing.assert_allclose(prob.G[k0 : k0 + prob.ks], G, atol=1e-12)
                 np.testing.assert_allclose(prob.h[k0 : k0 + prob.ks], hq, atol=1e-12)

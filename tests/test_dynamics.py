@@ -260,43 +260,6 @@ def test_make_dynamics_passes_parameters():
     assert isinstance(si, SingleIntegrator) and si.state_dim == 2 and si.max_speed == 0.5
 
 
-@pytest.mark.parametrize("n", [1, 3, 8])
-def test_small_team_scalar_step_matches_vectorised(n):
-    """Teams of at most SMALL_TEAM robots take the scalar path; it computes the same step
-    as the vectorised one, including the zero-input and driving-backwards cases."""
-    from shields.dynamics import SMALL_TEAM
-
-    assert n <= SMALL_TEAM
-    dyn = Unicycle(max_speed=0.2, projection_distance=0.05)
-    rng = np.random.default_rng(20 + n)
-    for _ in range(200):
-        x = random_states(rng, n)
-        u = rng.normal(size=(n, 2)) * 0.15
-        u[rng.random(n) < 0.2] = 0.0
-        back = rng.random(n) < 0.2  # straight behind the heading: psi = pi
-        u[back] = -0.1 * np.column_stack([np.cos(x[back, 2]), np.sin(x[back, 2])])
-        np.testing.assert_allclose(dyn.step(x, u, DT), dyn._step_vec(x, u, DT),
-                                   rtol=0, atol=1e-12)
-        l = dyn.projection_distance
-        P = x[:, :2] + l * np.column_stack([np.cos(x[:, 2]), np.sin(x[:, 2])])
-        np.testing.assert_allclose(dyn.point(x), P, rtol=0, atol=1e-15)
-
-
-@pytest.mark.parametrize("kind", ["single_integrator", "unicycle"])
-def test_small_team_scalar_saturate_matches_vectorised(kind):
-    dyn = make_dynamics(kind, max_speed=0.2)
-    rng = np.random.default_rng(30)
-    hit = 0
-    for _ in range(300):
-        x = random_states(rng, 3, unicycle=kind == "unicycle")
-        u = rng.normal(size=(3, 2)) * rng.choice([0.01, 0.3, 5.0], size=(3, 1))
-        us = dyn.saturate(x, u)
-        np.testing.assert_allclose(us, dyn._saturate_vec(x, u), rtol=0, atol=1e-15)
-        np.testing.assert_allclose(dyn._gauges(x, u.tolist()), dyn.gauge(x, u), atol=1e-15)
-        hit += us is not u
-    assert 50 < hit < 300  # both branches (inside: u itself; outside: scaled) ran
-
-
 @pytest.mark.parametrize("n", [3, 12])
 def test_advance_returns_the_step_and_its_points(n):
     dyn = Unicycle()
