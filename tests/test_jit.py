@@ -1,20 +1,18 @@
-"""The compiled kernels of ``shields.jit`` and ``cbf_envs.kernels`` against their
-numpy twins.
+"""The row kernels of ``shields.jit`` (:class:`shields.fast.RowSet`'s compact form)
+against RowSet's numpy evaluation.
 
-Every kernel-backed function is run twice on the same inputs: once by objects built and
+Every RowSet-backed function is run twice on the same inputs: once by objects built and
 run with the kernels (``shields.jit.ENABLED`` True) and once by objects built *and run*
-with the numpy twins (``ENABLED`` False for the whole of their life: a ``CBFQP`` builds
-its :class:`shields.problem.Problem` lazily, at the first ``project``, and that problem
-reads the switch then). A spy on the module's functions checks that the kernel side did
-call the kernels and that the twin side called none, so no test compares numpy with
-itself.
+with RowSet's numpy paths (``ENABLED`` False for the whole of their life). A spy on the
+module's functions checks that the kernel side did call the row kernels and that the
+numpy side called none of them. (The other kernels have no twin any more: they run on
+both sides, and ``tests/test_kernels.py`` checks them against the readable definitions.)
 """
 
 from __future__ import annotations
 
 import collections
 import contextlib
-import math
 import sys
 
 import gymnasium as gym
@@ -40,13 +38,9 @@ from shields.barriers import (  # noqa: E402
     PairDistance,
 )
 from shields.dynamics import (  # noqa: E402
-    SMALL_TEAM,
-    SingleIntegrator,
     Unicycle,
-    robotarium_unicycle,
 )
 from shields.fast import DENSE_MAX, RowSet  # noqa: E402
-from shields.shield import CBFQP, GoalSpec, SafetyTerm  # noqa: E402
 
 DT = 0.033
 ARENA = (-1.0, 1.0, -1.0, 1.0)
@@ -111,12 +105,15 @@ def calls(monkeypatch):
     return counts
 
 
+ROW_KERNELS = ("rows_eval", "rows_fill", "rows_fill_metric", "rows_values_metric")
+
+
 def twin_calls(counts, f, *args, **kwargs):
-    """``f(*args, **kwargs)`` with the twins on; assert it called no kernel."""
-    before = sum(counts.values())
+    """``f(*args, **kwargs)`` with RowSet's numpy paths on; assert it called no row kernel."""
+    before = sum(counts[k] for k in ROW_KERNELS)
     with twins():
         out = f(*args, **kwargs)
-    assert sum(counts.values()) == before, "the numpy side called a kernel"
+    assert sum(counts[k] for k in ROW_KERNELS) == before, "the numpy side called a row kernel"
     return out
 
 
@@ -128,213 +125,11 @@ def kernel_calls(counts, name, f, *args, **kwargs):
     return out
 
 
-def make_dyn(kind, **kw):
-    """``si``, ``uni``; ``uni_dt``: limits over the whole step of DT; ``rob``: the
-    Robotarium's (wheels, body collision, arena margin)."""
-    if kind == "rob":
-        return robotarium_unicycle(DT, **kw)
-    if kind == "uni_dt":
-        return Unicycle(dt=DT, **kw)
-    return SingleIntegrator(**kw) if kind == "si" else Unicycle(**kw)
-
-
 def random_state(rng, dyn, n, spread=0.9):
     P = rng.uniform(-spread, spread, size=(n, 2))
     if isinstance(dyn, Unicycle):
         return dyn.state_from_point(P, rng.uniform(-np.pi, np.pi, n))
     return P
-
-
-def wrap(a):
-    return np.mod(a + np.pi, 2 * np.pi) - np.pi
-
-
-# -- 1. input limits ------------------------------------------------------------------
-DYNAMICS = [("si", {}), ("uni", {}), ("uni", {"max_angular_speed": 2.0}), ("uni_dt", {}),
-            ("rob", {})]
-
-
-def limit_inputs(rng, dyn, x):
-    """Inputs (N, 2): some inside the limits, some outside, and (unicycle) some that
-    only break the ``|omega|`` limit (perpendicular to the heading)."""
-    n = x.shape[0]
-    out = []
-    for scale in (0.02, 0.08, 0.15, 0.3, 1.0):
-        out.append(rng.normal(scale=scale, size=(n, 2)))
-    ang = rng.uniform(-np.pi, np.pi, n)
-    out.append(0.9 * dyn.max_speed * np.column_stack([np.cos(ang), np.sin(ang)]))
-    if isinstance(dyn, Unicycle):
-        th = x[:, 2]
-        perp = np.column_stack([-np.sin(th), np.cos(th)])
-        lw = dyn.projection_distance * dyn.max_angular_speed
-        a = dyn.max_speed * math.cos(math.pi / 8)  # octagon inradius
-        if lw < a:  # a speed between the two limits breaks only |omega|
-            out.append(perp * (0.5 * (lw + a)))
-    return out
-
-
-@pytest.mark.parametrize("kind, kw", DYNAMICS)
-@pytest.mark.parametrize("n", [1, 3, 10])
-def test_saturate_matches_numpy(kind, kw, n, calls):
-    da, db = pair(lambda: make_dyn(kind, **kw))
-    assert da.jit and not db.jit
-    rng = np.random.default_rng(10 * n + len(kw) + (kind == "uni"))
-    seen = set()
-    omega_only = 0
-    for _ in range(20):
-        x = random_state(rng, da, n)
-        for u in limit_inputs(rng, da, x):
-            u0 = u.copy()
-            ua = kernel_calls(calls, "clip_saturate", da.saturate, x, u)
-            ub = twin_calls(calls, db.saturate, x, u)
-            np.testing.assert_allclose(ua, ub, rtol=1e-13, atol=1e-16)
-            np.testing.assert_array_equal(u, u0)  # the input is not modified
-            g = db.gauge(x, u)
-            inside = bool(np.all(g <= 1.0))
-            seen.add(inside)
-            # the contract: u itself when every robot is inside, a new array otherwise
-            assert (ua is u) == inside and (ub is u) == inside
-            assert np.all(db.gauge(x, ua) <= 1.0 + 1e-12)
-            np.testing.assert_array_equal(ua[g <= 1.0], u[g <= 1.0])  # inside: untouched
-            if isinstance(da, Unicycle):
-                octo = SingleIntegrator.gauge(da, x, u)
-                omega_only += int(np.sum((octo <= 1.0) & (g > 1.0)))
-    assert seen == {True, False}
-    if kw:  # max_angular_speed = 2: the |omega| limit (0.1 m/s) is inside the octagon
-        assert omega_only > 0
-
-
-@pytest.mark.parametrize("kind, kw", DYNAMICS)
-@pytest.mark.parametrize("n", [1, 3, 10])
-def test_clip_saturate_matches_numpy(kind, kw, n, calls):
-    da, db = pair(lambda: make_dyn(kind, **kw))
-    rng = np.random.default_rng(100 + 10 * n + len(kw) + (kind == "uni"))
-    scale = da.max_speed
-    for _ in range(30):
-        x = random_state(rng, da, n)
-        for s in (0.3, 1.0, 3.0):
-            a = rng.normal(scale=s, size=2 * n)
-            a0 = a.copy()
-            ua = kernel_calls(calls, "clip_saturate", da.clip_saturate, x, a, scale)
-            ub = twin_calls(calls, db.clip_saturate, x, a, scale)
-            assert ua.shape == ub.shape == (n, 2)
-            np.testing.assert_allclose(ua, ub, rtol=1e-13, atol=1e-16)
-            np.testing.assert_array_equal(a, a0)
-            # = saturate(x, clip(a, -1, 1) * scale), a new array
-            want = db.saturate(x, np.clip(a, -1.0, 1.0).reshape(n, 2) * scale)
-            np.testing.assert_allclose(ua, want, rtol=1e-13, atol=1e-16)
-            assert not np.shares_memory(ua, a)
-    # non-finite entries: None on both sides, wherever they are
-    x = random_state(rng, da, n)
-    for bad in (np.nan, np.inf, -np.inf):
-        for j in range(2 * n):
-            a = rng.uniform(-0.5, 0.5, 2 * n)
-            a[j] = bad
-            assert kernel_calls(calls, "clip_saturate", da.clip_saturate, x, a, scale) is None
-            assert twin_calls(calls, db.clip_saturate, x, a, scale) is None
-
-
-@pytest.mark.parametrize("kind, kw", DYNAMICS[:2])
-@pytest.mark.parametrize("n", [1, 3, 10])
-def test_saturate_non_finite_input_matches_numpy(kind, kw, n, calls):
-    """A non-finite entry (the others inside the limits): the kernel reports it and
-    ``Dynamics.saturate`` falls back to ``_saturate_vec`` ("as the numpy path")."""
-    da, db = pair(lambda: make_dyn(kind, **kw))
-    rng = np.random.default_rng(7 + n)
-    x = random_state(rng, da, n)
-    for bad in (np.nan, np.inf):
-        for i in range(n):
-            u = rng.normal(scale=0.02, size=(n, 2))
-            u[i, 0] = bad
-            with np.errstate(invalid="ignore"):
-                ua = kernel_calls(calls, "clip_saturate", da.saturate, x, u)
-                ub = twin_calls(calls, db.saturate, x, u)
-            np.testing.assert_array_equal(ua, ub, err_msg=f"{bad} at robot {i} of {n}")
-
-
-# -- 2. the unicycle's exact step -----------------------------------------------------
-PI = math.pi
-
-
-def special_rows():
-    """(state row, input row) pairs: zero speed, heading exactly opposite to ``u``
-    (``psi = +-pi``), within 1e-12 of it and just beyond, headings that wrap at +-pi."""
-    rows = [
-        ((0.1, 0.2, 0.7), (0.0, 0.0)),
-        ((0.0, 0.0, PI), (0.0, 0.0)),
-        ((0.0, 0.0, 0.0), (-0.1, 0.0)),
-        ((0.0, 0.0, PI), (0.1, 0.0)),
-        ((0.0, 0.0, -PI), (0.1, 0.0)),
-        ((0.3, -0.2, PI / 2), (0.0, -0.15)),
-        ((0.3, -0.2, -PI / 2), (0.0, 0.15)),
-        ((0.0, 0.0, 1e-13), (-0.1, 0.0)),  # |psi| within 1e-12 of pi: stays
-        ((0.0, 0.0, 1e-10), (-0.1, 0.0)),  # just beyond: turns (slowly)
-        ((0.0, 0.0, PI), (0.1, 1e-14)),
-        ((0.0, 0.0, PI - 1e-3), (0.2 * math.cos(-PI + 0.5), 0.2 * math.sin(-PI + 0.5))),
-        ((0.0, 0.0, -PI + 1e-3), (0.2 * math.cos(PI - 0.5), 0.2 * math.sin(PI - 0.5))),
-        ((0.5, 0.5, PI), (0.2 * math.cos(PI - 0.3), 0.2 * math.sin(PI - 0.3))),
-        ((0.5, 0.5, -PI), (0.2 * math.cos(-PI + 0.3), 0.2 * math.sin(-PI + 0.3))),
-        ((0.0, 0.0, PI - 1e-15), (0.0, -0.2)),
-    ]
-    return [(np.array(x, dtype=float), np.array(u, dtype=float)) for x, u in rows]
-
-
-def assert_same_states(xa, xb, atol=1e-12):
-    np.testing.assert_allclose(xa[:, :2], xb[:, :2], rtol=0, atol=atol)
-    np.testing.assert_allclose(wrap(xa[:, 2] - xb[:, 2]), 0.0, rtol=0, atol=atol)
-
-
-@pytest.mark.parametrize("n", [1, 3, 10])
-@pytest.mark.parametrize("dt", [0.001, DT, 0.5])
-def test_unicycle_step_and_advance_match_numpy(n, dt, calls):
-    da, db = pair(Unicycle)
-    rng = np.random.default_rng(n + int(1000 * dt))
-    specials = special_rows()
-    batches = []
-    if n == 1:
-        batches += [(x[None], u[None]) for x, u in specials]
-    for _ in range(25):
-        x = random_state(rng, da, n)
-        u = rng.normal(scale=0.15, size=(n, 2))
-        for i in range(n):  # special rows at random places
-            if rng.random() < 0.5:
-                xs, us = specials[rng.integers(len(specials))]
-                x[i], u[i] = xs, us
-        batches.append((x, u))
-    wrapped = 0
-    for x, u in batches:
-        xa = kernel_calls(calls, "unicycle_advance", da.step, x, u, dt)
-        xb = twin_calls(calls, db.step, x, u, dt)
-        assert_same_states(xa, xb)
-        assert_same_states(xa, db._step_small(x, u, dt))
-        assert_same_states(xa, db._step_vec(x, u, dt))
-        xa1, Pa1 = kernel_calls(calls, "unicycle_advance", da.advance, x, u, dt)
-        xb1, Pb1 = twin_calls(calls, db.advance, x, u, dt)
-        np.testing.assert_array_equal(xa1, xa)
-        assert_same_states(xa1, xb1)
-        np.testing.assert_allclose(Pa1, Pb1, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(Pa1, db.point(x) + u * dt, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(Pa1, db.point(xa1), rtol=0, atol=1e-12)
-        assert np.all(np.abs(xa[:, 2]) <= PI)
-        still = np.all(u == 0, axis=1)  # zero speed: the heading is kept (wrapped)
-        np.testing.assert_allclose(wrap(xa[still, 2] - x[still, 2]), 0.0, atol=1e-15)
-        np.testing.assert_allclose(xa[still, :2], x[still, :2], rtol=0, atol=1e-15)
-        wrapped += int(np.sum(np.abs(xa[:, 2] - x[:, 2]) > PI))
-    assert wrapped > 0  # some headings crossed +-pi
-
-
-def test_unicycle_backwards_equilibrium_matches_numpy():
-    """``psi = +-pi`` exactly: the heading stays (both paths), also over many steps."""
-    da, db = pair(Unicycle)
-    assert da.jit and not db.jit
-    for x, u in special_rows()[2:8]:
-        xa, xb = x[None], x[None]
-        for _ in range(50):
-            xa = da.step(xa, u[None], DT)
-            with twins():
-                xb = db.step(xb, u[None], DT)
-        assert_same_states(xa, xb)
-        np.testing.assert_allclose(wrap(xa[0, 2] - x[2]), 0.0, atol=1e-12)
 
 
 # -- 3. barrier rows ------------------------------------------------------------------
@@ -484,191 +279,6 @@ def test_rowset_values_metric_matches_numpy(n, calls):
         assert (True, True) in kinds
 
 
-# -- 4. Problem.fill ------------------------------------------------------------------
-def shield_terms(rng, dyn, x, n, generic=False, inside=False):
-    """Random ZCBF terms, each safe at ``x`` (a row with ``h < 0`` is negated; pair
-    distances below the closest pair's), plus, with ``inside``, an obstacle around
-    robot 0 (``h < 0`` and a rate the speed limit cannot meet: infeasible)."""
-    P = dyn.point(x)
-    terms = []
-    for b in random_bars(rng, n, generic, P):
-        if isinstance(b, PairDistance):
-            d = np.linalg.norm(P[b.pairs[:, 0]] - P[b.pairs[:, 1]], axis=1).min()
-            b = PairDistance(b.pairs, rng.uniform(0.3, 0.95) * d)
-        elif b.k == 1 and b.value(P)[0] < 0:
-            b = b.negated()
-        terms.append(SafetyTerm(b, rng.uniform(0.5, 10)))
-    if inside:
-        terms.append(SafetyTerm(Disc(0, P[0] + rng.normal(scale=0.02, size=2), 0.5).negated(),
-                                rng.uniform(1, 5)))
-    return terms
-
-
-@pytest.mark.parametrize("kind", ["si", "uni", "rob"])
-@pytest.mark.parametrize("n", [1, 3, 10])
-@pytest.mark.parametrize("arena", [None, ARENA])
-@pytest.mark.parametrize("alpha_kind", ["linear", "cubic"])
-def test_problem_fill_matches_numpy(kind, n, arena, alpha_kind, calls):
-    rng = np.random.default_rng(500 + n + 7 * (kind == "uni") + 13 * (arena is None)
-                                + 17 * (alpha_kind == "cubic"))
-    da, db = pair(lambda: make_dyn(kind, max_speed=0.2))
-    for case in ("rows", "none", "generic", "goal"):
-        x0 = random_state(rng, da, n)
-        terms = [] if case == "none" else shield_terms(rng, da, x0, n, case == "generic")
-        goal = None
-        if case == "goal":
-            goal = GoalSpec(metric_bars(rng, n), 0.1, 0.5,
-                            "composite" if rng.random() < 0.5 else "individual")
-        qa = CBFQP(da, DT, alpha=rng.uniform(0.5, 2.0), alpha_kind=alpha_kind, arena=arena)
-        qb = twin_calls(calls, CBFQP, db, DT, alpha=qa.alpha, alpha_kind=alpha_kind,
-                        arena=arena)
-        pa = qa._problem(x0, terms, goal)
-        pb = twin_calls(calls, qb._problem, x0, terms, goal)
-        assert pa.jit and not pb.jit and pb._jfill is None
-        fused = alpha_kind == "linear" and case in ("rows", "none")
-        assert (pa._jfill is not None) == fused
-        for t in range(5):
-            x = random_state(rng, da, n, spread=1.1 if t % 2 else 0.9)  # some outside
-            P = da.point(x)
-            if fused:
-                lo_a, hi_a = kernel_calls(calls, "shield_fill", pa.fill, x, P)
-            else:
-                lo_a, hi_a = pa.fill(x, P)
-            lo_b, hi_b = twin_calls(calls, pb.fill, x, P)
-            np.testing.assert_allclose(lo_a, lo_b, rtol=1e-13, atol=1e-15)
-            np.testing.assert_allclose(hi_a, hi_b, rtol=1e-13, atol=1e-15)
-            np.testing.assert_allclose(pa.buf[:-1], pb.buf[:-1], rtol=1e-12, atol=1e-13)
-            np.testing.assert_allclose(pa.Gx, pb.Gx, rtol=1e-12, atol=1e-13)
-            np.testing.assert_allclose(pa.hx, pb.hx, rtol=1e-12, atol=1e-13)
-            np.testing.assert_allclose(pa.h0, pb.h0, rtol=1e-12, atol=1e-13)
-            assert pa.h0.shape == (pa.ks,)
-            assert np.all(lo_a <= hi_a)
-            if terms and case != "generic":
-                hs = np.concatenate([tm.barrier.value(P) for tm in terms])
-                np.testing.assert_allclose(pa.h0, hs, rtol=1e-12, atol=1e-13)
-
-
-# -- 5. CBFQP.project and would_violate -----------------------------------------------
-def qp_instances(rng, kind, n, count):
-    """Random shield / Algorithm 2 instances, some infeasible (relaxed / fallback)."""
-    for c in range(count):
-        dyn = make_dyn(kind, max_speed=0.2)
-        x = random_state(rng, dyn, n)
-        inside = c % 4 == 3
-        terms = shield_terms(rng, dyn, x, n, generic=c % 5 == 4, inside=inside)
-        goal = None
-        if c % 3 == 2:
-            goal = GoalSpec(metric_bars(rng, n), rng.uniform(0.05, 0.5), 0.5,
-                            "composite" if rng.random() < 0.5 else "individual")
-        relax = c % 7 != 6
-        u_nom = None if goal is not None and rng.random() < 0.5 else rng.normal(
-            scale=0.15, size=(n, 2))
-        if c % 11 == 10:
-            u_nom = np.full((n, 2), np.nan)  # replaced by braking
-        yield dyn, x, terms, goal, relax, u_nom
-
-
-@pytest.mark.parametrize("kind", ["si", "uni", "rob"])
-@pytest.mark.parametrize("n", [1, 3, 10])
-def test_project_matches_numpy(kind, n, calls):
-    rng = np.random.default_rng(600 + n + 50 * (kind == "uni"))
-    seen = collections.Counter()
-    for dyn, x, terms, goal, relax, u_nom in qp_instances(rng, kind, n, 60):
-        arena = ARENA if rng.random() < 0.7 else None
-        alpha_kind = "cubic" if rng.random() < 0.2 else "linear"
-        with twins():
-            db = make_dyn(kind, max_speed=0.2)
-            qb = CBFQP(db, DT, alpha_kind=alpha_kind, arena=arena, relax=relax)
-        qa = CBFQP(dyn, DT, alpha_kind=alpha_kind, arena=arena, relax=relax)
-        for _ in range(2):  # the second call reuses the compiled problem
-            ra = kernel_calls(calls, "prefilter", qa.project, x, u_nom, terms, goal)
-            rb = twin_calls(calls, qb.project, x, u_nom, terms, goal)
-            path = ra.qp.extra.get("path")
-            seen[ra.rung if ra.rung != "hard" else path] += 1
-            assert ra.rung == rb.rung
-            assert path == rb.qp.extra.get("path")
-            np.testing.assert_allclose(ra.u, rb.u, rtol=0, atol=1e-9)
-            np.testing.assert_array_equal(ra.u_nom, rb.u_nom)
-            assert ra.correction == pytest.approx(rb.correction, rel=1e-9, abs=1e-10)
-            assert (ra.intervened, ra.fallback) == (rb.intervened, rb.fallback)
-            assert ra.qp.hard_infeasible == rb.qp.hard_infeasible
-            np.testing.assert_allclose(ra.qp.slack, rb.qp.slack, rtol=1e-6, atol=1e-9)
-            assert ra.qp.slack_names == rb.qp.slack_names
-            assert ra.message == rb.message
-            assert ra.u.shape == (n, 2) and np.all(np.isfinite(ra.u))
-    # (the Robotarium's body rows make most random 10-robot teams infeasible)
-    want = {"skip", "relaxed"} if (kind, n) == ("rob", 10) else {
-        "skip", "closed_form", "relaxed", "fallback"}
-    assert want <= set(seen), seen
-    if n > 1:
-        assert seen["solver"] > 0, seen
-
-
-def wall_or_row_crossed(terms, P0, P1, arena):
-    """Ground truth: a row safe at ``P0`` negative at ``P1``, or a wall crossed."""
-    rows = any(np.any((t.barrier.value(P0) >= 0) & (t.barrier.value(P1) < 0)) for t in terms)
-    if arena is None:
-        return bool(rows)
-    lo, hi = np.array([arena[0], arena[2]]), np.array([arena[1], arena[3]])
-    walls = np.any((P0 >= lo) & (P1 < lo)) or np.any((P0 <= hi) & (P1 > hi))
-    return bool(rows or walls)
-
-
-@pytest.mark.parametrize("kind", ["si", "uni", "rob"])
-@pytest.mark.parametrize("n", [1, 3, 10])
-def test_would_violate_matches_numpy(kind, n, calls):
-    rng = np.random.default_rng(700 + n + 50 * (kind == "uni"))
-    seen = collections.Counter()
-    for c in range(40):
-        dyn = make_dyn(kind, max_speed=0.2)
-        x = random_state(rng, dyn, n)
-        if c % 2:  # robot 0 at 3 mm from the right wall
-            P = dyn.point(x)
-            P[0, 0] = 0.997
-            x = dyn.state_from_point(P, x[:, 2] if kind == "uni" else None)
-        terms = shield_terms(rng, dyn, x, n, generic=c % 5 == 4, inside=c % 4 == 3)
-        arena = ARENA if c % 3 else None
-        with twins():
-            db = make_dyn(kind, max_speed=0.2)
-            qb = CBFQP(db, DT, arena=arena)
-        qa = CBFQP(dyn, DT, arena=arena)
-        u = rng.normal(scale=0.5, size=(n, 2))
-        us = dyn.saturate(x, u)
-        P0 = dyn.point(x)
-        want = {False: wall_or_row_crossed(terms, P0, P0 + us * DT, arena),
-                True: wall_or_row_crossed(terms, P0, P0 + u * DT, arena)}
-        bad = u.copy()
-        bad[rng.integers(n), rng.integers(2)] = np.nan
-        # fresh (a writeable state: nothing reused)
-        for sat in (False, True):
-            wa = qa.would_violate(x, u, terms, saturated=sat)
-            wb = twin_calls(calls, qb.would_violate, x, u, terms, saturated=sat)
-            assert wa == wb == want[sat]
-            seen[wa] += 1
-            assert qa.would_violate(x, bad, terms, saturated=sat)
-            assert twin_calls(calls, qb.would_violate, x, bad, terms, saturated=sat)
-        # reusing the points and h of a projection at this very (read-only) state
-        xr = x.copy()  # (the context is explicit: the state need not be read-only)
-        ca = qa.project(xr, us, terms).context
-        cb = twin_calls(calls, qb.project, xr, us, terms).context
-        kernel = ca.problem.jrows is not None
-        for sat, uu in ((True, us), (False, u), (True, u)):
-            if kernel:
-                wa = kernel_calls(calls, "crossed", qa.would_violate, xr, uu, terms,
-                                  saturated=sat, context=ca)
-            else:
-                wa = qa.would_violate(xr, uu, terms, saturated=sat, context=ca)
-            wb = twin_calls(calls, qb.would_violate, xr, uu, terms, saturated=sat,
-                            context=cb)
-            assert wa == wb == want[sat and uu is u]
-            seen[("reuse", wa)] += 1
-        with np.errstate(invalid="ignore"):
-            for sat in (False, True):
-                assert qa.would_violate(xr, bad, terms, saturated=sat)
-                assert twin_calls(calls, qb.would_violate, xr, bad, terms, saturated=sat)
-    assert seen[True] and seen[False] and seen[("reuse", True)] and seen[("reuse", False)]
-
-
 # -- 6. the env's world, observation, action mapping and walls ------------------------
 SCENARIOS = cbf_envs.builtin_scenarios()
 
@@ -677,8 +287,7 @@ def env_pair(name):
     ea = LassoEnv(name)
     with twins():
         eb = LassoEnv(name)
-    assert ea._jit and ea.sim._jit and ea.obs_builder.jit
-    assert not (eb._jit or eb.sim._jit or eb.obs_builder.jit or eb.sim.task._world_h.jit)
+    assert ea.sim.task._world_h.jit and not eb.sim.task._world_h.jit
     return ea, eb
 
 
@@ -732,128 +341,6 @@ def goal_points(rng, task, P):
         if lit.positive and region in sc.regions:
             c = np.asarray(sc.regions[region].center, dtype=float)
             P[sc.robot_index(robot)] = c + rng.normal(scale=0.01, size=2)
-
-
-@pytest.mark.parametrize("name", SCENARIOS)
-def test_task_cost_collision_and_update_match_numpy(name, calls):
-    """``Task.cost`` / ``collided`` (:func:`shields.jit.signed_min`) and ``Task.update``
-    (:func:`shields.jit.neg_sum_min`) along the same sequence of points."""
-    ea, eb = env_pair(name)
-    ta, tb = ea.sim.task, eb.sim.task
-    assert ta._jit and not tb._jit
-    rng = np.random.default_rng(850 + SCENARIOS.index(name))
-    n = ea.scenario.n
-    seen = collections.Counter()
-    for t, (_, P) in enumerate(env_states(rng, ea, 200)):
-        if rng.random() < 0.6:
-            goal_points(rng, ta, P)
-        if n > 1 and t % 3 == 0:  # two robots (nearly) on top of each other
-            i, j = rng.choice(n, 2, replace=False)
-            P[j] = P[i] + rng.normal(scale=0.03, size=2)
-        if t % 2:
-            P.flags.writeable = False
-        for i in range(len(ta.objectives)):
-            if len(ta._sigma_sel[i][0]):
-                ca = kernel_calls(calls, "signed_min", ta.cost, P, i)
-            else:
-                ca = ta.cost(P, i)
-            cb = twin_calls(calls, tb.cost, P, i)
-            assert ca == cb
-            seen["cost"] += ca[0] > 0
-        coll = kernel_calls(calls, "signed_min", ta.collided, P)
-        assert coll == twin_calls(calls, tb.collided, P)
-        seen["collision"] += coll
-        va = kernel_calls(calls, "neg_sum_min", ta.update, P)
-        vb = twin_calls(calls, tb.update, P)
-        assert va.progress == pytest.approx(vb.progress, rel=1e-12, abs=1e-12)
-        assert (va.cost, va.switched, va.reached_index, va.cycle_completed,
-                va.prefix_completed, va.violated) == (
-                vb.cost, vb.switched, vb.reached_index, vb.cycle_completed,
-                vb.prefix_completed, vb.violated)
-        assert (ta.index, ta.cycles, ta.prefix_done, ta._armed, ta._since_best,
-                ta.stalled) == (tb.index, tb.cycles, tb.prefix_done, tb._armed,
-                                tb._since_best, tb.stalled)
-        assert ta.phi == pytest.approx(tb.phi, rel=1e-12, abs=1e-12)
-        seen["switch"] += va.switched
-        seen["cycle"] += va.cycle_completed
-    assert seen["cost"] > 0 and seen["switch"] >= min(2, len(ta.objectives) - 1), seen
-    if ea.scenario.collision_barrier() is not None:
-        assert seen["collision"] > 0, seen
-    if all(o.gamma for o in ta.objectives):  # (else the lasso ends in an empty goal)
-        assert seen["cycle"] > 0, seen
-
-
-@pytest.mark.parametrize("name", ["surveillance", "swarm10", "corridor"])
-def test_action_mapping_matches_numpy(name, calls):
-    ea, eb = env_pair(name)
-    rng = np.random.default_rng(900 + SCENARIOS.index(name))
-    n, vmax = ea.scenario.n, ea.scenario.max_speed
-    for t, (x, _) in enumerate(env_states(rng, ea, 30)):
-        ea.sim.x = x
-        eb.sim.x = x
-        a = rng.normal(scale=[0.3, 1.0, 3.0][t % 3], size=2 * n)
-        for act in (a, a.astype(np.float32), a.reshape(n, 2)):
-            va = ea.velocity_from_action(act)
-            vb = twin_calls(calls, eb.velocity_from_action, act)
-            np.testing.assert_allclose(va, vb, rtol=1e-13, atol=1e-16)
-            assert va.shape == (n, 2)
-        a[rng.integers(2 * n)] = [np.nan, np.inf, -np.inf][t % 3]
-        va = ea.velocity_from_action(a)
-        vb = twin_calls(calls, eb.velocity_from_action, a)
-        np.testing.assert_array_equal(va, vb)  # (non-finite: a * max_speed, kept)
-        np.testing.assert_array_equal(va, a.reshape(n, 2) * vmax)
-        u = rng.normal(scale=0.15, size=(n, 2))
-        u[0] = (vmax, -vmax)  # exactly the limits
-        if n > 1:
-            u[1] = (2 * vmax, -3 * vmax)  # beyond them: clipped
-        aa = kernel_calls(calls, "to_action", ea.action_from_velocity, u)
-        ab = twin_calls(calls, eb.action_from_velocity, u)
-        assert aa.dtype == ab.dtype == np.float32 and aa.shape == (2 * n,)
-        np.testing.assert_array_equal(aa, ab)
-        assert aa[0] == 1.0 and aa[1] == -1.0
-        np.testing.assert_array_equal(ea.action_from_velocity(u.reshape(-1)), ab)
-        # the round trip action -> velocity -> action
-        va = ea.velocity_from_action(aa)
-        np.testing.assert_allclose(ea.action_from_velocity(va),
-                                   twin_calls(calls, eb.action_from_velocity, va), atol=0)
-
-
-@pytest.mark.parametrize("name", ["surveillance", "swarm10", "swarm20"])
-def test_outside_matches_numpy(name, calls):
-    ea, eb = env_pair(name)
-    rng = np.random.default_rng(950 + SCENARIOS.index(name))
-    n = ea.scenario.n
-    xmin, xmax, ymin, ymax = ea.scenario.arena
-    edge = [(xmin, 0.0), (xmax, 0.0), (0.0, ymin), (0.0, ymax), (xmin, ymax),
-            (np.nextafter(xmin, -9), 0.0), (np.nextafter(xmax, 9), 0.0),
-            (0.0, np.nextafter(ymin, -9)), (0.0, np.nextafter(ymax, 9))]
-    seen = set()
-    for t in range(60):
-        P = np.column_stack([rng.uniform(xmin, xmax, n), rng.uniform(ymin, ymax, n)])
-        if t % 2:
-            P[rng.integers(n)] = edge[t % len(edge)]
-        if t % 5 == 4:
-            P[rng.integers(n)] = rng.uniform(-3, 3, 2)
-        oa = kernel_calls(calls, "outside", ea.sim._outside, P)
-        ob = twin_calls(calls, eb.sim._outside, P)
-        want = not bool(np.all((P[:, 0] >= xmin) & (P[:, 0] <= xmax)
-                               & (P[:, 1] >= ymin) & (P[:, 1] <= ymax)))
-        assert bool(oa) == bool(ob) == want
-        seen.add(want)
-    assert seen == {True, False}
-
-
-@pytest.mark.parametrize("name", ["surveillance", "swarm10"])
-def test_outside_non_finite_point_matches_numpy(name, calls):
-    """A NaN labelled point: the kernel and the numpy twin of the same team size."""
-    ea, eb = env_pair(name)
-    n = ea.scenario.n
-    for i in range(n):
-        P = np.zeros((n, 2))
-        P[i, i % 2] = np.nan
-        oa = kernel_calls(calls, "outside", ea.sim._outside, P)
-        ob = twin_calls(calls, eb.sim._outside, P)
-        assert bool(oa) == bool(ob), f"NaN at robot {i} of {n} (SMALL_TEAM={SMALL_TEAM})"
 
 
 @pytest.mark.parametrize("name", ["corridor", "swarm10"])
@@ -919,7 +406,7 @@ def rollout(make, steps, seed, policy):
         if term or trunc:
             break
     jit_on = J.ENABLED
-    assert all(p.jit == jit_on for p in base.sim.qp._cache.values())
+    assert all(p.srows.jit == jit_on for p in base.sim.qp._cache.values())
     env.close()
     return out
 
