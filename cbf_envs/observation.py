@@ -89,8 +89,8 @@ class ObservationBuilder:
 
     def _compile(self) -> None:
         """Index plans for :meth:`encode`: a template per objective (static entries),
-        the affine entries (positions, region offsets ``c - p``) as one matrix product
-        of the flat points, and the slots of the metrics and headings.
+        the affine entries (positions, region offsets ``c - p``: ``val * P.flat[col] +
+        const`` at ``idx``), and the slots of the metrics and headings.
         """
         n, R, s = self.n, len(self.regions), self.s
         lay = self._layout
@@ -122,10 +122,8 @@ class ObservationBuilder:
                         v2.append(-1.0)
                         k2.append(float(self.task.scenario.regions[reg].center[c]))
                         i2.append(tg0 + 6 * i + slot + 1 + c)
-            A = np.zeros((len(i2), 2 * n))
-            A[np.arange(len(i2)), c2] = v2
             self._plans.append((np.array(c2, dtype=np.intp), np.array(v2), np.array(k2),
-                                np.array(i2, dtype=np.intp), A))
+                                np.array(i2, dtype=np.intp)))
         met = [reg0 + 3 * k + 2 for k in range(n * R)]  # robot.region metrics
         met += list(range(lay["named"].start, lay["named"].stop))
         self._met_idx = np.array(met, dtype=np.intp)
@@ -210,7 +208,7 @@ class ObservationBuilder:
         clipped to :meth:`bounds` (a new float32 array; written block by block).
         """
         t = self.task
-        col, val, const, idx, _ = self._plans[t.index]
+        col, val, const, idx = self._plans[t.index]
         P = np.ascontiguousarray(P, dtype=float)
         x = np.ascontiguousarray(x, dtype=float)
         if P.shape != (self.n, 2) or x.shape != (self.n, 3 if self.unicycle else 2):
