@@ -90,6 +90,7 @@ class Problem:
         self._arena_setup()
         self.jrows = self._jit_rows()
         self.tables = self._fill_tables()
+        self._fill_args = tuple(self.tables[:-1])  # (flat: the kernel's call boundary)
 
     def _safety_setup(self, safety) -> None:
         """The ZCBF rows: one RowSet, slack weights, discrete-time margins."""
@@ -315,7 +316,7 @@ class Problem:
         if not (self.uni or self.const_limits):  # a model's state-dependent limits
             self._set_limits(*self.qp.dynamics.limit_rows(x))
         h0, lo, hi = np.empty(self.ks), np.empty(self.m), np.empty(self.m)
-        jit.shield_fill(P, x, *t[:-1], h0, lo, hi, t.cubic)
+        jit.shield_fill(P, x, *self._fill_args, h0, lo, hi, t.cubic)
         self.h0 = h0
         if self.ks and self.jrows is None:  # every ZCBF row by its RowSet
             k0 = self.kg + self.kl
