@@ -15,7 +15,7 @@ distance (:meth:`shields.dynamics.Unicycle.native_inputs`), as the rps plant of
 This module imports only numpy and the project's ``cbf_envs`` / ``shields`` /
 ``agents.lasso_qp`` / ``agents.greedy`` modules that need no gymnasium, so
 ``cbf-envs export --robotarium`` can vendor it into a bundle that runs with rps alone
-(with ``CBF_ENVS_JIT=0``: no numba; QPs by :class:`CvxoptSolver`: no DAQP).
+(the kernels as Python: no numba; QPs by :class:`CvxoptSolver`: no DAQP).
 """
 
 from __future__ import annotations

@@ -22,7 +22,7 @@ mask of the envs that have it); ``render()`` (``render_mode="rgb_array"``) draws
 The compiled step needs the default reward, every proposition on the compact row form
 (discs, ellipses, the collision rows; connectivity's metric is computed in the
 kernel) and the kernels of :mod:`shields.jit` enabled. Anything else -- another reward,
-other shapes, ``CBF_ENVS_JIT=0``, ``RandomLasso-v0`` and ``TrapLasso-v0`` whose maps
+other shapes, ``NUMBA_DISABLE_JIT=1``, ``RandomLasso-v0`` and ``TrapLasso-v0`` whose maps
 differ per env -- runs the same class over a loop of single envs (``mode == "loop"``,
 a :class:`gymnasium.vector.SyncVectorEnv` inside), with the same API.
 
