@@ -421,9 +421,16 @@ print(json.dumps({"compiled": J.ENABLED, "pos": pos, "corr": corr}))
 """
 
 
+def _environ(**env):
+    """This process's environment without ``NUMBA_DISABLE_JIT`` (the suite may run under
+    it), plus ``env``."""
+    base = {k: v for k, v in os.environ.items() if k != "NUMBA_DISABLE_JIT"}
+    return dict(base, **env)
+
+
 def _episode(steps, **env):
     out = subprocess.run([sys.executable, "-c", _EPISODE, str(steps)],
-                         env=dict(os.environ, **env), capture_output=True, text=True,
+                         env=_environ(**env), capture_output=True, text=True,
                          timeout=600, cwd=os.path.dirname(os.path.dirname(__file__)))
     assert out.returncode == 0, out.stderr
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -446,7 +453,7 @@ def test_cbf_envs_jit_only_warns():
     code = ("import warnings; warnings.simplefilter('always'); "
             "import shields.jit as J; print(J.ENABLED)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         env=dict(os.environ, CBF_ENVS_JIT="0"), timeout=300)
+                         env=_environ(CBF_ENVS_JIT="0"), timeout=300)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "True"
     assert "CBF_ENVS_JIT=0 is ignored" in out.stderr and "NUMBA_DISABLE_JIT=1" in out.stderr
