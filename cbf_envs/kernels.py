@@ -5,7 +5,8 @@
 * :func:`outside` -- the arena wall check of ``Simulation.step``;
 * :func:`signed_min` and :func:`neg_sum_min` -- the task's cost, collision and goal
   checks (:class:`cbf_envs.task.Task`);
-* :func:`encode` -- the joint observation (``ObservationBuilder.encode``).
+* :func:`encode` -- the joint observation (``ObservationBuilder.encode``; its inputs an
+  :class:`ObsPlan` bundle, read by :func:`encode_plan`).
 
 Each is the one implementation of its step (no numpy twin at the call site; run them
 as Python with ``NUMBA_DISABLE_JIT=1``, see :mod:`shields.jit`); ``tests/test_kernels.py``
@@ -15,12 +16,14 @@ checks them against plain statements of what they compute.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
 from shields.jit import kernel
 
-__all__ = ["signed_min", "neg_sum_min", "to_action", "outside", "encode"]
+__all__ = ["signed_min", "neg_sum_min", "to_action", "outside", "encode", "encode_plan",
+           "ObsPlan"]
 
 
 @kernel
@@ -79,30 +82,60 @@ def outside(P, arena):  # pragma: no cover - compiled
     return False
 
 
+class ObsPlan(NamedTuple):
+    """What :func:`encode_plan` needs of one objective's observation
+    (``ObservationBuilder._compile``): the template (float32, static entries), the affine
+    entries ``aff_val * P.flat[aff_col] + aff_c`` at ``aff_idx``, the slots of the
+    metrics (``met_idx``) and, for a model with a heading (``uni``), of its cos, sin
+    (``cs_idx``), and the bounds ``lo``/``hi``.
+    """
+
+    tmpl: np.ndarray
+    aff_col: np.ndarray
+    aff_val: np.ndarray
+    aff_c: np.ndarray
+    aff_idx: np.ndarray
+    met_idx: np.ndarray
+    uni: bool
+    cs_idx: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+
+
 @kernel
-def encode(tmpl, aff_col, aff_val, aff_c, aff_idx, P, met_idx, met, x, uni, cs_idx,
-           prog, lo, hi, out):  # pragma: no cover - compiled
-    """:meth:`cbf_envs.observation.ObservationBuilder.encode` into ``out`` (float32): the
-    objective's template; entries ``aff_val * P.flat[aff_col] + aff_c`` at ``aff_idx``;
-    the metrics at ``met_idx``; for a unicycle the heading's cos, sin at ``cs_idx``; the
-    three progress entries last; clipped to ``[lo, hi]``.
+def encode_plan(p, P, met, x, prog, out):  # pragma: no cover - compiled
+    """:meth:`cbf_envs.observation.ObservationBuilder.encode` into ``out`` (float32) by the
+    :class:`ObsPlan` ``p``: the template; the affine entries; the metrics ``met``; the
+    headings' cos, sin; the three progress entries ``prog`` last; clipped to
+    ``[lo, hi]``.
     """
     k = out.shape[0]
     for j in range(k):
-        out[j] = tmpl[j]
-    for r in range(aff_idx.shape[0]):
-        c = aff_col[r]
-        out[aff_idx[r]] = aff_val[r] * P[c // 2, c % 2] + aff_c[r]
-    for r in range(met_idx.shape[0]):
-        out[met_idx[r]] = met[r]
-    if uni:
+        out[j] = p.tmpl[j]
+    for r in range(p.aff_idx.shape[0]):
+        c = p.aff_col[r]
+        out[p.aff_idx[r]] = p.aff_val[r] * P[c // 2, c % 2] + p.aff_c[r]
+    for r in range(p.met_idx.shape[0]):
+        out[p.met_idx[r]] = met[r]
+    if p.uni:
         for i in range(x.shape[0]):
-            out[cs_idx[2 * i]] = math.cos(x[i, 2])
-            out[cs_idx[2 * i + 1]] = math.sin(x[i, 2])
+            out[p.cs_idx[2 * i]] = math.cos(x[i, 2])
+            out[p.cs_idx[2 * i + 1]] = math.sin(x[i, 2])
     for j in range(3):
         out[k - 3 + j] = prog[j]
+    lo, hi = p.lo, p.hi
     for j in range(k):
         if out[j] > hi[j]:
             out[j] = hi[j]
         if out[j] < lo[j]:
             out[j] = lo[j]
+
+
+@kernel
+def encode(tmpl, aff_col, aff_val, aff_c, aff_idx, met_idx, uni, cs_idx, lo, hi, P, met, x,
+           prog, out):  # pragma: no cover - compiled
+    """:func:`encode_plan` with its :class:`ObsPlan` passed as fields (the call boundary:
+    ``encode(*plan, P, met, x, prog, out)``).
+    """
+    encode_plan(ObsPlan(tmpl, aff_col, aff_val, aff_c, aff_idx, met_idx, uni, cs_idx, lo, hi),
+                P, met, x, prog, out)

@@ -139,6 +139,10 @@ class ObservationBuilder:
                 o[lay["targets"].start + 6 * r] = float(cur[r] is not None)
                 o[lay["targets"].start + 6 * r + 3] = float(nxt[r] is not None)
             self._templates.append(o)
+        # the kernel's inputs per objective (cbf_envs.kernels.ObsPlan)
+        self._obs_plans = [kernels.ObsPlan(tm, *pl, self._met_idx, bool(self.unicycle),
+                                           self._cs_idx, self._lo, self._hi)
+                           for tm, pl in zip(self._templates, self._plans, strict=True)]
 
     def _objective_flags(self, i: int) -> np.ndarray:
         o = self.task.objectives[i]
@@ -208,7 +212,6 @@ class ObservationBuilder:
         clipped to :meth:`bounds` (a new float32 array; written block by block).
         """
         t = self.task
-        col, val, const, idx = self._plans[t.index]
         P = np.ascontiguousarray(P, dtype=float)
         x = np.ascontiguousarray(x, dtype=float)
         if P.shape != (self.n, 2) or x.shape != (self.n, 3 if self.unicycle else 2):
@@ -218,9 +221,7 @@ class ObservationBuilder:
         prog = (1.0 if t.prefix_done else 0.0,
                 1.0 + t.lasso_potential(P) / D if D > 0 else 1.0, t.phi)
         o = np.empty(self.size, dtype=np.float32)
-        kernels.encode(self._templates[t.index], col, val, const, idx, P, self._met_idx,
-                       t.world(P)[0], x, self.unicycle, self._cs_idx, prog, self._lo,
-                       self._hi, o)
+        kernels.encode(*self._obs_plans[t.index], P, t.world(P)[0], x, prog, o)
         return o
 
     def encode_agent(

@@ -8,8 +8,8 @@ costs forty calls. The kernels here do one such stage in one call of compiled co
   :class:`shields.fast.RowSet` (its compact form: each gradient entry is a combination
   of at most four coordinates), writing the gradients into the QP's matrix in place;
 * :func:`shield_fill` -- the rows and bounds of :meth:`shields.problem.Problem.fill`
-  (its inputs: a :class:`FillTables` bundle), :func:`body_fill`, :func:`zcbf_rhs`,
-  :func:`goal_reach`;
+  (its inputs: a :class:`FillTables` bundle), :func:`body_fill` (a :class:`BodyRows`
+  bundle), :func:`zcbf_rhs`, :func:`goal_reach`;
 * :func:`prefilter` / :func:`residual` -- :meth:`shields.problem.Problem.solve`'s first
   tries: ``u_ref`` itself, the projection onto the one violated row or onto the box,
   each checked against the stacked rows;
@@ -22,6 +22,15 @@ costs forty calls. The kernels here do one such stage in one call of compiled co
 
 :func:`kernel` is the decorator, for kernels of the layers above (an environment's
 observation, say).
+
+**Named bundles.** A kernel with many constant inputs reads them from a ``NamedTuple``
+of arrays (:class:`FillTables`, :class:`BodyRows`; ``cbf_envs.kernels.ObsPlan``): the
+bundle kernel (:func:`fill_shield`, :func:`fill_body`) is the implementation, and a thin
+compiled wrapper (:func:`shield_fill`, :func:`body_fill`) takes the bundle's fields
+flat, in its field order, so that Python calls it as ``f(..., *bundle, ...)``: numba
+types a tuple argument at every call (1.7 us for a bundle of 13 fields against 1.0 us
+for the same fields flat, measured), and the batched kernels call the wrappers with
+their own per-env slices.
 
 **One implementation.** There are no numpy twins: each kernel is the only code of its
 stage, and the tests check it against the readable statements of the maths
@@ -55,7 +64,7 @@ __all__ = ["ENABLED", "kernel", "rows_eval", "rows_fill", "rows_fill_metric",
            "rows_values_metric", "shield_fill", "residual", "prefilter", "crossed",
            "all_finite", "clip_saturate", "gauges", "unicycle_advance", "nid_points",
            "head_write", "head_gauge", "body_fill", "head_fill", "goal_reach", "zcbf_rhs",
-           "FillTables", "fill_shield"]
+           "FillTables", "fill_shield", "BodyRows", "fill_body"]
 
 
 def _numba_njit():
@@ -549,20 +558,33 @@ def unicycle_advance(x, u, dt, l, x1, P1):  # pragma: no cover - compiled
         P1[i, 1] = py
 
 
-@kernel
-def body_fill(x, P, I, J, beta, ratio, dist, margin, alpha, G, h, k0,
-              cubic=False):  # pragma: no cover - compiled
-    """The body-collision rows of :meth:`shields.problem.Problem._body_setup`: row
-    ``k0 + k`` of ``G`` gets ``-g_i`` at robot ``I[k]``'s columns and ``g_j`` at
-    ``J[k]``'s, ``g = e_d - ratio (e_d . n) n``, and ``h[k0 + k] =
-    alpha(|d| - dist) - margin``, with ``d = b_i - b_j``, ``b = p - beta e(theta)``
-    (``G``'s other entries of those rows stay zero).
+class BodyRows(NamedTuple):
+    """The body-collision rows' constants (``Problem._body_setup``): row ``k`` keeps the
+    body points ``b = p - beta[k] e(theta)`` of robots ``I[k]`` and ``J[k]`` more than
+    ``dist[k]`` apart, with ``ratio = beta / l`` and the discrete-time ``margin``.
     """
-    for k in range(I.shape[0]):
-        i, j = I[k], J[k]
+
+    I: np.ndarray
+    J: np.ndarray
+    beta: np.ndarray
+    ratio: np.ndarray
+    dist: np.ndarray
+    margin: np.ndarray
+
+
+@kernel
+def fill_body(x, P, rows, alpha, G, h, k0, cubic):  # pragma: no cover - compiled
+    """The body-collision rows (``rows``: :class:`BodyRows`): row ``k0 + k`` of ``G`` gets
+    ``-g_i`` at robot ``I[k]``'s columns and ``g_j`` at ``J[k]``'s,
+    ``g = e_d - ratio (e_d . n) n``, and ``h[k0 + k] = alpha(|d| - dist) - margin``,
+    with ``d = b_i - b_j``, ``b = p - beta e(theta)`` (``G``'s other entries of those
+    rows stay zero).
+    """
+    for k in range(rows.I.shape[0]):
+        i, j = rows.I[k], rows.J[k]
         ci, si = math.cos(x[i, 2]), math.sin(x[i, 2])
         cj, sj = math.cos(x[j, 2]), math.sin(x[j, 2])
-        b = beta[k]
+        b = rows.beta[k]
         dx = (P[i, 0] - b * ci) - (P[j, 0] - b * cj)
         dy = (P[i, 1] - b * si) - (P[j, 1] - b * sj)
         nd = math.hypot(dx, dy)
@@ -570,14 +592,21 @@ def body_fill(x, P, I, J, beta, ratio, dist, margin, alpha, G, h, k0,
             ex, ey = dx / nd, dy / nd
         else:
             ex, ey = 0.0, 0.0
-        ti = ratio[k] * (-ex * si + ey * ci)  # ratio (e_d . n_i)
-        tj = ratio[k] * (-ex * sj + ey * cj)
+        ti = rows.ratio[k] * (-ex * si + ey * ci)  # ratio (e_d . n_i)
+        tj = rows.ratio[k] * (-ex * sj + ey * cj)
         r = k0 + k
         G[r, 2 * i] = -(ex + ti * si)
         G[r, 2 * i + 1] = -(ey - ti * ci)
         G[r, 2 * j] = ex + tj * sj
         G[r, 2 * j + 1] = ey - tj * cj
-        h[r] = _class_k(nd - dist[k], alpha, cubic) - margin[k]
+        h[r] = _class_k(nd - rows.dist[k], alpha, cubic) - rows.margin[k]
+
+
+@kernel
+def body_fill(x, P, I, J, beta, ratio, dist, margin, alpha, G, h, k0,
+              cubic=False):  # pragma: no cover - compiled
+    """:func:`fill_body` with its :class:`BodyRows` passed as fields (the call boundary)."""
+    fill_body(x, P, BodyRows(I, J, beta, ratio, dist, margin), alpha, G, h, k0, cubic)
 
 
 @kernel

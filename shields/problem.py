@@ -327,8 +327,7 @@ class Problem:
         if self.grows is not None:
             self._goal(t.Pz, x)
         if self.kb:  # the body-collision rows
-            jit.body_fill(x, P, self.bI, self.bJ, self.b_beta, self.b_ratio, self.b_dist,
-                          self.b_margin, t.alpha, self.G, self.h,
+            jit.body_fill(x, P, *self.body, t.alpha, self.G, self.h,
                           self.kg + self.kl + self.ks, t.cubic)
         return lo, hi
 
@@ -363,6 +362,8 @@ class Problem:
         self.b_dist = np.repeat([float(dd) for _, dd in bc], len(i))
         self.b_margin = np.repeat(2.0 * eps / dt, len(i)) + qp.tighten
         self.kb = len(self.bI)
+        self.body = jit.BodyRows(self.bI.astype(np.intp), self.bJ.astype(np.intp),
+                                 self.b_beta, self.b_ratio, self.b_dist, self.b_margin)
         self.names = tuple(self.names) + tuple(
             f"body{k}({a_},{b_})" for k in range(len(bc)) for a_, b_ in zip(i, j, strict=True)
         )
