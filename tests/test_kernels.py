@@ -457,3 +457,29 @@ def test_cbf_envs_jit_only_warns():
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "True"
     assert "CBF_ENVS_JIT=0 is ignored" in out.stderr and "NUMBA_DISABLE_JIT=1" in out.stderr
+
+
+@pytest.mark.parametrize("kind", ["si", "uni_dt", "rob"])
+def test_goal_reach_is_the_rate_the_limits_deliver(kind):
+    """``Problem._deliverable`` (:func:`shields.jit.goal_reach`): ``0.9 sum_r |g_r| /
+    gauge_r(g_r / |g_r|)``, the gauge that of :meth:`Dynamics.limit_rows`."""
+    from shields.problem import GOAL_RATE_FRACTION
+
+    dyn = make_dyn(kind)
+    rng = np.random.default_rng(9)
+    n = 3
+    qp = CBFQP(dyn, DT, 5.0)
+    prob = qp._problem(random_state(rng, dyn, n), [], None)
+    for _ in range(20):
+        x = random_state(rng, dyn, n)
+        g = rng.normal(size=(4, 2 * n))
+        g[1, 2:4] = 0.0  # a robot without a share of the row
+        want = []
+        for row in g:
+            gr = row.reshape(n, 2)
+            nr = np.hypot(gr[:, 0], gr[:, 1])
+            on = nr > 1e-12
+            U = np.where(on[:, None], gr / np.where(on, nr, 1.0)[:, None], 0.0)
+            gauge = reference_gauge(dyn, x, U)
+            want.append(GOAL_RATE_FRACTION * np.sum(nr[on] / gauge[on]))
+        np.testing.assert_allclose(prob._deliverable(x, g), want, rtol=1e-12)
