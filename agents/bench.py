@@ -92,7 +92,7 @@ def _machine() -> dict:
     out["machine.numpy"] = np.__version__
     from shields import jit
 
-    out["machine.jit"] = bool(jit.ENABLED)  # the shields.jit kernels (CBF_ENVS_JIT=0: off)
+    out["machine.jit"] = bool(jit.ENABLED)  # the shields.jit kernels (NUMBA_DISABLE_JIT=1: off)
     for mod in ("numba", "daqp", "piqp", "qpsolvers", "quadprog", "cvxopt", "gymnasium"):
         try:
             from importlib.metadata import version

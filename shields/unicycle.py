@@ -130,7 +130,6 @@ class Unicycle(Dynamics):
         if not (self.arena_margin >= 0):
             raise ValueError(f"arena_margin must be >= 0 m, got {self.arena_margin!r}")
         self.name = "unicycle"
-        self._inv_lw = 1.0 / (self.projection_distance * self.max_angular_speed)
         # Heading-dependent rows (module docstring, "Limits over the whole step"):
         # |omega| at the sample instant, its growth while backing up, the wheels at
         # the headings th -+ delta the step can reach.
