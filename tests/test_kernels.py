@@ -483,3 +483,45 @@ def test_goal_reach_is_the_rate_the_limits_deliver(kind):
             gauge = reference_gauge(dyn, x, U)
             want.append(GOAL_RATE_FRACTION * np.sum(nr[on] / gauge[on]))
         np.testing.assert_allclose(prob._deliverable(x, g), want, rtol=1e-12)
+
+
+def test_kernel_inputs_are_named_bundles():
+    """The fill's, the body rows' and the observation's inputs are NamedTuples whose
+    bundle kernels give what the flat call-boundary wrappers give."""
+    import shields.jit as J
+
+    dyn = make_dyn("rob")
+    rng = np.random.default_rng(11)
+    x = random_state(rng, dyn, 3)
+    P = dyn.point(x)
+    qp = CBFQP(dyn, DT, 5.0, arena=ARENA)
+    prob = qp._problem(x, [SafetyTerm(b) for b in safety_bars(rng, 3, False)], None)
+    lb, ub = prob.fill(x, P)
+    t = prob.tables
+    assert isinstance(t, J.FillTables) and t.K == prob.K and t.buf is prob.buf
+    G, h = prob.G.copy(), prob.h.copy()
+    kl, k = prob.kl, prob.kl + prob.ks + prob.kb
+    rows = prob.G[kl:k]
+    rows[rows != 0] += 1.0  # spoil what the kernels rewrite: ZCBF and body rows, bounds
+    prob.h[kl:k] += 1.0
+    prob.hx[prob.K:] += 1.0
+    h0, lo, hi = np.empty(prob.ks), np.empty(6), np.empty(6)
+    J.fill_shield(P, x, t, h0, lo, hi)
+    J.fill_body(x, P, prob.body, t.alpha, prob.G, prob.h, prob.kl + prob.ks, t.cubic)
+    assert isinstance(prob.body, J.BodyRows) and len(prob.body.I) == prob.kb == 6
+    np.testing.assert_array_equal(prob.G, G)
+    np.testing.assert_array_equal(prob.h, h)
+    np.testing.assert_array_equal(prob.hx[prob.K:], np.concatenate([ub, -lb]))
+    np.testing.assert_array_equal(lo, lb)
+    np.testing.assert_array_equal(hi, ub)
+    env = LassoEnv("surveillance")
+    env.reset(seed=0)
+    ob, task = env.obs_builder, env.sim.task
+    plan = ob._obs_plans[task.index]
+    assert isinstance(plan, EK.ObsPlan) and plan.uni
+    xs, Ps = np.asarray(env.sim.x), np.asarray(env.sim.points())
+    out = np.empty(ob.size, dtype=np.float32)
+    D = task.lasso_bound
+    prog = (float(task.prefix_done), 1.0 + task.lasso_potential(Ps) / D, task.phi)
+    EK.encode_plan(plan, Ps, task.world(Ps)[0], xs, prog, out)
+    np.testing.assert_array_equal(out, ob.encode(xs, Ps))
