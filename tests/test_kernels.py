@@ -500,9 +500,12 @@ def test_kernel_inputs_are_named_bundles():
     t = prob.tables
     assert isinstance(t, J.FillTables) and t.K == prob.K and t.buf is prob.buf
     G, h = prob.G.copy(), prob.h.copy()
-    kl, k = prob.kl, prob.kl + prob.ks + prob.kb
+    # spoil what the kernels rewrite: the compact ZCBF rows (RowSet's own path fills
+    # them without shields.jit: under NUMBA_DISABLE_JIT=1), the body rows, the bounds
+    kl = prob.kl if prob.jrows is not None else prob.kl + prob.ks
+    k = prob.kl + prob.ks + prob.kb
     rows = prob.G[kl:k]
-    rows[rows != 0] += 1.0  # spoil what the kernels rewrite: ZCBF and body rows, bounds
+    rows[rows != 0] += 1.0
     prob.h[kl:k] += 1.0
     prob.hx[prob.K:] += 1.0
     h0, lo, hi = np.empty(prob.ks), np.empty(6), np.empty(6)
