@@ -16,7 +16,7 @@ def kernels(request, monkeypatch):
     import shields.jit
 
     if request.param == "jit" and not shields.jit.ENABLED:
-        pytest.skip("compiled kernels are off (CBF_ENVS_JIT=0 or numba missing)")
+        pytest.skip("compiled kernels are off (NUMBA_DISABLE_JIT=1 or numba missing)")
     if request.param == "numpy":
         monkeypatch.setattr(shields.jit, "ENABLED", False)
     return request.param

@@ -23,7 +23,7 @@ import cbf_envs.kernels as EK
 import shields.jit as J
 
 if not J.ENABLED:
-    pytest.skip("compiled kernels are off (CBF_ENVS_JIT=0 or numba missing)",
+    pytest.skip("compiled kernels are off (NUMBA_DISABLE_JIT=1 or numba missing)",
                 allow_module_level=True)
 
 import cbf_envs  # noqa: E402  (registers the gymnasium ids)
