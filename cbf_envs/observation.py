@@ -40,7 +40,7 @@ import numpy as np
 from cbf_envs import kernels
 from cbf_envs.task import Task
 from shields import jit
-from shields.dynamics import SMALL_TEAM, dynamics_class
+from shields.dynamics import dynamics_class
 
 __all__ = ["ObservationBuilder"]
 
@@ -85,12 +85,12 @@ class ObservationBuilder:
         lo, hi = self.bounds()
         self._lo, self._hi = lo, hi
         self._compile()
-        self.jit = jit.ENABLED  # the shields.jit kernel for encode
+        self.jit = jit.ENABLED  # (compiled kernels: the batched env reads it)
 
     def _compile(self) -> None:
         """Index plans for :meth:`encode`: a template per objective (static entries),
-        the affine entries (positions, region offsets ``c - p``) as one matrix product
-        of the flat points, and the slots of the metrics and headings.
+        the affine entries (positions, region offsets ``c - p``: ``val * P.flat[col] +
+        const`` at ``idx``), and the slots of the metrics and headings.
         """
         n, R, s = self.n, len(self.regions), self.s
         lay = self._layout
@@ -122,10 +122,8 @@ class ObservationBuilder:
                         v2.append(-1.0)
                         k2.append(float(self.task.scenario.regions[reg].center[c]))
                         i2.append(tg0 + 6 * i + slot + 1 + c)
-            A = np.zeros((len(i2), 2 * n))
-            A[np.arange(len(i2)), c2] = v2
             self._plans.append((np.array(c2, dtype=np.intp), np.array(v2), np.array(k2),
-                                np.array(i2, dtype=np.intp), A))
+                                np.array(i2, dtype=np.intp)))
         met = [reg0 + 3 * k + 2 for k in range(n * R)]  # robot.region metrics
         met += list(range(lay["named"].start, lay["named"].stop))
         self._met_idx = np.array(met, dtype=np.intp)
@@ -141,6 +139,10 @@ class ObservationBuilder:
                 o[lay["targets"].start + 6 * r] = float(cur[r] is not None)
                 o[lay["targets"].start + 6 * r + 3] = float(nxt[r] is not None)
             self._templates.append(o)
+        # the kernel's inputs per objective (cbf_envs.kernels.ObsPlan)
+        self._obs_plans = [kernels.ObsPlan(tm, *pl, self._met_idx, bool(self.unicycle),
+                                           self._cs_idx, self._lo, self._hi)
+                           for tm, pl in zip(self._templates, self._plans, strict=True)]
 
     def _objective_flags(self, i: int) -> np.ndarray:
         o = self.task.objectives[i]
@@ -210,34 +212,16 @@ class ObservationBuilder:
         clipped to :meth:`bounds` (a new float32 array; written block by block).
         """
         t = self.task
-        col, val, const, idx, A = self._plans[t.index]
+        P = np.ascontiguousarray(P, dtype=float)
+        x = np.ascontiguousarray(x, dtype=float)
+        if P.shape != (self.n, 2) or x.shape != (self.n, 3 if self.unicycle else 2):
+            raise ValueError(f"encode needs the state ({self.n}, {3 if self.unicycle else 2})"
+                             f" and points ({self.n}, 2) of the team; got {x.shape}, {P.shape}")
         D = t.lasso_bound
         prog = (1.0 if t.prefix_done else 0.0,
                 1.0 + t.lasso_potential(P) / D if D > 0 else 1.0, t.phi)
-        if (self.jit and P.dtype == x.dtype == np.float64 and P.shape == (self.n, 2)
-                and x.shape == (self.n, 3 if self.unicycle else 2)):
-            o = np.empty(self.size, dtype=np.float32)
-            kernels.encode(self._templates[t.index], col, val, const, idx, P, self._met_idx,
-                           t.world(P)[0], x, self.unicycle, self._cs_idx, prog, self._lo,
-                           self._hi, o)
-            return o
-        o = self._templates[t.index].copy()
-        aff = A @ P.reshape(-1)
-        aff += const
-        o[idx] = aff
-        o[self._met_idx] = t.world(P)[0]  # robot.region propositions, then named ones
-        if self.unicycle:
-            if self.n <= SMALL_TEAM:
-                cs = []
-                for th in x[:, 2].tolist():
-                    cs += (math.cos(th), math.sin(th))
-            else:
-                th = x[:, 2]
-                cs = np.column_stack([np.cos(th), np.sin(th)]).reshape(-1)
-            o[self._cs_idx] = cs
-        o[-3:] = prog
-        np.minimum(o, self._hi, out=o)
-        np.maximum(o, self._lo, out=o)
+        o = np.empty(self.size, dtype=np.float32)
+        kernels.encode(*self._obs_plans[t.index], P, t.world(P)[0], x, prog, o)
         return o
 
     def encode_agent(
