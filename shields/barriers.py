@@ -60,15 +60,17 @@ __all__ = [
 
 
 class KernelRows(NamedTuple):
-    """A term's rows on a compiled kernel of its own (a shape that is not quadratic).
+    """A term's rows on a compiled point kernel of its own (a shape that is not quadratic).
 
-    ``fn(prm, rob, sgn, Pz, metric, sign, idx, out, h)`` is a :func:`shields.jit.kernel`
-    that, for each row ``r`` (single-robot rows: robot ``rob[r]``, parameters
-    ``prm[r]``), writes ``h[r] = sgn[r] v`` and ``sign * sgn[r] * dv/dp`` into
-    ``out[idx[2r]], out[idx[2r + 1]]`` (``out[2r], out[2r + 1]`` when ``idx`` is empty),
-    ``v`` the barrier value (``metric`` False) or its distance-like metric (True), at the
-    padded points ``Pz = (P.ravel(), 0, 1)``. :class:`shields.fast.RowSet` groups the
-    rows of every term that shares ``fn`` into one call.
+    ``fn(prm, px, py, metric) -> (v, dv/dx, dv/dy)`` is a :func:`shields.jit.kernel`
+    (typically ``@kernel(inline="always")``) giving, for one row at the point
+    ``(px, py)`` of robot ``rob[r]`` with parameters ``prm[r]``, the barrier value
+    ``v`` (``metric`` False) or its distance-like metric (True) and its gradient; row
+    ``r`` is ``sgn[r] * v``. :class:`shields.fast.RowSet` puts these rows into its row
+    table beside the quadratic ones, so every row of a set, whatever its shape, is
+    evaluated in the same compiled call (:mod:`shields.rowkernels`: the kernel is
+    reached through a pointer, compiled once for
+    :data:`shields.rowkernels.POINT_SIGNATURE`; no registration needed).
     """
 
     fn: Callable
@@ -84,7 +86,7 @@ class Barrier:
     for ``-h``), ``robots_per_row`` (k,), ``robots`` (indices each row touches, used for
     sparsity) and implement :meth:`evaluate`. For the compiled hot path a term offers
     either :meth:`quadratic_rows` (a quadratic form, see :mod:`shields.fast`) or
-    :meth:`kernel_rows` (its own compiled kernel); a term with neither is evaluated
+    :meth:`kernel_rows` (its own compiled point kernel); a term with neither is evaluated
     through :meth:`evaluate` / :meth:`metric` (correct, slower).
     """
 
@@ -96,7 +98,7 @@ class Barrier:
         return None
 
     def kernel_rows(self) -> KernelRows | None:
-        """The term's own compiled rows (:class:`KernelRows`), or None."""
+        """The term's rows on its own compiled point kernel (:class:`KernelRows`), or None."""
         return None
 
     names: tuple[str, ...]

@@ -4,18 +4,21 @@ On teams of a few robots the shield's and the env's work is a few dozen numbers,
 numpy's cost is per call (0.3-1 us), not per entry: a step made of forty numpy calls
 costs forty calls. The kernels here do one such stage in one call of compiled code:
 
-* :func:`rows_eval` / :func:`rows_fill` / :func:`rows_fill_metric` -- every row of a
-  :class:`shields.fast.RowSet` (its compact form: each gradient entry is a combination
-  of at most four coordinates), writing the gradients into the QP's matrix in place;
+* :func:`table_fill` -- every row of a :class:`shields.fast.RowSet` (its row table:
+  quadratic rows on the compact form, any other shape's rows through its point kernel,
+  in the same call; :mod:`shields.rowkernels`), writing the gradients into the QP's
+  matrix in place (:func:`rows_eval` / :func:`rows_fill` / :func:`rows_fill_metric`:
+  the compact form alone);
 * :func:`shield_fill` -- all of :meth:`shields.problem.Problem.fill` for a shield;
 * :func:`prefilter` -- :meth:`shields.problem.Problem.solve`'s first tries: ``u_ref``
   itself, the projection onto the one violated row or onto the box, each checked
   against the stacked rows;
-* :func:`crossed` -- the pre-filter check of :meth:`shields.shield.CBFQP.would_violate`;
+* :func:`table_crossed` (:func:`crossed`) -- the pre-filter check of
+  :meth:`shields.shield.CBFQP.would_violate`;
 * :func:`clip_saturate` and :func:`unicycle_advance` -- the input limits and the
   unicycle's exact step (:mod:`shields.dynamics`);
-* :func:`rows_values_metric` -- every row's value and metric at once (an environment's
-  evaluation of its propositions);
+* :func:`table_values_metric` (:func:`rows_values_metric`) -- every row's value and
+  metric at once (an environment's evaluation of its propositions);
 * :func:`all_finite`.
 
 :func:`kernel` is the decorator, for kernels of the layers above (an environment's
@@ -38,7 +41,8 @@ import numpy as np
 __all__ = ["ENABLED", "kernel", "rows_eval", "rows_fill", "rows_fill_metric",
            "rows_values_metric", "shield_fill", "residual", "prefilter", "crossed",
            "all_finite", "clip_saturate", "unicycle_advance", "head_write", "head_gauge",
-           "body_fill", "head_fill", "goal_reach", "zcbf_rhs"]
+           "body_fill", "head_fill", "goal_reach", "zcbf_rhs", "table_fill",
+           "table_values_metric", "table_crossed"]
 
 
 def _numba_njit():
@@ -70,60 +74,27 @@ def kernel(f=None, **options):
         return _njit(nogil=True, error_model="numpy", **options)(f)
 
 
-# -- barrier rows -------------------------------------------------------------------------
+# -- barrier rows: shields.rowkernels (the row table, point kernels of any shape) --------
+from shields.rowkernels import (  # noqa: E402  (they use kernel, above)
+    _row,
+    call_point,
+    crossed,
+    point_code,
+    rows_eval,
+    rows_fill,
+    rows_fill_metric,
+    rows_values_metric,
+    table_crossed,
+    table_fill,
+    table_values_metric,
+)
+
 _NO_IDX = np.zeros(0, dtype=np.intp)
-
-
-@kernel(inline="always")  # (a call per row would cost more than the row)
-def _row(C, bz, sidx, kc, ns, Pz, r, out, idx, sign):  # pragma: no cover - compiled
-    """Row ``r`` of the compact form: ``sign * g[i]`` into ``out[idx[i]]`` (``out[i]``
-    for an empty ``idx``) for its entries ``i = r*ns + t``, where
-    ``g[i] = C[i, :ns] . Pz[sidx[r*ns : r*ns+ns]] + C[i, ns]``; returns its polynomial
-    value ``(g + bz)[r*ns : r*ns+ns] . Pz[sidx[...]] / 2 + kc[r]``.
-    """
-    b = r * ns
-    acc = 0.0
-    for t in range(ns):
-        i = b + t
-        s = C[i, ns]
-        for v in range(ns):
-            s += C[i, v] * Pz[sidx[b + v]]
-        out[idx[i] if idx.shape[0] else i] = sign * s
-        acc += (s + bz[i]) * Pz[sidx[i]]
-    return 0.5 * acc + kc[r]
-
-
-@kernel
-def rows_eval(C, bz, sidx, kc, ns, Pz, hq, g):  # pragma: no cover - compiled
-    """Polynomial value ``hq[r]`` of every row and its gradient entries ``g`` (kq * ns)."""
-    for r in range(kc.shape[0]):
-        hq[r] = _row(C, bz, sidx, kc, ns, Pz, r, g, _NO_IDX, 1.0)
-
-
-@kernel
-def rows_fill(C, bz, sidx, kc, ns, Pz, idx, Gflat, sign, hq):  # pragma: no cover - compiled
-    """:func:`rows_eval`, writing ``sign * g[i]`` to ``Gflat[idx[i]]`` (value mode)."""
-    for r in range(kc.shape[0]):
-        hq[r] = _row(C, bz, sidx, kc, ns, Pz, r, Gflat, idx, sign)
-
-
-@kernel
-def rows_fill_metric(C, bz, sidx, kc, ns, Pz, idx, Gflat, sign, sc0, hq):  # pragma: no cover
-    """Metric mode of :func:`rows_fill`: the polynomial is ``q = d^T M' d``, the value
-    ``sc0 (1 - sqrt(q))`` and the gradient ``-sc0 grad(q) / (2 sqrt(q))`` (0 at the centre).
-    """
-    for r in range(kc.shape[0]):
-        q = _row(C, bz, sidx, kc, ns, Pz, r, Gflat, idx, 1.0)
-        rq = math.sqrt(q) if q > 0.0 else (0.0 if q <= 0.0 else q)  # (NaN stays NaN)
-        f = 0.0 if rq <= 1e-12 else (-0.5 * sign) * sc0[r] / rq
-        for t in range(ns):
-            Gflat[idx[r * ns + t]] *= f
-        hq[r] = sc0[r] - sc0[r] * rq
 
 
 @kernel
 def shield_fill(P, x, uni, om_idx, prm, box_hi, box_lo, walls, alpha, C, bz, sidx, kc, ns,
-                idx, margin, buf, hx, K, k0, Pz, h0, lo, hi):  # pragma: no cover - compiled
+                ri, pf, idx, margin, buf, hx, K, k0, Pz, h0, lo, hi):  # pragma: no cover
     """:meth:`shields.problem.Problem.fill` of a shield problem (no goal rows, linear
     ``alpha``): ``Pz = (P, 0, 1)``; for a unicycle (``uni``) the heading-dependent
     limit rows (:func:`head_write`, parameters ``prm``) of each heading ``x[:, 2]`` at
@@ -131,7 +102,8 @@ def shield_fill(P, x, uni, om_idx, prm, box_hi, box_lo, walls, alpha, C, bz, sid
     bounds ``lo``/``hi`` (2N,) from the speed box and the walls
     (``walls = alpha (xmax, ymax, xmin, ymin)``, empty: no arena), also written to the
     ``+-I`` rows of ``hx``; the ZCBF rows (``-grad h`` into ``buf`` at ``idx``, ``h``
-    into ``h0``, ``alpha h - margin`` into ``hx[k0:K]``).
+    into ``h0``, ``alpha h - margin`` into ``hx[k0:K]``) of the row table
+    ``(C, bz, sidx, kc, ns, ri, pf)`` (:mod:`shields.rowkernels`).
     """
     n = P.shape[0]
     m = 2 * n
@@ -159,30 +131,10 @@ def shield_fill(P, x, uni, om_idx, prm, box_hi, box_lo, walls, alpha, C, bz, sid
         lo[j] = dn
         hx[K + j] = up
         hx[K + m + j] = -dn
-    if kc.shape[0]:
-        rows_fill(C, bz, sidx, kc, ns, Pz, idx, buf, -1.0, h0)
-        for r in range(kc.shape[0]):
+    if h0.shape[0]:
+        table_fill(C, bz, sidx, kc, ns, ri, pf, Pz, idx, buf, -1.0, False, kc, h0)
+        for r in range(h0.shape[0]):
             hx[k0 + r] = alpha * h0[r] - margin[r]
-
-
-@kernel
-def rows_values_metric(C, bz, sidx, kc, ns, P, Pz, g, h, midx, inv, sc, met):  # pragma: no cover
-    """``h`` of every row at the points ``P`` (N, 2), and the metric of the rows
-    ``midx`` from it: ``met[midx[j]] = sc[j] (1 - sqrt(max(1 - h inv[j], 0)))`` (disc and
-    ellipse rows, :meth:`shields.fast.RowSet.metric_from`). ``Pz``, ``g``: scratch.
-    """
-    n = P.shape[0]
-    for a in range(n):
-        Pz[2 * a] = P[a, 0]
-        Pz[2 * a + 1] = P[a, 1]
-    Pz[2 * n] = 0.0
-    Pz[2 * n + 1] = 1.0
-    rows_eval(C, bz, sidx, kc, ns, Pz, h, g)
-    for j in range(midx.shape[0]):
-        q = 1.0 - h[midx[j]] * inv[j]
-        if q < 0.0:
-            q = 0.0
-        met[midx[j]] = sc[j] - sc[j] * math.sqrt(q)
 
 
 @kernel
@@ -264,37 +216,6 @@ def prefilter(Gx, hx, K, u_ref, lb, ub, tol, out):  # pragma: no cover - compile
     if res <= tol:
         return 1, max(res, 0.0)
     return 2, 0.0
-
-
-@kernel
-def crossed(C, bz, sidx, kc, ns, P0, u, dt, h0, arena, Pz, hq, g):  # pragma: no cover
-    """Whether the points ``P0 + u dt`` leave a row with ``h0 >= 0`` (``h0`` at ``P0``),
-    or cross an arena wall (``arena = (xmin, xmax, ymin, ymax)``, empty: none), or ``u``
-    is not finite.
-    ``Pz``, ``hq``, ``g``: scratch of the sizes :func:`rows_eval` takes.
-    """
-    n = P0.shape[0]
-    for a in range(n):
-        if not (math.isfinite(u[a, 0]) and math.isfinite(u[a, 1])):
-            return True
-    for a in range(n):
-        Pz[2 * a] = P0[a, 0] + u[a, 0] * dt
-        Pz[2 * a + 1] = P0[a, 1] + u[a, 1] * dt
-    Pz[2 * n] = 0.0
-    Pz[2 * n + 1] = 1.0
-    if kc.shape[0]:
-        rows_eval(C, bz, sidx, kc, ns, Pz, hq, g)
-        for r in range(kc.shape[0]):
-            if hq[r] < 0.0 and h0[r] >= 0.0:
-                return True
-    if arena.shape[0] == 4:
-        x0, x1, y0, y1 = arena[0], arena[1], arena[2], arena[3]
-        for a in range(n):
-            px, py = P0[a, 0], P0[a, 1]
-            qx, qy = Pz[2 * a], Pz[2 * a + 1]
-            if (px >= x0 > qx) or (px <= x1 < qx) or (py >= y0 > qy) or (py <= y1 < qy):
-                return True
-    return False
 
 
 @kernel

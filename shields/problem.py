@@ -199,25 +199,16 @@ class Problem:
         return Problem, self._args
 
     def _jit_rows(self) -> tuple | None:
-        """``(C, bz, sidx, kc, ns)`` of the ZCBF rows' compact form for the kernels of
-        :mod:`shields.jit` (empty arrays without rows), or None when a row is off it.
+        """The ZCBF rows' row table ``(C, bz, sidx, kc, ns, ri, pf)`` for the kernels of
+        :mod:`shields.jit` (:meth:`RowSet.table`), or None when a row is off it.
         """
-        srows = self.srows
-        if not self.ks:
-            rows = (np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.intp), np.zeros(0), 2)
-        else:
-            if not (srows.compiled and srows.jit and np.array_equal(srows.qrow,
-                                                                    np.arange(srows.kq))):
-                return None
-            if srows.kq:
-                dense = srows._dense_form(2 * self.n + 2)
-                if dense is None:
-                    return None
-                rows = dense[:4] + (dense[5],)
-            else:
-                rows = (np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.intp), np.zeros(0), 2)
-        # scratch of shields.jit.crossed: padded points, values, gradient entries
-        self.jscratch = (np.empty(2 * self.n + 2), np.empty(srows.kq), np.empty(rows[1].size))
+        srows, size = self.srows, 2 * self.n + 2
+        if not (srows.compiled and srows.jit):
+            return None
+        rows = srows.table(size)
+        # scratch of shields.jit.table_crossed: padded points, values, gradient entries
+        self.jscratch = (np.empty(size), np.empty(srows.k),
+                         np.empty(srows.gradient_entries(size)))
         return rows
 
     def _jit_fill_args(self) -> tuple | None:
@@ -241,16 +232,6 @@ class Problem:
                 *self.jrows, idx, margin, self.buf, self.hx, self.K, self.kg + self.kl,
                 np.empty(self.m + 2))
 
-    def _kernel_fill(self, Pz: np.ndarray, h0: np.ndarray) -> None:
-        """The ZCBF rows of :class:`~shields.barriers.KernelRows` terms (linear ``alpha``):
-        ``-grad h`` into the matrix, ``h`` into ``h0``, ``alpha h - margin`` into ``h``.
-        """
-        k0 = self.kg + self.kl
-        alpha, margin = float(self.qp.alpha), self._jmargin
-        for grp in self.srows.kern:
-            hg = grp.fill(Pz, self.buf, self.m, k0, -1.0, False)
-            jit.zcbf_rhs(hg, grp.rows, alpha, margin, k0, h0, self.hx)
-
     def crossed(self, P0: np.ndarray, u: np.ndarray, dt: float, arena: np.ndarray,
                 h0: np.ndarray | None = None) -> bool:
         """Whether the points ``P0 + u dt`` (``u`` saturated, (N, 2)) leave a ZCBF row
@@ -259,16 +240,7 @@ class Problem:
         :attr:`jrows`, must be set).
         """
         h0 = self.h0 if h0 is None else h0
-        if jit.crossed(*self.jrows, P0, u, dt, h0, arena, *self.jscratch):
-            return True
-        if not self.srows.kern:
-            return False
-        P1z = RowSet.padded(P0 + u * dt)
-        for grp in self.srows.kern:
-            h1 = grp.values(P1z, False)
-            if h1[h1.argmin()] < 0 and np.any((h1 < 0) & (h0[grp.rows] >= 0)):
-                return True
-        return False
+        return jit.table_crossed(*self.jrows, P0, u, dt, h0, arena, *self.jscratch)
 
     def _set_limits(self, A, b) -> None:
         self.buf[self.lim_idx] = A[:, 4:, :].reshape(-1)
@@ -283,8 +255,6 @@ class Problem:
             h0, lo, hi = np.empty(self.ks), np.empty(self.m), np.empty(self.m)
             jit.shield_fill(P, x, *jf, h0, lo, hi)
             self.h0 = h0
-            if self.srows.kern:  # rows on their terms' own kernels, after the quadratic ones
-                self._kernel_fill(jf[-1], h0)
             if self.kb:  # the body-collision rows (the kernel twin of _body)
                 jit.body_fill(x, P, self.bI, self.bJ, self.b_beta, self.b_ratio, self.b_dist,
                               self.b_margin, float(self.qp.alpha), self.G, self.h,

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from cbf_envs.scenario import ScenarioError, scenario_from_dict
-from cbf_envs.shapes.rectangle import Rectangle, RoundedRectangle, rect_rows
+from cbf_envs.shapes.rectangle import Rectangle, RoundedRectangle, rect_point
 from cbf_envs.sim import Simulation
 from shields import jit
 from shields.barriers import Negated
@@ -40,14 +40,13 @@ def test_rectangle_numpy_twin_matches_kernel_and_finite_differences():
         for neg in (False, True):
             t = Negated(b) if neg else b
             kr = t.kernel_rows()
+            assert kr.fn is rect_point
             for _ in range(200):
                 P = rng.uniform(-1, 1, (2, 2))
-                Pz = RowSet.padded(P)
                 for metric in (False, True):
                     v, J = t.metric(P) if metric else t.evaluate(P)
-                    h, g = np.empty(1), np.empty(2)
-                    rect_rows(kr.prm, kr.rob, kr.sgn, Pz, metric, 1.0, np.zeros(0, np.intp),
-                              g, h)
+                    h, gx, gy = rect_point(kr.prm[0], *P[kr.rob[0]], metric)
+                    h, g = kr.sgn * h, kr.sgn[0] * np.array([gx, gy])
                     np.testing.assert_allclose(h, v, atol=1e-12)
                     np.testing.assert_allclose(g, J[0, b.robot], atol=1e-12)
                     assert not J[0, 1 - b.robot].any()
@@ -176,7 +175,7 @@ def test_rectangle_rows_stay_on_the_compiled_path(monkeypatch):
     env.reset(seed=0)
     base = env.unwrapped
     prob = base.sim.qp._problem(base.sim.x, base.sim.task.safety_terms(), None)
-    assert prob.srows.compiled and prob.srows.kern and prob._jfill is not None
+    assert prob.srows.compiled and prob.srows.kp and prob._jfill is not None
 
     def slow(*a, **k):
         raise AssertionError("a rectangle row fell back to the numpy path")

@@ -126,14 +126,15 @@ def test_shapes_mixed_rowset_values_metric_matches_the_numpy_reference():
             RoundedRectangle(2, (-0.4, 0.0), (0.3, 0.6), -0.2, 0.1).negated(),
             Ellipse(2, (0.5, -0.5), (0.3, 0.1), 0.4), Connectivity(0, 1, 0.5, 0.05),
             PairDistance.all_pairs(3, 0.15)]
-    fast, ref = RowSet(bars), RowSet(bars, kernels=False)
-    assert fast.compiled == fast.jit and len(fast.kern) == (1 if fast.jit else 0)
+    fast = RowSet(bars)
+    assert fast.compiled and fast.kp == 2 and fast.kq == 6
     for _ in range(50):
         P = rng.uniform(-1, 1, (3, 2))
+        h2 = np.concatenate([b.evaluate(P)[0] for b in bars])
+        m2 = np.concatenate([b.metric(P)[0] for b in bars])
         for k in (5, fast.k):
             m1, h1 = fast.values_metric(P, k)
-            h2 = ref.values(P)
             np.testing.assert_allclose(h1, h2, atol=1e-12)
-            np.testing.assert_allclose(m1, ref.metric_from(P, h2, k), atol=1e-12)
+            np.testing.assert_allclose(m1, m2[:k], atol=1e-12)
             np.testing.assert_allclose(fast.metric_from(P, h2, k), m1, atol=1e-12)
             np.testing.assert_allclose(fast.values(P), h2, atol=1e-12)

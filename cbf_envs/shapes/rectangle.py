@@ -25,9 +25,10 @@ makes ``{h >= 0}`` the rounded rectangle and ``{-h >= 0}`` its closed complement
 bound keeps ``rc >= 1 mm`` so the values inside (``rc^2``) stay far above the violation
 tolerance of 1e-9 m^2. The curvature bound does not depend on ``rc``.
 
-Compiled form: :func:`rect_rows` (a :class:`shields.barriers.KernelRows` kernel), one
-call for every rectangle row of a set; :class:`RoundedRectangle`'s numpy methods are
-its reference (tests compare them).
+Compiled form: :func:`rect_point`, the point kernel of one row
+(:class:`shields.barriers.KernelRows`); a :class:`shields.fast.RowSet` evaluates the
+rectangle rows in the same compiled call as its other rows. :class:`RoundedRectangle`'s
+numpy methods are its reference (tests compare them).
 """
 
 from __future__ import annotations
@@ -43,14 +44,15 @@ from cbf_envs.shapes.base import Shape, register_shape
 from shields.barriers import Barrier, KernelRows
 from shields.jit import kernel
 
-__all__ = ["Rectangle", "RoundedRectangle", "rect_rows", "DEFAULT_CORNER_RADIUS"]
+__all__ = ["Rectangle", "RoundedRectangle", "rect_point", "DEFAULT_CORNER_RADIUS"]
 
 DEFAULT_CORNER_RADIUS = 0.02  # m (capped at min(w, h) / 2)
 
 
 @kernel(inline="always")
-def _rect_point(prm, px, py, metric):  # pragma: no cover - compiled
-    """``(v, dv/dx, dv/dy)`` of one rectangle row at ``(px, py)``;
+def rect_point(prm, px, py, metric):  # pragma: no cover - compiled
+    """The point kernel (:class:`shields.barriers.KernelRows`) of a rectangle row:
+    ``(v, dv/dx, dv/dy)`` at ``(px, py)``, ``v`` = ``h`` or (``metric``) ``-sdf``;
     ``prm = (cx, cy, cos, sin, bx, by, rc)``.
     """
     dx, dy = px - prm[0], py - prm[1]
@@ -75,23 +77,6 @@ def _rect_point(prm, px, py, metric):  # pragma: no cover - compiled
         v, lx, ly = rc - ay, 0.0, -sy
     return v, co * lx - si * ly, si * lx + co * ly
 
-
-@kernel
-def rect_rows(prm, rob, sgn, Pz, metric, sign, idx, out, h):  # pragma: no cover - compiled
-    """The :class:`~shields.barriers.KernelRows` kernel of every rectangle row."""
-    use = idx.shape[0] > 0
-    for r in range(rob.shape[0]):
-        a = rob[r]
-        v, gx, gy = _rect_point(prm[r], Pz[2 * a], Pz[2 * a + 1], metric)
-        s = sgn[r]
-        h[r] = s * v
-        f = sign * s
-        if use:
-            out[idx[2 * r]] = f * gx
-            out[idx[2 * r + 1]] = f * gy
-        else:
-            out[2 * r] = f * gx
-            out[2 * r + 1] = f * gy
 
 
 class RoundedRectangle(Barrier):
@@ -145,7 +130,7 @@ class RoundedRectangle(Barrier):
         return np.array([self.rc - a[k]]), self._jac(P, g)
 
     def kernel_rows(self):
-        return KernelRows(rect_rows, self.prm, np.array([self.robot], dtype=np.intp),
+        return KernelRows(rect_point, self.prm, np.array([self.robot], dtype=np.intp),
                           np.ones(1))
 
 

@@ -1,0 +1,88 @@
+"""The quadratic form of barrier rows and its compact compiled form (used by
+:class:`shields.fast.RowSet`).
+
+Every disc, ellipse, connectivity and pair-distance row (and their negations) is one
+instance of the quadratic form, in the labelled points ``P`` (N, 2), metres::
+
+    h_r(P) = s_r (c0_r + e_r (p_a^x + d1_r)^2 - d_r^T M_r d_r),
+    d_r = p_a - w_r p_b - c_r
+
+* :class:`~shields.barriers.Disc`: ``a = b = robot``, ``w = 0``, ``c`` the centre,
+  ``M = I``, ``c0 = r^2``, ``e = 0``, ``s = 1``;
+* :class:`~shields.barriers.Ellipse`: as a disc with ``M`` its shape matrix, ``c0 = 1``;
+* :class:`~shields.barriers.Connectivity` (eqs. (31)-(32)): ``a = j``, ``b = i``,
+  ``w = 1``, ``c = 0``, ``M = I``, ``c0 = delta2``, ``e = 1``, ``d1 = delta1``;
+* :class:`~shields.barriers.PairDistance`: ``a = i``, ``b = j``, ``w = 1``, ``M = I``,
+  ``c0 = d^2``, ``e = 0``, ``s = -1``;
+* :class:`~shields.barriers.Negated` flips ``s``.
+
+Each term states its own parameters ``(a, b, w, cx, cy, m00, m01, m11, c0, e, d1, s)``
+(:meth:`Barrier.quadratic_rows`; a subclass that changes ``h`` overrides it). In
+``metric`` mode (goal rows) single-robot disc and ellipse rows use the distance-like
+``s * scale * (1 - sqrt(d^T M' d))`` with ``M' = M / c0`` (``scale = r`` for a disc,
+``min(a, b)`` for an ellipse): the polynomial is then ``q = d^T M' d``.
+
+**Compact form.** Every such row is a quadratic polynomial of its slot coordinates
+``z = (p_a, p_b)``: ``h = k + b^T z + z^T Q z``, so its gradient ``2 Q z + b`` is
+*linear* in the padded points ``Pz = (P.ravel(), 0, 1)`` and ``h = k + (grad + b)^T z
+/ 2``. Each gradient entry is stored as its at most four slot coefficients and a
+constant (``C``, ``(rows x slots, slots + 1)``, slot indices ``sidx``), so a compiled
+loop evaluates every row and writes its gradient into the QP's matrix
+(:func:`shields.rowkernels.table_fill`), with no size cap.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["compact_form", "check_robots"]
+
+
+def compact_form(q: np.ndarray, metric: bool, size: int) -> tuple:
+    """``(C, bz, sidx, kc, half, ns)`` of the rows ``q`` (kq, 12) for padded points of
+    length ``size`` (module docstring): gradient entry ``(r, t)`` is
+    ``C[r ns + t, :ns] . Pz[sidx[r ns : r ns + ns]] + C[r ns + t, ns]``, the value
+    ``(g + bz) . Pz[sidx] / 2 + kc[r]``; ``half = (0.5,) * ns``.
+    """
+    kq = len(q)
+    ns = 4 if np.any(q[:, 2] != 0) else 2
+    C = np.zeros((kq, ns, ns + 1))
+    bz = np.zeros((kq, ns))
+    kc = np.zeros(kq)
+    sidx = np.full((kq, ns), size - 2, dtype=np.intp)  # unused slots read the 0
+    e0 = np.zeros(ns)
+    e0[0] = 1.0
+    for r in range(kq):
+        a, b, w, cx, cy, m00, m01, m11, c0, e, d1, sg = q[r]
+        M = np.array([[m00, m01], [m01, m11]])
+        c = np.array([cx, cy])
+        D = np.zeros((2, ns))
+        D[:, :2] = np.eye(2)
+        sidx[r, :2] = (2 * int(a), 2 * int(a) + 1)
+        if w != 0:
+            D[:, 2:] = -w * np.eye(2)
+            sidx[r, 2:] = (2 * int(b), 2 * int(b) + 1)
+        cst = c0
+        if metric:  # q = d^T M' d: no sign, scale or connectivity term
+            sg, e, d1, cst = -1.0, 0.0, 0.0, 0.0  # (the value form has -s d^T M d)
+        Qr = sg * (e * np.outer(e0, e0) - D.T @ M @ D)
+        br = sg * (2.0 * e * d1 * e0 + 2.0 * D.T @ M @ c)
+        kc[r] = sg * (cst + e * d1 * d1 - c @ M @ c)
+        C[r, :, :ns] = 2.0 * Qr
+        C[r, :, ns] = br
+        bz[r] = br
+    return (C.reshape(kq * ns, ns + 1), bz.reshape(-1), sidx.reshape(-1), kc,
+            np.full(ns, 0.5), ns)
+
+
+def check_robots(used: np.ndarray, row_of: np.ndarray, names: tuple, n: int) -> None:
+    """Raise ``ValueError`` if a robot index of ``used`` (row ``row_of`` of the same
+    entry, whose name is in ``names``) is outside a team of ``n``.
+    """
+    bad = np.flatnonzero((used < 0) | (used >= n))
+    if len(bad):
+        j = int(bad[0])
+        raise ValueError(
+            f"barrier row {names[int(row_of[j])]!r} refers to robot {int(used[j])}, but the "
+            f"team has {n} robots (indices 0..{n - 1})"
+        )

@@ -1,0 +1,276 @@
+"""The compiled row kernels: every row of a :class:`shields.fast.RowSet` in one call,
+whatever the shapes of its terms (re-exported by :mod:`shields.jit`).
+
+A set's rows are given to the kernels as its **row table**
+``(C, bz, sidx, kc, ns, ri, pf)``:
+
+* the *quadratic rows* (discs, ellipses, connectivity, pair distances, their
+  negations) on the compact form of :mod:`shields.fast`: ``C`` (kq * ns, ns + 1),
+  ``bz`` (kq * ns), ``sidx`` (kq * ns), ``kc`` (kq), ``ns`` -- gradient entry
+  ``i = r ns + t`` of row ``r`` is ``C[i, :ns] . Pz[sidx[r ns : r ns + ns]] + C[i, ns]``
+  (:func:`_row`);
+* the *point rows* (any other single-robot shape, a rounded rectangle say): each one a
+  call of its shape's **point kernel** ``(prm, px, py, metric) -> (v, dv/dx, dv/dy)``
+  (:class:`shields.barriers.KernelRows`). ``ri`` (int64) holds the row positions of the
+  quadratic rows (kq), then per point row ``(code, robot, position)``; ``pf`` (kp, 1 + p)
+  its sign and parameters. An empty ``ri`` means "no point rows, quadratic row ``r`` is
+  row ``r``" (the compact form alone, as :mod:`shields.batch` and
+  :mod:`cbf_envs.vector_kernels` pass it).
+
+A point kernel is reached by a **code** (:func:`point_code`): the address of the C
+entry point numba compiles for it with :data:`POINT_SIGNATURE`, called through a
+pointer from inside the row kernels (:func:`call_point`), so a shape's code stays in
+its own file and is not compiled into these kernels. A pointer call costs a few ns,
+the same for every shape: the number of compiled calls of a fill, a pre-filter check
+or a world evaluation does not depend on which shapes a map has. The codes are
+runtime data (not compiled in), so numba's disk cache of these kernels, and of the
+kernels that call them, stays valid whatever shapes are registered. Without numba
+(or with ``NUMBA_DISABLE_JIT=1``, or a set built with ``kernels=False``) the same
+functions run as Python and the code is a key of a table of Python functions.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from shields.jit import _njit, kernel
+
+__all__ = ["POINT_SIGNATURE", "point_code", "call_point", "table_fill",
+           "table_values_metric", "table_crossed", "rows_eval", "rows_fill",
+           "rows_fill_metric", "rows_values_metric", "crossed"]
+
+_NO_IDX = np.zeros(0, dtype=np.intp)
+_NO_RI = np.zeros(0, dtype=np.int64)
+_NO_PF = np.zeros((0, 1))
+
+#: code -> the Python-callable point kernel (the interpreted path of call_point)
+_POINT_PY: dict[int, object] = {}
+_CODES: dict[object, int] = {}
+
+try:  # (numba is a dependency; without it, or with CBF_ENVS_JIT=0, kernels are Python)
+    from numba import types as _nt
+    from numba.core.registry import CPUDispatcher as _Dispatcher
+except ImportError:  # pragma: no cover
+    _nt = _Dispatcher = None
+
+if _nt is not None:
+    _RET = _nt.UniTuple(_nt.float64, 3)
+    #: what a point kernel is compiled for: ``(prm, px, py, metric) -> (v, v_x, v_y)``
+    POINT_SIGNATURE = _RET(_nt.Array(_nt.float64, 1, "A"), _nt.float64, _nt.float64,
+                           _nt.boolean)
+else:  # pragma: no cover
+    POINT_SIGNATURE = None
+
+
+def point_code(fn) -> int:
+    """The code of the point kernel ``fn`` in a row table (compiled on first use).
+
+    ``fn(prm, px, py, metric) -> (v, dv/dx, dv/dy)``: the barrier value (``metric``
+    False) or its distance-like metric (True) of one row at the point ``(px, py)``,
+    ``prm`` the row's parameters (a float64 vector). Raises TypeError when numba
+    cannot compile ``fn`` for that signature (the message says why).
+    """
+    code = _CODES.get(fn)
+    if code is not None:
+        return code
+    if _njit is not None and _Dispatcher is not None and isinstance(fn, _Dispatcher):
+        from numba.experimental.function_type import _get_wrapper_address
+
+        try:
+            fn.compile(POINT_SIGNATURE)
+        except Exception as exc:
+            raise TypeError(f"point kernel {getattr(fn, '__name__', fn)!r} does not compile as "
+                            f"(prm, px, py, metric) -> (v, dv/dx, dv/dy): {exc}") from exc
+        code = int(_get_wrapper_address(fn, POINT_SIGNATURE))
+    else:  # interpreted kernels: a key of the table
+        code = len(_POINT_PY) + 1
+    _POINT_PY[code] = getattr(fn, "py_func", fn)
+    _CODES[fn] = code
+    return code
+
+
+def call_point(code, prm, px, py, metric):
+    """``(v, dv/dx, dv/dy)`` of the point kernel of ``code`` (:func:`point_code`)."""
+    return _POINT_PY[int(code)](prm, px, py, metric)
+
+
+if _njit is not None and _nt is not None:
+    from llvmlite import ir as _ir
+    from numba.extending import intrinsic, overload
+
+    @intrinsic
+    def _call_ptr(typingctx, code, prm, px, py, metric):
+        """Call the C entry point at address ``code`` (:data:`POINT_SIGNATURE`)."""
+        if not (isinstance(prm, _nt.Array) and prm.ndim == 1 and prm.dtype == _nt.float64):
+            return None
+        sig = _RET(_nt.int64, prm, _nt.float64, _nt.float64, _nt.boolean)
+
+        def codegen(context, builder, signature, args):
+            addr, p, x, y, m = args
+            arg_ty = context.get_value_type(POINT_SIGNATURE.args[0])  # (same for any layout)
+            fnty = _ir.FunctionType(context.get_value_type(_RET),
+                                    [arg_ty, _ir.DoubleType(), _ir.DoubleType(),
+                                     context.get_value_type(_nt.boolean)])
+            return builder.call(builder.inttoptr(addr, fnty.as_pointer()), [p, x, y, m])
+
+        return sig, codegen
+
+    @overload(call_point)
+    def _call_point_compiled(code, prm, px, py, metric):
+        def impl(code, prm, px, py, metric):  # pragma: no cover - compiled
+            return _call_ptr(code, prm, px, py, metric)
+
+        return impl
+
+
+@kernel(inline="always")  # (a call per row would cost more than the row)
+def _row(C, bz, sidx, kc, ns, Pz, r, out, idx, sign):  # pragma: no cover - compiled
+    """Row ``r`` of the compact form: ``sign * g[i]`` into ``out[idx[i]]`` (``out[i]``
+    for an empty ``idx``) for its entries ``i = r*ns + t``, where
+    ``g[i] = C[i, :ns] . Pz[sidx[r*ns : r*ns+ns]] + C[i, ns]``; returns its polynomial
+    value ``(g + bz)[r*ns : r*ns+ns] . Pz[sidx[...]] / 2 + kc[r]``.
+    """
+    b = r * ns
+    acc = 0.0
+    for t in range(ns):
+        i = b + t
+        s = C[i, ns]
+        for v in range(ns):
+            s += C[i, v] * Pz[sidx[b + v]]
+        out[idx[i] if idx.shape[0] else i] = sign * s
+        acc += (s + bz[i]) * Pz[sidx[i]]
+    return 0.5 * acc + kc[r]
+
+
+@kernel
+def table_fill(C, bz, sidx, kc, ns, ri, pf, Pz, idx, out, sign, metric, sc0,
+               h):  # pragma: no cover - compiled
+    """Every row of the row table at the padded points ``Pz``: its value (``metric``:
+    its distance-like metric) into ``h`` at its position, ``sign *`` its gradient into
+    ``out[idx[i]]`` (``out[i]`` for an empty ``idx``), entries ``i``: the quadratic
+    rows' ``kq * ns``, then two per point row.
+
+    Metric mode of a quadratic row: the polynomial is ``q = d^T M' d``, the value
+    ``sc0 (1 - sqrt(q))`` and the gradient ``-sc0 grad(q) / (2 sqrt(q))`` (0 at the
+    centre); a point row's kernel is called with ``metric``.
+    """
+    kq = kc.shape[0]
+    plain = ri.shape[0] == 0
+    use = idx.shape[0] > 0
+    for r in range(kq):
+        q = _row(C, bz, sidx, kc, ns, Pz, r, out, idx, 1.0 if metric else sign)
+        pos = r if plain else ri[r]
+        if metric:
+            rq = math.sqrt(q) if q > 0.0 else (0.0 if q <= 0.0 else q)  # (NaN stays NaN)
+            f = 0.0 if rq <= 1e-12 else (-0.5 * sign) * sc0[r] / rq
+            for t in range(ns):
+                i = r * ns + t
+                out[idx[i] if use else i] *= f
+            h[pos] = sc0[r] - sc0[r] * rq
+        else:
+            h[pos] = q
+    o = kq * ns
+    for j in range(pf.shape[0]):
+        b = kq + 3 * j
+        a = ri[b + 1]
+        v, gx, gy = call_point(ri[b], pf[j, 1:], Pz[2 * a], Pz[2 * a + 1], metric)
+        s = pf[j, 0]
+        h[ri[b + 2]] = s * v
+        f = sign * s
+        i = o + 2 * j
+        out[idx[i] if use else i] = f * gx
+        out[idx[i + 1] if use else i + 1] = f * gy
+
+
+@kernel
+def table_values_metric(C, bz, sidx, kc, ns, ri, pf, P, Pz, g, h, midx, inv, sc,
+                        met):  # pragma: no cover - compiled
+    """``h`` of every row at the points ``P`` (N, 2), and the metric of the first
+    ``met.size`` rows: ``met[midx[j]] = sc[j] (1 - sqrt(max(1 - h inv[j], 0)))`` for the
+    disc and ellipse rows (:meth:`shields.fast.RowSet.metric_from`), the point rows'
+    own metric for theirs. ``Pz``, ``g``: scratch (``2N + 2``, gradient entries).
+    """
+    n = P.shape[0]
+    for a in range(n):
+        Pz[2 * a] = P[a, 0]
+        Pz[2 * a + 1] = P[a, 1]
+    Pz[2 * n] = 0.0
+    Pz[2 * n + 1] = 1.0
+    table_fill(C, bz, sidx, kc, ns, ri, pf, Pz, _NO_IDX, g, 1.0, False, kc, h)
+    for j in range(midx.shape[0]):
+        q = 1.0 - h[midx[j]] * inv[j]
+        if q < 0.0:
+            q = 0.0
+        met[midx[j]] = sc[j] - sc[j] * math.sqrt(q)
+    kq, k = kc.shape[0], met.shape[0]
+    for j in range(pf.shape[0]):
+        b = kq + 3 * j
+        pos = ri[b + 2]
+        if pos < k:
+            a = ri[b + 1]
+            met[pos] = pf[j, 0] * call_point(ri[b], pf[j, 1:], P[a, 0], P[a, 1], True)[0]
+
+
+@kernel
+def table_crossed(C, bz, sidx, kc, ns, ri, pf, P0, u, dt, h0, arena, Pz, hq,
+                  g):  # pragma: no cover - compiled
+    """Whether the points ``P0 + u dt`` leave a row with ``h0 >= 0`` (``h0`` at ``P0``),
+    or cross an arena wall (``arena = (xmin, xmax, ymin, ymax)``, empty: none), or ``u``
+    is not finite. ``Pz``, ``hq``, ``g``: scratch (``2N + 2``, rows, gradient entries).
+    """
+    n = P0.shape[0]
+    for a in range(n):
+        if not (math.isfinite(u[a, 0]) and math.isfinite(u[a, 1])):
+            return True
+    for a in range(n):
+        Pz[2 * a] = P0[a, 0] + u[a, 0] * dt
+        Pz[2 * a + 1] = P0[a, 1] + u[a, 1] * dt
+    Pz[2 * n] = 0.0
+    Pz[2 * n + 1] = 1.0
+    nr = kc.shape[0] + pf.shape[0]
+    if nr:
+        table_fill(C, bz, sidx, kc, ns, ri, pf, Pz, _NO_IDX, g, 1.0, False, kc, hq)
+        for r in range(nr):
+            if hq[r] < 0.0 and h0[r] >= 0.0:
+                return True
+    if arena.shape[0] == 4:
+        x0, x1, y0, y1 = arena[0], arena[1], arena[2], arena[3]
+        for a in range(n):
+            px, py = P0[a, 0], P0[a, 1]
+            qx, qy = Pz[2 * a], Pz[2 * a + 1]
+            if (px >= x0 > qx) or (px <= x1 < qx) or (py >= y0 > qy) or (py <= y1 < qy):
+                return True
+    return False
+
+
+# -- the compact form alone (the callers in shields.batch and cbf_envs.vector_kernels) ----
+@kernel
+def rows_eval(C, bz, sidx, kc, ns, Pz, hq, g):  # pragma: no cover - compiled
+    """Polynomial value ``hq[r]`` of every quadratic row and its gradient entries ``g``."""
+    table_fill(C, bz, sidx, kc, ns, _NO_RI, _NO_PF, Pz, _NO_IDX, g, 1.0, False, kc, hq)
+
+
+@kernel
+def rows_fill(C, bz, sidx, kc, ns, Pz, idx, Gflat, sign, hq):  # pragma: no cover - compiled
+    """:func:`rows_eval`, writing ``sign * g[i]`` to ``Gflat[idx[i]]`` (value mode)."""
+    table_fill(C, bz, sidx, kc, ns, _NO_RI, _NO_PF, Pz, idx, Gflat, sign, False, kc, hq)
+
+
+@kernel
+def rows_fill_metric(C, bz, sidx, kc, ns, Pz, idx, Gflat, sign, sc0, hq):  # pragma: no cover
+    """Metric mode of :func:`rows_fill` (see :func:`table_fill`)."""
+    table_fill(C, bz, sidx, kc, ns, _NO_RI, _NO_PF, Pz, idx, Gflat, sign, True, sc0, hq)
+
+
+@kernel
+def rows_values_metric(C, bz, sidx, kc, ns, P, Pz, g, h, midx, inv, sc, met):  # pragma: no cover
+    """:func:`table_values_metric` of the compact form alone."""
+    table_values_metric(C, bz, sidx, kc, ns, _NO_RI, _NO_PF, P, Pz, g, h, midx, inv, sc, met)
+
+
+@kernel
+def crossed(C, bz, sidx, kc, ns, P0, u, dt, h0, arena, Pz, hq, g):  # pragma: no cover
+    """:func:`table_crossed` of the compact form alone."""
+    return table_crossed(C, bz, sidx, kc, ns, _NO_RI, _NO_PF, P0, u, dt, h0, arena, Pz, hq, g)
