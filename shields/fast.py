@@ -72,7 +72,7 @@ class _Parts:
             if spec is not None and len(spec) == b.k:
                 self._quadratic(b, spec, row, metric)
             elif kr is not None and len(kr.rob) == b.k:
-                code = jit.point_code(kr.fn)
+                code = _rk.point_code(kr.fn)
                 for r in range(b.k):
                     self.point.append((code, int(kr.rob[r]), row + r, float(kr.sgn[r]),
                                        np.asarray(kr.prm[r], dtype=float).reshape(-1)))

@@ -76,10 +76,7 @@ def kernel(f=None, **options):
 
 # -- barrier rows: shields.rowkernels (the row table, point kernels of any shape) --------
 from shields.rowkernels import (  # noqa: E402  (they use kernel, above)
-    _row,
-    call_point,
     crossed,
-    point_code,
     rows_eval,
     rows_fill,
     rows_fill_metric,

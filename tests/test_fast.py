@@ -72,20 +72,15 @@ def test_fast_path_matches_reference_solver_on_random_instances(kind, n, kernels
     assert "solver" in paths or "closed_form" in paths
 
 
-@pytest.mark.parametrize("mode", ["jit", "dense", "elementwise"])
-def test_rowset_matches_barrier_evaluate_and_metric(mode, monkeypatch):
-    """Every row path (the kernels on the compact form, the numpy dense form, and the
-    elementwise one that large teams take without the kernels) agrees with each
+@pytest.mark.parametrize("mode", ["jit", "python"])
+def test_rowset_matches_barrier_evaluate_and_metric(mode):
+    """The one row path (the row kernels, compiled or run as Python) agrees with each
     barrier's own evaluate / metric."""
-    import shields.fast
     import shields.jit
 
     if mode == "jit" and not shields.jit.ENABLED:
         pytest.skip("compiled kernels are off")
-    if mode != "jit":
-        monkeypatch.setattr(shields.jit, "ENABLED", False)
-    if mode == "elementwise":
-        monkeypatch.setattr(shields.fast, "DENSE_MAX", 0)
+    on = mode == "jit"
     rng = np.random.default_rng(3)
     P = rng.uniform(-1, 1, size=(4, 2))
     bars: list[Barrier] = [
@@ -94,7 +89,7 @@ def test_rowset_matches_barrier_evaluate_and_metric(mode, monkeypatch):
         Connectivity(0, 2, 0.3, 0.05), Connectivity(1, 3, -0.2, 0.1).negated(),
         PairDistance.all_pairs(4, 0.2), Halfplane(1, [1.0, 2.0], 0.3),
     ]
-    rows = RowSet(bars)
+    rows = RowSet(bars, kernels=on)
     m = 8
     G = np.zeros((rows.k + 2, m))
     buf = np.zeros(G.size + 1)
@@ -108,7 +103,7 @@ def test_rowset_matches_barrier_evaluate_and_metric(mode, monkeypatch):
     assert np.all(Gv[:2] == 0)
     goal = [Disc(0, [0.1, 0.2], 0.3), Ellipse(1, [0.0, -0.1], [0.4, 0.2], 0.7),
             Disc(2, [0.5, 0.5], 0.2).negated(), Connectivity(0, 2, 0.3, 0.05)]
-    mrows = RowSet(goal, metric=True)
+    mrows = RowSet(goal, metric=True, kernels=on)
     Jb = np.zeros(len(goal) * m + 1)
     Jm = Jb[:-1].reshape(len(goal), m)
     v = mrows.fill(RowSet.padded(P), Jm, Jb, 0, 1.0)
@@ -116,8 +111,7 @@ def test_rowset_matches_barrier_evaluate_and_metric(mode, monkeypatch):
     np.testing.assert_allclose(
         Jm, np.vstack([b.metric(P)[1].reshape(1, m) for b in goal]), atol=1e-12)
     np.testing.assert_allclose(mrows.values(P), v, atol=1e-12)
-    assert (rows._dense_form(len(RowSet.padded(P))) is not None) == (mode != "elementwise")
-    assert rows.jit == (mode == "jit")
+    assert rows.jit == on
 
 
 def test_feasible_u_nom_is_returned_without_a_solve():

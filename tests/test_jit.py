@@ -45,7 +45,7 @@ from shields.dynamics import (  # noqa: E402
     Unicycle,
     robotarium_unicycle,
 )
-from shields.fast import DENSE_MAX, RowSet  # noqa: E402
+from shields.fast import RowSet  # noqa: E402
 from shields.shield import CBFQP, GoalSpec, SafetyTerm  # noqa: E402
 
 DT = 0.033
@@ -384,7 +384,7 @@ def fill_both(counts, ra, rb, P, rows_before, m, sign, seed):
         G = g[:-1].reshape(-1, m)
         Pz = RowSet.padded(P)
         if on:
-            name = "rows_fill_metric" if rows.metric else "rows_fill"
+            name = "table_fill"
             h = kernel_calls(counts, name, rows.fill, Pz, G, g, rows_before, sign)
         else:
             h = twin_calls(counts, rows.fill, Pz, G, g, rows_before, sign)
@@ -396,7 +396,6 @@ def fill_both(counts, ra, rb, P, rows_before, m, sign, seed):
 @pytest.mark.parametrize("generic", [False, True])
 def test_rowset_fill_and_values_match_numpy(n, generic, calls):
     rng = np.random.default_rng(200 + n + 1000 * generic)
-    elementwise = False
     for trial in range(12):
         bars = random_bars(rng, n, generic)
         ra, rb = pair(lambda bars=bars: RowSet(bars))
@@ -408,16 +407,19 @@ def test_rowset_fill_and_values_match_numpy(n, generic, calls):
                 (ha, Ga), (hb, Gb) = fill_both(calls, ra, rb, P, 2, m, sign, trial)
                 np.testing.assert_allclose(ha, hb, rtol=1e-12, atol=1e-13)
                 np.testing.assert_allclose(Ga, Gb, rtol=1e-12, atol=1e-13)
-            va = kernel_calls(calls, "rows_eval", ra.values, P)
+                # the reference: each term's own evaluate (the buffers hold garbage
+                # outside each row's sparsity pattern: compare the nonzeros of J)
+                J = np.vstack([b.evaluate(P)[1].reshape(b.k, m) for b in bars])
+                nz = J != 0
+                np.testing.assert_allclose(Ga.reshape(-1, m)[2 : 2 + ra.k][nz], sign * J[nz],
+                                           rtol=1e-12, atol=1e-13)
+                np.testing.assert_allclose(ha, np.concatenate([b.evaluate(P)[0] for b in bars]),
+                                           rtol=1e-12, atol=1e-13)
+            va = kernel_calls(calls, "table_fill", ra.values, P)
             vb = twin_calls(calls, rb.values, P)
             np.testing.assert_allclose(va, vb, rtol=1e-12, atol=1e-13)
             np.testing.assert_allclose(va, np.concatenate([b.value(P) for b in bars]),
                                        rtol=1e-12, atol=1e-13)
-        elementwise |= rb._dense_form(2 * n + 2) is None
-    # large teams: the numpy twin is the elementwise path (dense map above DENSE_MAX)
-    assert elementwise == (n == 30)
-    if n == 30:
-        assert ra.kq * 4 * (2 * n + 2) > DENSE_MAX
 
 
 @pytest.mark.parametrize("n", [1, 3, 10])
@@ -450,9 +452,9 @@ def test_rowset_metric_fill_matches_numpy(n, generic, calls):
 
 @pytest.mark.parametrize("n", [1, 3, 10])
 def test_rowset_values_metric_matches_numpy(n, calls):
-    """``(metric of the first k rows, h)``: one kernel call for a set on the compact
-    form (disc / ellipse metrics from ``h``, connectivity's by its own metric_value),
-    the numpy fallback otherwise; equal to the twin's and to each barrier's metric."""
+    """``(metric of the first k rows, h)``: one kernel call (disc / ellipse metrics
+    from ``h``; connectivity's and a half-plane's by their own metric_value after it);
+    equal to the Python run's and to each barrier's metric."""
     rng = np.random.default_rng(400 + n)
     kinds = set()
     for trial in range(24):
@@ -468,10 +470,10 @@ def test_rowset_values_metric_matches_numpy(n, calls):
         k = sum(b.k for b in props)
         for _ in range(3):
             P = rng.uniform(-1, 1, size=(n, 2))
-            before = calls["rows_values_metric"]
+            before = calls["table_values_metric"]
             ma, ha = ra.values_metric(P, k)
-            kernel = calls["rows_values_metric"] > before
-            assert kernel == ra.pure
+            kernel = calls["table_values_metric"] > before
+            assert kernel  # (one compiled call whatever the rows)
             kinds.add((kernel, len(ra._mplan[k][3]) > 0))  # (kernel, rows not from h)
             mb, hb = twin_calls(calls, rb.values_metric, P, k)
             np.testing.assert_allclose(ha, hb, rtol=1e-12, atol=1e-13)
@@ -479,7 +481,7 @@ def test_rowset_values_metric_matches_numpy(n, calls):
             want = np.concatenate([b.metric(P)[0] for b in props])
             np.testing.assert_allclose(ma, want, rtol=1e-9, atol=1e-10)
             assert ma.shape == (k,) and ha.shape == (ra.k,)
-    assert (True, False) in kinds and (False, True) in kinds
+    assert (True, False) in kinds
     if n >= 2:
         assert (True, True) in kinds
 
@@ -654,7 +656,7 @@ def test_would_violate_matches_numpy(kind, n, calls):
         kernel = ca.problem.jrows is not None
         for sat, uu in ((True, us), (False, u), (True, u)):
             if kernel:
-                wa = kernel_calls(calls, "crossed", qa.would_violate, xr, uu, terms,
+                wa = kernel_calls(calls, "table_crossed", qa.would_violate, xr, uu, terms,
                                   saturated=sat, context=ca)
             else:
                 wa = qa.would_violate(xr, uu, terms, saturated=sat, context=ca)
@@ -705,9 +707,9 @@ def test_task_world_and_encode_match_numpy(name, calls):
             task.phi = -rng.uniform(0, 3) if task is ta else ta.phi
         if t % 2:
             P.flags.writeable = False  # (world caches read-only points)
-        before = calls["rows_values_metric"]
+        before = calls["table_values_metric"]
         ma, ha = ta.world(P)
-        kernel_world += calls["rows_values_metric"] > before
+        kernel_world += calls["table_values_metric"] > before
         mb, hb = twin_calls(calls, tb.world, P)
         np.testing.assert_allclose(ha, hb, rtol=1e-12, atol=1e-13)
         np.testing.assert_allclose(ma, mb, rtol=1e-12, atol=1e-12)
@@ -976,7 +978,7 @@ def env_maker(name, shielded, **kw):
 @pytest.mark.parametrize("name", SCENARIOS)
 def test_random_rollout_matches_numpy(name, shielded, calls):
     uni = cbf_envs.load_scenario(name).dynamics_kind == "unicycle"
-    used = ["clip_saturate", "outside", "encode", "rows_values_metric", "signed_min",
+    used = ["clip_saturate", "outside", "encode", "table_values_metric", "signed_min",
             "neg_sum_min"] + (["unicycle_advance"] if uni else [])
     if shielded:
         used += ["shield_fill", "prefilter"]
@@ -994,7 +996,7 @@ def test_random_rollout_matches_numpy(name, shielded, calls):
 def test_algorithm2_rollout_matches_numpy(name, steps, shielded, rungs, calls):
     make = env_maker(name, shielded, include_reach=True)
     A = compare_rollouts(calls, make, steps, 3, algorithm2_policy,
-                         ["rows_fill_metric", "prefilter", "encode"])
+                         ["table_fill", "prefilter", "encode"])
     if name == "surveillance":
         assert any(s[4]["reached"] for s in A[1:])
         assert len({s[4]["stage"] for s in A}) > 1
@@ -1009,7 +1011,7 @@ def test_random_map_rollout_matches_numpy(seed, calls):
         return ShieldWrapper(gym.make("cbf_envs/RandomLasso-v0", check=False))
 
     A = compare_rollouts(calls, make, 300, seed, random_policy,
-                         ["shield_fill", "prefilter", "rows_values_metric", "encode"])
+                         ["shield_fill", "prefilter", "table_values_metric", "encode"])
     assert any(s[4]["shield"]["intervened"] for s in A[1:])
 
 

@@ -13,7 +13,6 @@ from cbf_envs.shapes.rectangle import Rectangle, RoundedRectangle, rect_point
 from cbf_envs.sim import Simulation
 from shields import jit
 from shields.barriers import Negated
-from shields.fast import RowSet
 
 
 def rect_dict(spec, rect, dynamics="single_integrator", start=(-1.0, 0.0), **extra):
