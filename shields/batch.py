@@ -379,7 +379,7 @@ def compile_shield(qp, x: np.ndarray, objectives: list, scale: float) -> ShieldT
     if not jit.ENABLED:
         return None
     probs = [qp._problem(x, terms, None) for terms in objectives]
-    if any(p._jfill is None for p in probs):
+    if any(p._jfill is None or p.srows.kp for p in probs):  # (point rows: not batched)
         return None
     kbs = {p.kb for p in probs}
     if len(kbs) != 1:

@@ -9,7 +9,8 @@ costs forty calls. The kernels here do one such stage in one call of compiled co
   in the same call; :mod:`shields.rowkernels`), writing the gradients into the QP's
   matrix in place (:func:`rows_eval` / :func:`rows_fill` / :func:`rows_fill_metric`:
   the compact form alone);
-* :func:`shield_fill` -- all of :meth:`shields.problem.Problem.fill` for a shield;
+* :func:`shield_fill_table` (:func:`shield_fill`: the compact form alone) -- all of
+  :meth:`shields.problem.Problem.fill` for a shield;
 * :func:`prefilter` -- :meth:`shields.problem.Problem.solve`'s first tries: ``u_ref``
   itself, the projection onto the one violated row or onto the box, each checked
   against the stacked rows;
@@ -41,7 +42,7 @@ import numpy as np
 __all__ = ["ENABLED", "kernel", "rows_eval", "rows_fill", "rows_fill_metric",
            "rows_values_metric", "shield_fill", "residual", "prefilter", "crossed",
            "all_finite", "clip_saturate", "unicycle_advance", "head_write", "head_gauge",
-           "body_fill", "head_fill", "goal_reach", "zcbf_rhs", "table_fill",
+           "body_fill", "head_fill", "goal_reach", "zcbf_rhs", "table_fill", "shield_fill_table",
            "table_values_metric", "table_crossed"]
 
 
@@ -87,11 +88,22 @@ from shields.rowkernels import (  # noqa: E402  (they use kernel, above)
 )
 
 _NO_IDX = np.zeros(0, dtype=np.intp)
+_NO_RI = np.zeros(0, dtype=np.int64)
+_NO_PF = np.zeros((0, 1))
 
 
 @kernel
 def shield_fill(P, x, uni, om_idx, prm, box_hi, box_lo, walls, alpha, C, bz, sidx, kc, ns,
-                ri, pf, idx, margin, buf, hx, K, k0, Pz, h0, lo, hi):  # pragma: no cover
+                idx, margin, buf, hx, K, k0, Pz, h0, lo, hi):  # pragma: no cover - compiled
+    """:func:`shield_fill_table` of the compact form alone (:mod:`shields.batch`)."""
+    shield_fill_table(P, x, uni, om_idx, prm, box_hi, box_lo, walls, alpha, C, bz, sidx, kc,
+                      ns, idx, margin, buf, hx, K, k0, Pz, _NO_RI, _NO_PF, h0, lo, hi)
+
+
+@kernel
+def shield_fill_table(P, x, uni, om_idx, prm, box_hi, box_lo, walls, alpha, C, bz, sidx, kc,
+                      ns, idx, margin, buf, hx, K, k0, Pz, ri, pf, h0, lo,
+                      hi):  # pragma: no cover - compiled
     """:meth:`shields.problem.Problem.fill` of a shield problem (no goal rows, linear
     ``alpha``): ``Pz = (P, 0, 1)``; for a unicycle (``uni``) the heading-dependent
     limit rows (:func:`head_write`, parameters ``prm``) of each heading ``x[:, 2]`` at
@@ -100,7 +112,8 @@ def shield_fill(P, x, uni, om_idx, prm, box_hi, box_lo, walls, alpha, C, bz, sid
     (``walls = alpha (xmax, ymax, xmin, ymin)``, empty: no arena), also written to the
     ``+-I`` rows of ``hx``; the ZCBF rows (``-grad h`` into ``buf`` at ``idx``, ``h``
     into ``h0``, ``alpha h - margin`` into ``hx[k0:K]``) of the row table
-    ``(C, bz, sidx, kc, ns, ri, pf)`` (:mod:`shields.rowkernels`).
+    ``(C, bz, sidx, kc, ns, ri, pf)`` (:mod:`shields.rowkernels`; ``ri, pf`` after the
+    scratch ``Pz``, so that the compact form keeps its place for :mod:`shields.batch`).
     """
     n = P.shape[0]
     m = 2 * n

@@ -212,7 +212,7 @@ class Problem:
         return rows
 
     def _jit_fill_args(self) -> tuple | None:
-        """The constant arguments of :func:`shields.jit.shield_fill`, or None where it
+        """The constant arguments of :func:`shields.jit.shield_fill_table`, or None where it
         does not apply (goal rows, a non-linear ``alpha``, state-dependent limits other
         than the unicycle's).
         """
@@ -229,8 +229,8 @@ class Problem:
         self._jmargin = margin
         return (self.uni, om, prm, np.ascontiguousarray(self.box_hi).reshape(-1),
                 np.ascontiguousarray(self.box_lo).reshape(-1), walls, float(qp.alpha),
-                *self.jrows, idx, margin, self.buf, self.hx, self.K, self.kg + self.kl,
-                np.empty(self.m + 2))
+                *self.jrows[:5], idx, margin, self.buf, self.hx, self.K, self.kg + self.kl,
+                np.empty(self.m + 2), *self.jrows[5:])
 
     def crossed(self, P0: np.ndarray, u: np.ndarray, dt: float, arena: np.ndarray,
                 h0: np.ndarray | None = None) -> bool:
@@ -253,7 +253,7 @@ class Problem:
         if self._jfill is not None:
             jf = self._jfill
             h0, lo, hi = np.empty(self.ks), np.empty(self.m), np.empty(self.m)
-            jit.shield_fill(P, x, *jf, h0, lo, hi)
+            jit.shield_fill_table(P, x, *jf, h0, lo, hi)
             self.h0 = h0
             if self.kb:  # the body-collision rows (the kernel twin of _body)
                 jit.body_fill(x, P, self.bI, self.bJ, self.b_beta, self.b_ratio, self.b_dist,

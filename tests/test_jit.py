@@ -533,7 +533,7 @@ def test_problem_fill_matches_numpy(kind, n, arena, alpha_kind, calls):
             x = random_state(rng, da, n, spread=1.1 if t % 2 else 0.9)  # some outside
             P = da.point(x)
             if fused:
-                lo_a, hi_a = kernel_calls(calls, "shield_fill", pa.fill, x, P)
+                lo_a, hi_a = kernel_calls(calls, "shield_fill_table", pa.fill, x, P)
             else:
                 lo_a, hi_a = pa.fill(x, P)
             lo_b, hi_b = twin_calls(calls, pb.fill, x, P)
@@ -981,7 +981,7 @@ def test_random_rollout_matches_numpy(name, shielded, calls):
     used = ["clip_saturate", "outside", "encode", "table_values_metric", "signed_min",
             "neg_sum_min"] + (["unicycle_advance"] if uni else [])
     if shielded:
-        used += ["shield_fill", "prefilter"]
+        used += ["shield_fill_table", "prefilter"]
     A = compare_rollouts(calls, env_maker(name, shielded), 300, SCENARIOS.index(name),
                          random_policy, used)
     if shielded:  # the shield did something to compare
@@ -1011,7 +1011,7 @@ def test_random_map_rollout_matches_numpy(seed, calls):
         return ShieldWrapper(gym.make("cbf_envs/RandomLasso-v0", check=False))
 
     A = compare_rollouts(calls, make, 300, seed, random_policy,
-                         ["shield_fill", "prefilter", "table_values_metric", "encode"])
+                         ["shield_fill_table", "prefilter", "table_values_metric", "encode"])
     assert any(s[4]["shield"]["intervened"] for s in A[1:])
 
 
@@ -1032,9 +1032,9 @@ def test_parallel_env_rollout_matches_numpy(calls):
                 break
         return out
 
-    before = calls["shield_fill"]
+    before = calls["shield_fill_table"]
     A = run()
-    assert calls["shield_fill"] > before and calls["encode"] > 0
+    assert calls["shield_fill_table"] > before and calls["encode"] > 0
     B = twin_calls(calls, run)
     assert len(A) == len(B) == 301
     for t, (a, b) in enumerate(zip(A, B, strict=True)):
