@@ -15,9 +15,12 @@ type or name.
   (``half_extent``, ``reach``, ``label_offset``) and drawing (``patch``) -- plus its
   module on the import line of ``cbf_envs/shapes/__init__.py``. For the compiled path
   the barrier offers :meth:`Barrier.quadratic_rows` (a quadratic form) or
-  :meth:`Barrier.kernel_rows` (its own :func:`shields.jit.kernel`, see
-  :class:`shields.barriers.KernelRows`); ``cbf_envs/shapes/rectangle.py`` is the
-  worked example. ``cbf_envs.shapes.available_shapes()``.
+  :meth:`Barrier.kernel_rows`: a point kernel ``@kernel(inline="always") def
+  f(prm, px, py, metric) -> (v, dv/dx, dv/dy)`` with the rows' parameters
+  (:class:`shields.barriers.KernelRows`); its rows then run in the same compiled call
+  as every other row (:mod:`shields.rowkernels`), at a quadratic shape's speed.
+  ``cbf_envs/shapes/rectangle.py`` is the worked example.
+  ``cbf_envs.shapes.available_shapes()``.
 * **A dynamics model** (``dynamics = "name"``): a :class:`Dynamics` subclass with the
   class attributes and methods listed in :mod:`shields.dynamics` ("Adding a model"),
   then ``register_dynamics("name", Cls)``; ``available_dynamics()``.

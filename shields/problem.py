@@ -95,11 +95,7 @@ class Problem:
     def _safety_setup(self, safety) -> None:
         """The ZCBF rows: one RowSet, slack weights, discrete-time margins."""
         qp = self.qp
-        # terms on their own kernels (KernelRows) go last, so that the quadratic rows
-        # are rows 0..kq-1 for shields.jit.shield_fill (names and weights follow)
-        safety = sorted(safety, key=lambda t: t.barrier.quadratic_rows(False) is None
-                        and t.barrier.kernel_rows() is not None)
-        bars = [t.barrier for t in safety]
+        bars = [t.barrier for t in safety]  # (rows of every shape in one row table)
         self.srows = RowSet(bars, kernels=self.jit)
         self.ks = ks = self.srows.k
         self.names = self.srows.names

@@ -318,9 +318,7 @@ def test_zcbf_rows_state_the_rows_the_shield_fills():
                 prob = qp.compile(x, terms)
                 prob.fill(x, P)
                 k0 = prob.kg + prob.kl
-                bars = [t.barrier for t in sorted(
-                    terms, key=lambda t: t.barrier.quadratic_rows(False) is None
-                    and t.barrier.kernel_rows() is not None)]
+                bars = [t.barrier for t in terms]  # (in their order, every shape)
                 h = np.concatenate([b.value(P) for b in bars])
                 Lg = np.concatenate([b.evaluate(P)[1].reshape(b.k, -1) for b in bars])
                 curv = np.concatenate([b.curvature for b in bars])

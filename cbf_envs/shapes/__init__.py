@@ -5,9 +5,10 @@ shape: the keys of its ``[regions.X]`` table and their bounds (:meth:`Shape.from
 errors through :mod:`cbf_envs.schema`), its barrier ``h`` and distance-like goal metric
 with their compiled form (:meth:`Shape.barrier`, a :class:`shields.barriers.Barrier`
 offering :meth:`~shields.barriers.Barrier.quadratic_rows` or
-:meth:`~shields.barriers.Barrier.kernel_rows`), its extent (arena check, random maps,
-label placement) and its drawing (:meth:`Shape.patch`). Nothing outside the class
-switches on the shape's name.
+:meth:`~shields.barriers.Barrier.kernel_rows`, a compiled point kernel that
+:class:`shields.fast.RowSet` calls in the same compiled call as the quadratic rows),
+its extent (arena check, random maps, label placement) and its drawing
+(:meth:`Shape.patch`). Nothing outside the class switches on the shape's name.
 
 Adding a shape: write ``cbf_envs/shapes/<name>.py`` with the class decorated by
 ``@register_shape``, and add its module to the import line below (or import your own
