@@ -87,7 +87,6 @@ from shields.rowkernels import (  # noqa: E402  (they use kernel, above)
     table_values_metric,
 )
 
-_NO_IDX = np.zeros(0, dtype=np.intp)
 _NO_RI = np.zeros(0, dtype=np.int64)
 _NO_PF = np.zeros((0, 1))
 

@@ -861,10 +861,7 @@ def test_outside_non_finite_point_matches_numpy(name, calls):
 @pytest.mark.parametrize("name", ["corridor", "swarm10"])
 def test_world_non_finite_point(name, calls, monkeypatch):
     """A NaN labelled point: the rows that read it are NaN, and the kernel leaves every
-    other row as it is, like the numpy elementwise path (the numpy dense product
-    ``L @ Pz`` spreads a NaN into every row, as 0 * NaN is NaN)."""
-    import shields.fast
-
+    other row as it is (compiled and run as Python alike)."""
     ea, _ = env_pair(name)
     with twins():
         eb = LassoEnv(name)
@@ -873,10 +870,7 @@ def test_world_non_finite_point(name, calls, monkeypatch):
         P = ea.sim.points().copy()
         P[i, 0] = np.nan
         ma, ha = ea.sim.task.world(P)
-        with monkeypatch.context() as m:
-            m.setattr(shields.fast, "DENSE_MAX", 0)
-            eb.sim.task._world_h._dense.clear()
-            mb, hb = twin_calls(calls, eb.sim.task.world, P)
+        mb, hb = twin_calls(calls, eb.sim.task.world, P)
         assert np.isnan(ha).any() and not np.isnan(ha).all(), f"NaN at robot {i} of {n}"
         np.testing.assert_allclose(ha, hb, rtol=0, atol=1e-12, err_msg=f"h, NaN at robot {i}")
         np.testing.assert_allclose(ma, mb, rtol=0, atol=1e-12, err_msg=f"metric, NaN at {i}")
