@@ -49,19 +49,15 @@ _NO_PF = np.zeros((0, 1))
 _POINT_PY: dict[int, object] = {}
 _CODES: dict[object, int] = {}
 
-try:  # (numba is a dependency; without it, or with CBF_ENVS_JIT=0, kernels are Python)
-    from numba import types as _nt
-    from numba.core.registry import CPUDispatcher as _Dispatcher
-except ImportError:  # pragma: no cover
-    _nt = _Dispatcher = None
+#: what a point kernel is compiled for: ``(prm, px, py, metric) -> (v, v_x, v_y)``
+#: (a numba signature; None without numba)
+POINT_SIGNATURE = None
 
-if _nt is not None:
-    _RET = _nt.UniTuple(_nt.float64, 3)
-    #: what a point kernel is compiled for: ``(prm, px, py, metric) -> (v, v_x, v_y)``
-    POINT_SIGNATURE = _RET(_nt.Array(_nt.float64, 1, "A"), _nt.float64, _nt.float64,
-                           _nt.boolean)
-else:  # pragma: no cover
-    POINT_SIGNATURE = None
+
+def _is_dispatcher(fn) -> bool:
+    from numba.core.dispatcher import Dispatcher
+
+    return isinstance(fn, Dispatcher)
 
 
 def point_code(fn) -> int:
@@ -75,7 +71,7 @@ def point_code(fn) -> int:
     code = _CODES.get(fn)
     if code is not None:
         return code
-    if _njit is not None and _Dispatcher is not None and isinstance(fn, _Dispatcher):
+    if _njit is not None and _is_dispatcher(fn):
         from numba.experimental.function_type import _get_wrapper_address
 
         try:
@@ -96,23 +92,31 @@ def call_point(code, prm, px, py, metric):
     return _POINT_PY[int(code)](prm, px, py, metric)
 
 
-if _njit is not None and _nt is not None:
-    from llvmlite import ir as _ir
+def _bind_compiled() -> None:
+    """The compiled form of :func:`call_point`: a call through the code as a pointer to
+    the C entry point of :data:`POINT_SIGNATURE` (numba is imported here, not at module
+    level: a Robotarium bundle has no numba).
+    """
+    global POINT_SIGNATURE
+    from llvmlite import ir
+    from numba import types as nt
     from numba.extending import intrinsic, overload
 
+    ret = nt.UniTuple(nt.float64, 3)
+    POINT_SIGNATURE = ret(nt.Array(nt.float64, 1, "A"), nt.float64, nt.float64, nt.boolean)
+
     @intrinsic
-    def _call_ptr(typingctx, code, prm, px, py, metric):
-        """Call the C entry point at address ``code`` (:data:`POINT_SIGNATURE`)."""
-        if not (isinstance(prm, _nt.Array) and prm.ndim == 1 and prm.dtype == _nt.float64):
+    def call_ptr(typingctx, code, prm, px, py, metric):
+        if not (isinstance(prm, nt.Array) and prm.ndim == 1 and prm.dtype == nt.float64):
             return None
-        sig = _RET(_nt.int64, prm, _nt.float64, _nt.float64, _nt.boolean)
+        sig = ret(nt.int64, prm, nt.float64, nt.float64, nt.boolean)
 
         def codegen(context, builder, signature, args):
             addr, p, x, y, m = args
             arg_ty = context.get_value_type(POINT_SIGNATURE.args[0])  # (same for any layout)
-            fnty = _ir.FunctionType(context.get_value_type(_RET),
-                                    [arg_ty, _ir.DoubleType(), _ir.DoubleType(),
-                                     context.get_value_type(_nt.boolean)])
+            fnty = ir.FunctionType(context.get_value_type(ret),
+                                   [arg_ty, ir.DoubleType(), ir.DoubleType(),
+                                    context.get_value_type(nt.boolean)])
             return builder.call(builder.inttoptr(addr, fnty.as_pointer()), [p, x, y, m])
 
         return sig, codegen
@@ -120,9 +124,13 @@ if _njit is not None and _nt is not None:
     @overload(call_point)
     def _call_point_compiled(code, prm, px, py, metric):
         def impl(code, prm, px, py, metric):  # pragma: no cover - compiled
-            return _call_ptr(code, prm, px, py, metric)
+            return call_ptr(code, prm, px, py, metric)
 
         return impl
+
+
+if _njit is not None:
+    _bind_compiled()
 
 
 @kernel(inline="always")  # (a call per row would cost more than the row)
