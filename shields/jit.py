@@ -77,6 +77,7 @@ def kernel(f=None, **options):
 
 # -- barrier rows: shields.rowkernels (the row table, point kernels of any shape) --------
 from shields.rowkernels import (  # noqa: E402  (they use kernel, above)
+    _fill,
     crossed,
     rows_eval,
     rows_fill,
@@ -99,7 +100,7 @@ def shield_fill(P, x, uni, om_idx, prm, box_hi, box_lo, walls, alpha, C, bz, sid
                       ns, idx, margin, buf, hx, K, k0, Pz, _NO_RI, _NO_PF, h0, lo, hi)
 
 
-@kernel
+@kernel(inline="always")  # (shield_fill gets its copy on the compact form alone)
 def shield_fill_table(P, x, uni, om_idx, prm, box_hi, box_lo, walls, alpha, C, bz, sidx, kc,
                       ns, idx, margin, buf, hx, K, k0, Pz, ri, pf, h0, lo,
                       hi):  # pragma: no cover - compiled
@@ -141,7 +142,7 @@ def shield_fill_table(P, x, uni, om_idx, prm, box_hi, box_lo, walls, alpha, C, b
         hx[K + j] = up
         hx[K + m + j] = -dn
     if h0.shape[0]:
-        table_fill(C, bz, sidx, kc, ns, ri, pf, Pz, idx, buf, -1.0, False, kc, h0)
+        _fill(C, bz, sidx, kc, ns, ri, pf, Pz, idx, buf, -1.0, False, kc, h0)
         for r in range(h0.shape[0]):
             hx[k0 + r] = alpha * h0[r] - margin[r]
 

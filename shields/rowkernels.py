@@ -155,6 +155,13 @@ def _row(C, bz, sidx, kc, ns, Pz, r, out, idx, sign):  # pragma: no cover - comp
 @kernel
 def table_fill(C, bz, sidx, kc, ns, ri, pf, Pz, idx, out, sign, metric, sc0,
                h):  # pragma: no cover - compiled
+    """Every row of the row table at ``Pz`` (:func:`_fill`)."""
+    _fill(C, bz, sidx, kc, ns, ri, pf, Pz, idx, out, sign, metric, sc0, h)
+
+
+@kernel(inline="always")  # (each caller gets a copy specialised on its constants)
+def _fill(C, bz, sidx, kc, ns, ri, pf, Pz, idx, out, sign, metric, sc0,
+          h):  # pragma: no cover - compiled
     """Every row of the row table at the padded points ``Pz``: its value (``metric``:
     its distance-like metric) into ``h`` at its position, ``sign *`` its gradient into
     ``out[idx[i]]`` (``out[i]`` for an empty ``idx``), entries ``i``: the quadratic
@@ -195,6 +202,13 @@ def table_fill(C, bz, sidx, kc, ns, ri, pf, Pz, idx, out, sign, metric, sc0,
 @kernel
 def table_values_metric(C, bz, sidx, kc, ns, ri, pf, P, Pz, g, h, midx, inv, sc,
                         met):  # pragma: no cover - compiled
+    """:func:`_values_metric`."""
+    _values_metric(C, bz, sidx, kc, ns, ri, pf, P, Pz, g, h, midx, inv, sc, met)
+
+
+@kernel(inline="always")
+def _values_metric(C, bz, sidx, kc, ns, ri, pf, P, Pz, g, h, midx, inv, sc,
+                   met):  # pragma: no cover - compiled
     """``h`` of every row at the points ``P`` (N, 2), and the metric of the first
     ``met.size`` rows: ``met[midx[j]] = sc[j] (1 - sqrt(max(1 - h inv[j], 0)))`` for the
     disc and ellipse rows (:meth:`shields.fast.RowSet.metric_from`), the point rows'
@@ -206,7 +220,7 @@ def table_values_metric(C, bz, sidx, kc, ns, ri, pf, P, Pz, g, h, midx, inv, sc,
         Pz[2 * a + 1] = P[a, 1]
     Pz[2 * n] = 0.0
     Pz[2 * n + 1] = 1.0
-    table_fill(C, bz, sidx, kc, ns, ri, pf, Pz, _NO_IDX, g, 1.0, False, kc, h)
+    _fill(C, bz, sidx, kc, ns, ri, pf, Pz, _NO_IDX, g, 1.0, False, kc, h)
     for j in range(midx.shape[0]):
         q = 1.0 - h[midx[j]] * inv[j]
         if q < 0.0:
@@ -224,6 +238,13 @@ def table_values_metric(C, bz, sidx, kc, ns, ri, pf, P, Pz, g, h, midx, inv, sc,
 @kernel
 def table_crossed(C, bz, sidx, kc, ns, ri, pf, P0, u, dt, h0, arena, Pz, hq,
                   g):  # pragma: no cover - compiled
+    """:func:`_crossed`."""
+    return _crossed(C, bz, sidx, kc, ns, ri, pf, P0, u, dt, h0, arena, Pz, hq, g)
+
+
+@kernel(inline="always")
+def _crossed(C, bz, sidx, kc, ns, ri, pf, P0, u, dt, h0, arena, Pz, hq,
+             g):  # pragma: no cover - compiled
     """Whether the points ``P0 + u dt`` leave a row with ``h0 >= 0`` (``h0`` at ``P0``),
     or cross an arena wall (``arena = (xmin, xmax, ymin, ymax)``, empty: none), or ``u``
     is not finite. ``Pz``, ``hq``, ``g``: scratch (``2N + 2``, rows, gradient entries).
@@ -239,7 +260,7 @@ def table_crossed(C, bz, sidx, kc, ns, ri, pf, P0, u, dt, h0, arena, Pz, hq,
     Pz[2 * n + 1] = 1.0
     nr = kc.shape[0] + pf.shape[0]
     if nr:
-        table_fill(C, bz, sidx, kc, ns, ri, pf, Pz, _NO_IDX, g, 1.0, False, kc, hq)
+        _fill(C, bz, sidx, kc, ns, ri, pf, Pz, _NO_IDX, g, 1.0, False, kc, hq)
         for r in range(nr):
             if hq[r] < 0.0 and h0[r] >= 0.0:
                 return True
@@ -257,28 +278,28 @@ def table_crossed(C, bz, sidx, kc, ns, ri, pf, P0, u, dt, h0, arena, Pz, hq,
 @kernel
 def rows_eval(C, bz, sidx, kc, ns, Pz, hq, g):  # pragma: no cover - compiled
     """Polynomial value ``hq[r]`` of every quadratic row and its gradient entries ``g``."""
-    table_fill(C, bz, sidx, kc, ns, _NO_RI, _NO_PF, Pz, _NO_IDX, g, 1.0, False, kc, hq)
+    _fill(C, bz, sidx, kc, ns, _NO_RI, _NO_PF, Pz, _NO_IDX, g, 1.0, False, kc, hq)
 
 
 @kernel
 def rows_fill(C, bz, sidx, kc, ns, Pz, idx, Gflat, sign, hq):  # pragma: no cover - compiled
     """:func:`rows_eval`, writing ``sign * g[i]`` to ``Gflat[idx[i]]`` (value mode)."""
-    table_fill(C, bz, sidx, kc, ns, _NO_RI, _NO_PF, Pz, idx, Gflat, sign, False, kc, hq)
+    _fill(C, bz, sidx, kc, ns, _NO_RI, _NO_PF, Pz, idx, Gflat, sign, False, kc, hq)
 
 
 @kernel
 def rows_fill_metric(C, bz, sidx, kc, ns, Pz, idx, Gflat, sign, sc0, hq):  # pragma: no cover
     """Metric mode of :func:`rows_fill` (see :func:`table_fill`)."""
-    table_fill(C, bz, sidx, kc, ns, _NO_RI, _NO_PF, Pz, idx, Gflat, sign, True, sc0, hq)
+    _fill(C, bz, sidx, kc, ns, _NO_RI, _NO_PF, Pz, idx, Gflat, sign, True, sc0, hq)
 
 
 @kernel
 def rows_values_metric(C, bz, sidx, kc, ns, P, Pz, g, h, midx, inv, sc, met):  # pragma: no cover
     """:func:`table_values_metric` of the compact form alone."""
-    table_values_metric(C, bz, sidx, kc, ns, _NO_RI, _NO_PF, P, Pz, g, h, midx, inv, sc, met)
+    _values_metric(C, bz, sidx, kc, ns, _NO_RI, _NO_PF, P, Pz, g, h, midx, inv, sc, met)
 
 
 @kernel
 def crossed(C, bz, sidx, kc, ns, P0, u, dt, h0, arena, Pz, hq, g):  # pragma: no cover
     """:func:`table_crossed` of the compact form alone."""
-    return table_crossed(C, bz, sidx, kc, ns, _NO_RI, _NO_PF, P0, u, dt, h0, arena, Pz, hq, g)
+    return _crossed(C, bz, sidx, kc, ns, _NO_RI, _NO_PF, P0, u, dt, h0, arena, Pz, hq, g)
