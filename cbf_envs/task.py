@@ -28,7 +28,10 @@ It knows the state only through the labelled points ``P`` (N, 2). Everything a s
 needs at the new points -- cost, goal distances, the observation's region and named
 values, the collision flag -- comes from one evaluation of every proposition
 (:meth:`Task.world`: ``h`` and the distance-like metric of each proposition, plus the
-inter-robot distance rows), cached for the points of the last :meth:`Task.update`.
+inter-robot distance rows), kept as the :class:`World` of the last points evaluated. The
+cache is keyed on the points' values (shape, dtype and bytes), not on the array object:
+an equal copy is served the same values, and an array changed in place is evaluated
+afresh (so a caller never gets values of points it no longer holds).
 """
 
 from __future__ import annotations
@@ -41,14 +44,43 @@ from cbf_envs import kernels
 from cbf_envs.lasso import Lasso, Objective
 from cbf_envs.scenario import Scenario
 from cbf_envs.spec import Literal
+from cbf_envs.task_lasso import LassoTerms
 from shields import jit
 from shields.barriers import Barrier
 from shields.fast import RowSet
 from shields.shield import GoalSpec, SafetyTerm
 
-__all__ = ["Task", "StepEvents", "VIOLATION_TOL"]
+__all__ = ["Task", "StepEvents", "World", "VIOLATION_TOL"]
 
 VIOLATION_TOL = 1e-9  # h below -VIOLATION_TOL counts as a violation (float rounding only)
+
+
+class World:
+    """Every proposition evaluated once at one set of labelled points (see :meth:`Task.world`).
+
+    ``metric`` (n_props,) m and ``h`` (n_props + n_pairs,) are read-only (shared by every
+    caller at these points); ``shape``, ``dtype`` and ``data`` (the bytes) identify the
+    points, and ``lasso`` memoises :meth:`Task.lasso_potential` per objective index (the task
+    clears it when ``next_weight`` changes).
+    """
+
+    __slots__ = ("shape", "dtype", "data", "metric", "h", "pair", "lasso")
+
+    def __init__(self, P: np.ndarray, metric: np.ndarray, h: np.ndarray):
+        metric.flags.writeable = h.flags.writeable = False
+        self.shape, self.dtype, self.data = P.shape, P.dtype, P.tobytes()
+        self.metric, self.h = metric, h
+        self.pair = (metric, h)  # what Task.world returns
+        self.lasso: dict[int, float] = {}
+
+    def holds(self, P: np.ndarray) -> bool:
+        """Whether ``P`` has these points' values: same bytes, shape and dtype (so the
+        same evaluation, bit for bit), whichever array holds them.
+        """
+        return P.tobytes() == self.data and P.shape == self.shape and P.dtype is self.dtype
+
+
+_NO_WORLD = World(np.zeros((0, 0)), np.zeros(0), np.zeros(0))  # (matches no points)
 
 
 @dataclass
@@ -70,7 +102,7 @@ class StepEvents:
     cost_collision: float = 0.0
 
 
-class Task:
+class Task(LassoTerms):
     """Stage tracking for one scenario (see module docstring)."""
 
     def __init__(
@@ -129,9 +161,8 @@ class Task:
         self.diag = float(np.hypot(xmax - xmin, ymax - ymin))
         self._plan_lasso(pidx)
         self.next_weight = 0.5
-        self._wP: np.ndarray | None = None
         self._problem_qp, self._problems = None, {}  # Task.problem
-        self._w: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))
+        self._world: World = _NO_WORLD  # the last points evaluated (Task.at)
         self.reset()
 
     def __getstate__(self):  # the compiled problems are rebuilt on first use
@@ -204,22 +235,27 @@ class Task:
         return self._bar[lit]
 
     # -- evaluation ---------------------------------------------------------------------
+    def at(self, P: np.ndarray) -> World:
+        """The :class:`World` at the points ``P`` (N, 2), m: one evaluation of every
+        proposition, reused while the points keep the same values (shape, dtype and
+        bytes: :meth:`World.holds`), whichever array holds them.
+        """
+        w = self._world
+        if P.tobytes() == w.data and P.shape == w.shape and P.dtype is w.dtype:  # (holds)
+            return w
+        m, h = self._world_h.values_metric(P, self._n_props)
+        w = self._world = World(P, m, h)
+        return w
+
     def world(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(metric, h)`` at the points ``P``: the distance-like value (m) of every
         proposition (:meth:`Scenario.propositions` order), and ``h`` of every
         proposition followed by the inter-robot distance rows
         (``|p_i - p_j|^2 - d^2``, pairs in ``PairDistance.all_pairs`` order).
 
-        Cached for the last read-only ``P`` evaluated (:meth:`Simulation.points`
-        returns read-only arrays, so a cached array cannot change under the cache).
+        Read-only arrays, evaluated once per set of point values (:meth:`at`).
         """
-        if P is self._wP:
-            return self._w
-        w = self._world_h.values_metric(P, self._n_props)
-        if not P.flags.writeable:
-            w[0].flags.writeable = w[1].flags.writeable = False  # shared: read-only
-            self._w, self._wP = w, P
-        return w
+        return self.at(P).pair
 
     def collision_values(self, P: np.ndarray) -> np.ndarray:
         """``|p_i - p_j|^2 - d^2`` of every robot pair (empty without collision rows)."""
@@ -228,10 +264,7 @@ class Task:
     def collided(self, P: np.ndarray) -> bool:
         """Whether two robots are closer than the collision distance (by over 1e-9)."""
         h = self.world(P)[1]
-        if self._jit:
-            return bool(kernels.signed_min(h, self._no_idx, self._no_sign, self._n_props) < -1e-9)
-        col = h[self._n_props :]
-        return bool(len(col)) and float(col[col.argmin()]) < -1e-9
+        return bool(kernels.signed_min(h, self._no_idx, self._no_sign, self._n_props) < -1e-9)
 
     def literal_values(self, P: np.ndarray) -> dict[Literal, float]:
         return {lit: float(b.value(P)[0]) for lit, b in self._bar.items()}
@@ -254,142 +287,15 @@ class Task:
     def potential(self, P: np.ndarray, index: int | None = None) -> float:
         return float(sum(v for v in self.goal_distances(P, index).tolist() if v < 0.0))
 
-    # -- the lasso potential and the robots' targets -----------------------------------
-    def _robots_of(self, lit: Literal) -> tuple[int, ...]:
-        sc = self.scenario
-        if lit.prop in sc.named:
-            return tuple(sc.robot_index(r) for r in sc.named[lit.prop]["robots"])
-        return (sc.robot_index(lit.robot),) if lit.robot in sc.robots else ()
-
-    def _plan_lasso(self, pidx: dict[str, int]) -> None:
-        """Per objective: the literals of the lasso potential (proposition index, sign,
-        weight kind, robots) and every robot's current / next goal region.
-        """
-        K, n = len(self.objectives), self.scenario.n
-        self._lasso_terms = []
-        self._targets: list[tuple[list[str | None], list[str | None]]] = []
-
-        def about(i: int, r: int) -> list[Literal]:
-            return [lit for lit in sorted(self.objectives[i].gamma) if r in self._robots_of(lit)]
-
-        def later(i: int, r: int) -> int | None:
-            j = i
-            for _ in range(K):
-                j = self.lasso.next_index(j)
-                if about(j, r):
-                    return j
-            return None
-
-        def region(lits: list[Literal]) -> str | None:
-            for lit in lits:
-                if lit.positive and lit.region in self.scenario.regions:
-                    return lit.region
-            return None
-
-        for i, o in enumerate(self.objectives):
-            terms = [(lit, 0) for lit in sorted(o.gamma)]
-            seen = set(o.gamma)
-            cur, nxt = [], []
-            for r in range(n):
-                j = later(i, r)
-                cur.append(region(about(i, r)))
-                nxt.append(region(about(j, r)) if j is not None else None)
-                if about(i, r) or j is None:
-                    continue
-                for lit in about(j, r):
-                    if lit not in seen:
-                        seen.add(lit)
-                        terms.append((lit, 1))
-            idx = np.array([pidx[lit.prop] for lit, _ in terms], dtype=np.intp)
-            sign = np.array([1.0 if lit.positive else -1.0 for lit, _ in terms])
-            kind = np.array([k for _, k in terms], dtype=float)
-            share = np.zeros((len(terms), n))  # each literal split among its robots
-            for t, (lit, _) in enumerate(terms):
-                rs = self._robots_of(lit)
-                for r in rs:
-                    share[t, r] = 1.0 / len(rs)
-            self._lasso_terms.append((idx, sign, kind, share))
-            self._targets.append((cur, nxt))
-        self._lpP: np.ndarray | None = None
-        self._lp = (-1, 0.0)
-
-    @property
-    def next_weight(self) -> float:
-        """Weight of an idle robot's next-goal literals in :meth:`lasso_potential`."""
-        return self._next_weight
-
-    @next_weight.setter
-    def next_weight(self, w: float) -> None:
-        w = float(w)
-        if w == getattr(self, "_next_weight", None):
-            return
-        if not (np.isfinite(w) and w >= 0):
-            raise ValueError(f"next_weight must be finite and >= 0, got {w!r}")
-        self._next_weight = w
-        self._weights = [1.0 + (w - 1.0) * t[2] for t in self._lasso_terms]
-        self._plans_lp = [list(zip(t[0].tolist(), t[1].tolist(), wt.tolist(), strict=True))
-                          for t, wt in zip(self._lasso_terms, self._weights, strict=True)]
-        self._bound = max((self.diag * float(wt.sum()) for wt in self._weights), default=0.0)
-        self._lpP = None
-
-    def _lasso_weights(self, i: int) -> np.ndarray:
-        return self._weights[i]
-
-    @property
-    def lasso_bound(self) -> float:
-        """``D``: the largest ``-``:meth:`lasso_potential` of any objective (m)."""
-        return self._bound
-
-    def lasso_shortfalls(self, P: np.ndarray, index: int | None = None) -> np.ndarray:
-        """Per robot, its part (m, <= 0) of :meth:`lasso_potential` (a literal about several
-        robots is split equally among them); the parts sum to the potential.
-        """
-        i = self.index if index is None else index
-        idx, sign, _, share = self._lasso_terms[i]
-        if not len(idx):
-            return np.zeros(self.scenario.n)
-        v = np.clip(self.world(P)[0][idx] * sign, -self.diag, 0.0) * self._lasso_weights(i)
-        return v @ share
-
-    def lasso_potential(self, P: np.ndarray, index: int | None = None) -> float:
-        """``phi_i(P) = sum_lit w_lit * clip(d_lit, -diag, 0)`` (m, in ``[-lasso_bound, 0]``)
-        over the goal literals of ``Gamma_i`` (``w = 1``) and, for each robot with no
-        literal in ``Gamma_i``, the literals about it in the next objective that has one
-        (``w = next_weight``). 0 iff ``Gamma_i`` holds and every idle robot is at its next
-        goal.
-        """
-        i = self.index if index is None else index
-        if P is self._lpP and self._lp[0] == i:  # (read-only points: see world)
-            return self._lp[1]
-        m = self.world(P)[0]
-        lo = -self.diag
-        out = 0.0
-        for k, sg, w in self._plans_lp[i]:
-            v = float(m[k]) * sg
-            if v < 0.0:
-                out += w * (v if v > lo else lo)
-        if not P.flags.writeable:
-            self._lpP, self._lp = P, (i, out)
-        return out
-
-    def targets(self, index: int | None = None) -> tuple[list[str | None], list[str | None]]:
-        """Per robot, the region of its positive goal literal in ``Gamma_i`` (or None) and
-        in the next ``Gamma_j`` (after ``i`` along the lasso) that has a literal about it.
-        """
-        return self._targets[self.index if index is None else index]
-
     def cost(self, P: np.ndarray, index: int | None = None) -> tuple[float, tuple[str, ...]]:
         i = self.index if index is None else index
         idx, sign = self._sigma_sel[i]
         if not len(idx):
             return 0.0, ()
         h = self.world(P)[1]
-        if self._jit:
-            if kernels.signed_min(h, idx, sign, 0) >= -VIOLATION_TOL:
-                return 0.0, ()
-        v = h[idx] * sign
-        if v[v.argmin()] >= -VIOLATION_TOL:  # (argmin: cheaper than a reduction)
+        if kernels.signed_min(h, idx, sign, 0) >= -VIOLATION_TOL:
             return 0.0, ()
+        v = h[idx] * sign
         low = np.flatnonzero(v < -VIOLATION_TOL)
         names = self._sigma_names[i]
         bad = tuple(names[j] for j in low)
@@ -402,8 +308,8 @@ class Task:
         self.steps += 1
         previous = self.index
         n_col = 0.0
-        if self._jit and kernels.signed_min(self.world(P)[1], *self._safe_sel[self.index],
-                                            0) >= -VIOLATION_TOL:
+        w = self.at(P)  # the step's world: every proposition, evaluated once
+        if kernels.signed_min(w.h, *self._safe_sel[self.index], 0) >= -VIOLATION_TOL:
             cost, bad = 0.0, ()  # every literal of Sigma_i and every pair distance holds
         else:
             cost, bad = self.cost(P)
@@ -413,14 +319,9 @@ class Task:
         switched = cycle = prefix = False
         reached = None
         # goal distances: same sign as h (see shields.barriers: metric); a few numbers
-        if self._jit:
-            idx, sign = self._gamma_sel[self.index]
-            phi, low = kernels.neg_sum_min(self.world(P)[0], idx, sign)
-            holds = len(idx) > 0 and low >= 0
-        else:
-            d = self.goal_distances(P).tolist()
-            phi = float(sum(v for v in d if v < 0.0))
-            holds = bool(d) and min(d) >= 0
+        idx, sign = self._gamma_sel[self.index]
+        phi, low = kernels.neg_sum_min(w.metric, idx, sign)
+        holds = len(idx) > 0 and low >= 0
         if not holds:
             self._armed = True
         if holds and self._armed:

@@ -174,7 +174,7 @@ def test_rectangle_rows_stay_on_the_compiled_path(monkeypatch):
     env.reset(seed=0)
     base = env.unwrapped
     prob = base.sim.qp._problem(base.sim.x, base.sim.task.safety_terms(), None)
-    assert prob.srows.compiled and prob.srows.kp and prob._jfill is not None
+    assert prob.srows.compiled and prob.srows.kp and prob.jrows is not None
 
     def slow(*a, **k):
         raise AssertionError("a rectangle row fell back to the numpy path")

@@ -212,12 +212,12 @@ def calls_of_one_step(sim, counts):
     qp, task = sim.qp, sim.task
     x, P = sim.x, np.array(sim.points())
     prob = qp._problem(x, task.safety_terms(), None)
-    assert prob._jfill is not None and prob.jrows is not None
+    assert prob.jrows is not None  # (every ZCBF row in the row table)
     out = {}
     for what, f in (
         ("fill", lambda: prob.fill(x, P)),
         ("crossed", lambda: prob.crossed(P, np.full_like(P, 0.1), qp.dt, qp._arena_arr)),
-        ("world", lambda: task.world(np.array(P))),
+        ("world", lambda: task.world(P + 1e-3 * np.random.default_rng().normal(size=P.shape))),
         ("goal fill", lambda: qp._problem(x, task.safety_terms(), task.goal()).fill(x, P)),
     ):
         f()  # (compile, build caches)
