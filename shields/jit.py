@@ -4,20 +4,24 @@ On teams of a few robots the shield's and the env's work is a few dozen numbers,
 numpy's cost is per call (0.3-1 us), not per entry: a step made of forty numpy calls
 costs forty calls. The kernels here do one such stage in one call of compiled code:
 
-* :func:`rows_eval` / :func:`rows_fill` / :func:`rows_fill_metric` -- every row of a
-  :class:`shields.fast.RowSet` (its compact form: each gradient entry is a combination
-  of at most four coordinates), writing the gradients into the QP's matrix in place;
-* :func:`shield_fill` -- the rows and bounds of :meth:`shields.problem.Problem.fill`
-  (its inputs: a :class:`FillTables` bundle), :func:`body_fill` (a :class:`BodyRows`
+* :func:`table_fill` -- every row of a :class:`shields.fast.RowSet` (its row table:
+  quadratic rows on the compact form, any other shape's rows through its point kernel,
+  in the same call; :mod:`shields.rowkernels`), writing the gradients into the QP's
+  matrix in place (:func:`rows_eval` / :func:`rows_fill` / :func:`rows_fill_metric`:
+  the compact form alone);
+* :func:`shield_fill_table` (:func:`shield_fill`: the compact form alone) -- the rows
+  and bounds of :meth:`shields.problem.Problem.fill` (its inputs: a :class:`FillTables`
+  bundle and the row table's point rows), :func:`body_fill` (a :class:`BodyRows`
   bundle), :func:`zcbf_rhs`, :func:`goal_reach`;
 * :func:`prefilter` / :func:`residual` -- :meth:`shields.problem.Problem.solve`'s first
   tries: ``u_ref`` itself, the projection onto the one violated row or onto the box,
   each checked against the stacked rows;
-* :func:`crossed` -- the pre-filter check of :meth:`shields.shield.CBFQP.would_violate`;
+* :func:`table_crossed` (:func:`crossed`: the compact form alone) -- the pre-filter
+  check of :meth:`shields.shield.CBFQP.would_violate`;
 * :func:`clip_saturate`, :func:`gauges`, :func:`unicycle_advance`, :func:`nid_points`
   -- the input limits and the unicycle's exact step (:mod:`shields.dynamics`);
-* :func:`rows_values_metric` -- every row's value and metric at once (an environment's
-  evaluation of its propositions);
+* :func:`table_values_metric` (:func:`rows_values_metric`) -- every row's value and
+  metric at once (an environment's evaluation of its propositions);
 * :func:`all_finite`.
 
 :func:`kernel` is the decorator, for kernels of the layers above (an environment's
@@ -64,7 +68,8 @@ __all__ = ["ENABLED", "kernel", "rows_eval", "rows_fill", "rows_fill_metric",
            "rows_values_metric", "shield_fill", "residual", "prefilter", "crossed",
            "all_finite", "clip_saturate", "gauges", "unicycle_advance", "nid_points",
            "head_write", "head_gauge", "body_fill", "head_fill", "goal_reach", "zcbf_rhs",
-           "FillTables", "fill_shield", "BodyRows", "fill_body"]
+           "FillTables", "fill_shield", "BodyRows", "fill_body", "table_fill",
+           "table_values_metric", "table_crossed", "shield_fill_table"]
 
 
 def _numba_njit():
@@ -103,55 +108,21 @@ def kernel(f=None, **options):
         return _njit(nogil=True, error_model="numpy", **options)(f)
 
 
-# -- barrier rows -------------------------------------------------------------------------
-_NO_IDX = np.zeros(0, dtype=np.intp)
+# -- barrier rows: shields.rowkernels (the row table, point kernels of any shape) --------
+from shields.rowkernels import (  # noqa: E402  (they use kernel, above)
+    _fill,
+    crossed,
+    rows_eval,
+    rows_fill,
+    rows_fill_metric,
+    rows_values_metric,
+    table_crossed,
+    table_fill,
+    table_values_metric,
+)
 
-
-@kernel(inline="always")  # (a call per row would cost more than the row)
-def _row(C, bz, sidx, kc, ns, Pz, r, out, idx, sign):  # pragma: no cover - compiled
-    """Row ``r`` of the compact form: ``sign * g[i]`` into ``out[idx[i]]`` (``out[i]``
-    for an empty ``idx``) for its entries ``i = r*ns + t``, where
-    ``g[i] = C[i, :ns] . Pz[sidx[r*ns : r*ns+ns]] + C[i, ns]``; returns its polynomial
-    value ``(g + bz)[r*ns : r*ns+ns] . Pz[sidx[...]] / 2 + kc[r]``.
-    """
-    b = r * ns
-    acc = 0.0
-    for t in range(ns):
-        i = b + t
-        s = C[i, ns]
-        for v in range(ns):
-            s += C[i, v] * Pz[sidx[b + v]]
-        out[idx[i] if idx.shape[0] else i] = sign * s
-        acc += (s + bz[i]) * Pz[sidx[i]]
-    return 0.5 * acc + kc[r]
-
-
-@kernel
-def rows_eval(C, bz, sidx, kc, ns, Pz, hq, g):  # pragma: no cover - compiled
-    """Polynomial value ``hq[r]`` of every row and its gradient entries ``g`` (kq * ns)."""
-    for r in range(kc.shape[0]):
-        hq[r] = _row(C, bz, sidx, kc, ns, Pz, r, g, _NO_IDX, 1.0)
-
-
-@kernel
-def rows_fill(C, bz, sidx, kc, ns, Pz, idx, Gflat, sign, hq):  # pragma: no cover - compiled
-    """:func:`rows_eval`, writing ``sign * g[i]`` to ``Gflat[idx[i]]`` (value mode)."""
-    for r in range(kc.shape[0]):
-        hq[r] = _row(C, bz, sidx, kc, ns, Pz, r, Gflat, idx, sign)
-
-
-@kernel
-def rows_fill_metric(C, bz, sidx, kc, ns, Pz, idx, Gflat, sign, sc0, hq):  # pragma: no cover
-    """Metric mode of :func:`rows_fill`: the polynomial is ``q = d^T M' d``, the value
-    ``sc0 (1 - sqrt(q))`` and the gradient ``-sc0 grad(q) / (2 sqrt(q))`` (0 at the centre).
-    """
-    for r in range(kc.shape[0]):
-        q = _row(C, bz, sidx, kc, ns, Pz, r, Gflat, idx, 1.0)
-        rq = math.sqrt(q) if q > 0.0 else (0.0 if q <= 0.0 else q)  # (NaN stays NaN)
-        f = 0.0 if rq <= 1e-12 else (-0.5 * sign) * sc0[r] / rq
-        for t in range(ns):
-            Gflat[idx[r * ns + t]] *= f
-        hq[r] = sc0[r] - sc0[r] * rq
+_NO_RI = np.zeros(0, dtype=np.int64)
+_NO_PF = np.zeros((0, 1))
 
 
 class FillTables(NamedTuple):
@@ -200,14 +171,21 @@ def _class_k(h, alpha, cubic):  # pragma: no cover - compiled
 
 @kernel
 def fill_shield(P, x, t, h0, lo, hi):  # pragma: no cover - compiled
+    """:func:`_fill_shield` of the compact form alone (``t``: a :class:`FillTables`)."""
+    _fill_shield(P, x, t, _NO_RI, _NO_PF, h0, lo, hi)
+
+
+@kernel(inline="always")  # (each caller gets its copy, fill_shield one without point rows)
+def _fill_shield(P, x, t, ri, pf, h0, lo, hi):  # pragma: no cover - compiled
     """The rows and bounds of :meth:`shields.problem.Problem.fill` (``t``: its
     :class:`FillTables`): ``t.Pz = (P, 0, 1)``; for a unicycle (``t.uni``) the
     heading-dependent limit rows (:func:`head_write`) of each heading ``x[:, 2]``; the
     bounds ``lo``/``hi`` (2N,) from the speed box and the walls (ZCBF bounds
     ``-alpha(P - wall_lo) <= u <= alpha(wall_hi - P)``; outside the arena the lower bound
     is lowered to the upper one: brake inwards), also written to the ``+-I`` rows of
-    ``t.hx``; the ZCBF rows of the compact form (``-grad h`` into ``t.buf``, ``h`` into
-    ``h0``, ``alpha(h) - margin`` into ``t.hx[k0:]``: :func:`shields.cbf.zcbf_rows`).
+    ``t.hx``; the ZCBF rows of the row table (the compact form of ``t`` and the point rows
+    ``ri, pf``, :mod:`shields.rowkernels`: ``-grad h`` into ``t.buf``, ``h`` into ``h0``,
+    ``alpha(h) - margin`` into ``t.hx[k0:]``: :func:`shields.cbf.zcbf_rows`).
     """
     n = P.shape[0]
     m = 2 * n
@@ -243,9 +221,10 @@ def fill_shield(P, x, t, h0, lo, hi):  # pragma: no cover - compiled
         lo[j] = dn
         t.hx[t.K + j] = up
         t.hx[t.K + m + j] = -dn
-    if t.kc.shape[0]:
-        rows_fill(t.C, t.bz, t.sidx, t.kc, t.ns, Pz, t.idx, t.buf, -1.0, h0)
-        for r in range(t.kc.shape[0]):
+    nr = t.kc.shape[0] + pf.shape[0]  # (the table's rows)
+    if nr:
+        _fill(t.C, t.bz, t.sidx, t.kc, t.ns, ri, pf, Pz, t.idx, t.buf, -1.0, False, t.kc, h0)
+        for r in range(nr):
             t.hx[t.k0 + r] = _class_k(h0[r], alpha, cubic) - t.margin[r]
 
 
@@ -253,31 +232,23 @@ def fill_shield(P, x, t, h0, lo, hi):  # pragma: no cover - compiled
 def shield_fill(P, x, uni, om_idx, prm, box_hi, box_lo, walls, alpha, C, bz, sidx, kc, ns,
                 idx, margin, buf, hx, K, k0, Pz, h0, lo, hi, cubic=False):  # pragma: no cover
     """:func:`fill_shield` with its :class:`FillTables` passed as fields (in the tuple's
-    order; ``Problem.fill`` calls ``shield_fill(P, x, *tables[:-1], h0, lo, hi, cubic)``,
-    the batched shield inside its compiled loop).
+    order; the batched shield calls it inside its compiled loop).
     """
     fill_shield(P, x, FillTables(uni, om_idx, prm, box_hi, box_lo, walls, alpha, C, bz, sidx,
                                  kc, ns, idx, margin, buf, hx, K, k0, Pz, cubic), h0, lo, hi)
 
 
 @kernel
-def rows_values_metric(C, bz, sidx, kc, ns, P, Pz, g, h, midx, inv, sc, met):  # pragma: no cover
-    """``h`` of every row at the points ``P`` (N, 2), and the metric of the rows
-    ``midx`` from it: ``met[midx[j]] = sc[j] (1 - sqrt(max(1 - h inv[j], 0)))`` (disc and
-    ellipse rows, :meth:`shields.fast.RowSet.metric_from`). ``Pz``, ``g``: scratch.
+def shield_fill_table(P, x, uni, om_idx, prm, box_hi, box_lo, walls, alpha, C, bz, sidx, kc,
+                      ns, idx, margin, buf, hx, K, k0, Pz, ri, pf, h0, lo, hi,
+                      cubic):  # pragma: no cover - compiled
+    """:func:`_fill_shield` with its :class:`FillTables` as fields and the row table's
+    point rows ``ri, pf`` (``Problem.fill`` calls
+    ``shield_fill_table(P, x, *tables[:-1], ri, pf, h0, lo, hi, cubic)``).
     """
-    n = P.shape[0]
-    for a in range(n):
-        Pz[2 * a] = P[a, 0]
-        Pz[2 * a + 1] = P[a, 1]
-    Pz[2 * n] = 0.0
-    Pz[2 * n + 1] = 1.0
-    rows_eval(C, bz, sidx, kc, ns, Pz, h, g)
-    for j in range(midx.shape[0]):
-        q = 1.0 - h[midx[j]] * inv[j]
-        if q < 0.0:
-            q = 0.0
-        met[midx[j]] = sc[j] - sc[j] * math.sqrt(q)
+    _fill_shield(P, x, FillTables(uni, om_idx, prm, box_hi, box_lo, walls, alpha, C, bz, sidx,
+                                  kc, ns, idx, margin, buf, hx, K, k0, Pz, cubic), ri, pf,
+                 h0, lo, hi)
 
 
 @kernel
@@ -359,37 +330,6 @@ def prefilter(Gx, hx, K, u_ref, lb, ub, tol, out):  # pragma: no cover - compile
     if res <= tol:
         return 1, max(res, 0.0)
     return 2, 0.0
-
-
-@kernel
-def crossed(C, bz, sidx, kc, ns, P0, u, dt, h0, arena, Pz, hq, g):  # pragma: no cover
-    """Whether the points ``P0 + u dt`` leave a row with ``h0 >= 0`` (``h0`` at ``P0``),
-    or cross an arena wall (``arena = (xmin, xmax, ymin, ymax)``, empty: none), or ``u``
-    is not finite.
-    ``Pz``, ``hq``, ``g``: scratch of the sizes :func:`rows_eval` takes.
-    """
-    n = P0.shape[0]
-    for a in range(n):
-        if not (math.isfinite(u[a, 0]) and math.isfinite(u[a, 1])):
-            return True
-    for a in range(n):
-        Pz[2 * a] = P0[a, 0] + u[a, 0] * dt
-        Pz[2 * a + 1] = P0[a, 1] + u[a, 1] * dt
-    Pz[2 * n] = 0.0
-    Pz[2 * n + 1] = 1.0
-    if kc.shape[0]:
-        rows_eval(C, bz, sidx, kc, ns, Pz, hq, g)
-        for r in range(kc.shape[0]):
-            if hq[r] < 0.0 and h0[r] >= 0.0:
-                return True
-    if arena.shape[0] == 4:
-        x0, x1, y0, y1 = arena[0], arena[1], arena[2], arena[3]
-        for a in range(n):
-            px, py = P0[a, 0], P0[a, 1]
-            qx, qy = Pz[2 * a], Pz[2 * a + 1]
-            if (px >= x0 > qx) or (px <= x1 < qx) or (py >= y0 > qy) or (py <= y1 < qy):
-                return True
-    return False
 
 
 @kernel

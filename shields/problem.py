@@ -95,11 +95,7 @@ class Problem:
     def _safety_setup(self, safety) -> None:
         """The ZCBF rows: one RowSet, slack weights, discrete-time margins."""
         qp = self.qp
-        # terms on their own kernels (KernelRows) go last, so that the quadratic rows
-        # are rows 0..kq-1 for shields.jit.shield_fill (names and weights follow)
-        safety = sorted(safety, key=lambda t: t.barrier.quadratic_rows(False) is None
-                        and t.barrier.kernel_rows() is not None)
-        bars = [t.barrier for t in safety]
+        bars = [t.barrier for t in safety]  # (rows of every shape in one row table)
         self.srows = RowSet(bars)
         self.ks = ks = self.srows.k
         self.names = self.srows.names
@@ -199,31 +195,32 @@ class Problem:
         return Problem, self._args
 
     def _jit_rows(self) -> tuple | None:
-        """``(C, bz, sidx, kc, ns)`` of the ZCBF rows' compact form for the kernels of
-        :mod:`shields.jit` (empty arrays without rows), or None when a row is off it.
+        """The ZCBF rows' row table ``(C, bz, sidx, kc, ns, ri, pf)`` for the kernels of
+        :mod:`shields.jit` (:meth:`RowSet.table`), or None when a row is off it.
         """
-        srows = self.srows
-        none = (np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.intp), np.zeros(0), 2)
-        rows = none
-        if self.ks and not (srows.compiled and srows.jit
-                            and np.array_equal(srows.qrow, np.arange(srows.kq))):
-            rows = None
-        elif self.ks and srows.kq:
-            dense = srows._dense_form(2 * self.n + 2)
-            rows = None if dense is None else dense[:4] + (dense[5],)
-        # scratch of shields.jit.crossed: padded points, values, gradient entries
-        r = none if rows is None else rows
-        self.jscratch = (np.empty(2 * self.n + 2), np.empty(r[3].size), np.empty(r[1].size))
+        srows, size = self.srows, 2 * self.n + 2
+        if self.ks and not srows.compiled:
+            # (a row off the table: RowSet.fill writes them all; the kernel checks u and
+            # the walls) scratch of shields.jit.table_crossed: points, values, entries
+            self.jscratch = (np.empty(size), np.empty(0), np.empty(0))
+            return None
+        rows = srows.table(size)
+        self.jscratch = (np.empty(size), np.empty(srows.k),
+                         np.empty(srows.gradient_entries(size)))
         return rows
 
     def _fill_tables(self) -> jit.FillTables:
-        """The :class:`shields.jit.FillTables` of :func:`shields.jit.shield_fill` (the
-        compact ZCBF rows :attr:`jrows`; none when a row is off the compact form: then
-        :attr:`srows` fills them all).
+        """The :class:`shields.jit.FillTables` of :func:`shields.jit.shield_fill_table`
+        (the ZCBF rows' compact form, :attr:`jrows`; the point rows are
+        :attr:`point_rows`; none when a row is off the row table: then :attr:`srows`
+        fills them all).
         """
         qp, ks = self.qp, self.ks
         rows = self.jrows if self.jrows is not None else (
-            np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.intp), np.zeros(0), 2)
+            np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.intp), np.zeros(0), 2,
+            np.zeros(0, dtype=np.int64), np.zeros((0, 1)))
+        #: the row table's point rows ``(ri, pf)`` (shields.rowkernels)
+        self.point_rows = rows[5:]
         idx = (self.srows.placement(self.m, self.kg + self.kl, self.buf.size - 1)
                if ks and self.jrows is not None else np.zeros(0, dtype=np.intp))
         if qp.arena is None:
@@ -240,29 +237,20 @@ class Problem:
         return jit.FillTables(
             bool(self.uni), om, np.asarray(qp.dynamics._head_prm, dtype=float),
             self.box_hi.reshape(-1), self.box_lo.reshape(-1), walls, float(qp.alpha),
-            *rows, idx, margin, self.buf, self.hx, self.K, self.kg + self.kl,
+            *rows[:5], idx, margin, self.buf, self.hx, self.K, self.kg + self.kl,
             np.empty(self.m + 2), not self.linear)
 
     @property
     def _jfill(self) -> jit.FillTables | None:
         """:attr:`tables` where they are the whole of :meth:`fill` (the batched shield,
-        :mod:`shields.batch`, reads it): no goal rows, a linear ``alpha``, the compact
-        rows, limits constant or the unicycle's; else None.
+        :mod:`shields.batch`, reads it): no goal rows, a linear ``alpha``, every ZCBF row
+        on the compact form (no point rows: the batched tables carry the compact form
+        alone), limits constant or the unicycle's; else None.
         """
         if (self.grows is not None or not self.linear or self.jrows is None
-                or not (self.uni or self.const_limits)):
+                or self.srows.kp or not (self.uni or self.const_limits)):
             return None
         return self.tables
-
-    def _kernel_fill(self, Pz: np.ndarray, h0: np.ndarray) -> None:
-        """The ZCBF rows of :class:`~shields.barriers.KernelRows` terms: ``-grad h`` into
-        the matrix, ``h`` into ``h0``, ``alpha(h) - margin`` into ``h``.
-        """
-        k0 = self.kg + self.kl
-        alpha, margin = float(self.qp.alpha), self._jmargin
-        for grp in self.srows.kern:
-            hg = grp.fill(Pz, self.buf, self.m, k0, -1.0, False)
-            jit.zcbf_rhs(hg, grp.rows, alpha, margin, k0, h0, self.hx, not self.linear)
 
     def crossed(self, P0: np.ndarray, u: np.ndarray, dt: float, arena: np.ndarray,
                 h0: np.ndarray | None = None) -> bool:
@@ -273,24 +261,16 @@ class Problem:
         compact form by :meth:`RowSet.values`).
         """
         h0 = self.h0 if h0 is None else h0
-        if self.jrows is None:  # (no compact rows: the kernel checks u and the walls)
-            none = self.tables
-            if jit.crossed(none.C, none.bz, none.sidx, none.kc, none.ns, P0, u, dt, h0,
-                           arena, *self.jscratch):
-                return True
-            groups = [(self.srows, slice(None))]
-        else:
-            if jit.crossed(*self.jrows, P0, u, dt, h0, arena, *self.jscratch):
-                return True
-            groups = [(g, g.rows) for g in self.srows.kern]
-        if not groups or not self.ks:
+        if self.jrows is not None:  # every row in the row table: one call
+            return jit.table_crossed(*self.jrows, P0, u, dt, h0, arena, *self.jscratch)
+        t = self.tables  # (a row off the table: the kernel checks u and the walls)
+        if jit.table_crossed(t.C, t.bz, t.sidx, t.kc, t.ns, *self.point_rows, P0, u, dt, h0,
+                             arena, *self.jscratch):
+            return True
+        if not self.ks:
             return False
-        P1 = P0 + u * dt
-        for grp, rows in groups:
-            h1 = grp.values(RowSet.padded(P1), False) if grp is not self.srows else grp.values(P1)
-            if h1[h1.argmin()] < 0 and np.any((h1 < 0) & (h0[rows] >= 0)):
-                return True
-        return False
+        h1 = self.srows.values(P0 + u * dt)
+        return bool(h1[h1.argmin()] < 0 and np.any((h1 < 0) & (h0 >= 0)))
 
     def _set_limits(self, A, b) -> None:
         """The limit rows of :meth:`Dynamics.limit_rows` ``(A, b)``: rows ``4:`` into the
@@ -308,22 +288,21 @@ class Problem:
     def fill(self, x: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Rewrite the rows at the state ``x`` (points ``P``); return ``(lb, ub)``.
 
-        One kernel writes the limit rows, the bounds and the compact ZCBF rows
-        (:func:`shields.jit.shield_fill`); the rows off the compact form, the goal rows
-        and the body-collision rows follow.
+        One kernel writes the limit rows, the bounds and every ZCBF row of the row table,
+        whatever its shape (:func:`shields.jit.shield_fill_table`); the rows off the
+        table (if any: then :attr:`srows` fills them all), the goal rows and the
+        body-collision rows follow.
         """
         t = self.tables
         if not (self.uni or self.const_limits):  # a model's state-dependent limits
             self._set_limits(*self.qp.dynamics.limit_rows(x))
         h0, lo, hi = np.empty(self.ks), np.empty(self.m), np.empty(self.m)
-        jit.shield_fill(P, x, *self._fill_args, h0, lo, hi, t.cubic)
+        jit.shield_fill_table(P, x, *self._fill_args, *self.point_rows, h0, lo, hi, t.cubic)
         self.h0 = h0
         if self.ks and self.jrows is None:  # every ZCBF row by its RowSet
             k0 = self.kg + self.kl
             hs = self.srows.fill(t.Pz, self.G, self.buf, k0, -1.0)
             jit.zcbf_rhs(hs, self._all_rows, t.alpha, self._jmargin, k0, h0, self.hx, t.cubic)
-        elif self.srows.kern:  # rows on their terms' own kernels, after the compact ones
-            self._kernel_fill(t.Pz, h0)
         if self.grows is not None:
             self._goal(t.Pz, x)
         if self.kb:  # the body-collision rows

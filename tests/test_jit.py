@@ -1,9 +1,10 @@
-"""The row kernels of ``shields.jit`` (:class:`shields.fast.RowSet`'s compact form)
-against RowSet's numpy evaluation.
+"""The row kernels of ``shields.jit`` (:class:`shields.fast.RowSet`'s row table) against
+each term's own numpy methods and against the same kernels run as Python.
 
 Every RowSet-backed function is run twice on the same inputs: once by objects built and
 run with the kernels (``shields.jit.ENABLED`` True) and once by objects built *and run*
-with RowSet's numpy paths (``ENABLED`` False for the whole of their life). A spy on the
+with ``ENABLED`` False for the whole of their life (RowSet then runs the same row kernels
+as Python, ``kernels=False``). A spy on the
 module's functions checks that the kernel side did call the row kernels and that the
 numpy side called none of them. (The other kernels have no twin any more: they run on
 both sides, and ``tests/test_kernels.py`` checks them against the readable definitions.)
@@ -40,7 +41,7 @@ from shields.barriers import (  # noqa: E402
 from shields.dynamics import (  # noqa: E402
     Unicycle,
 )
-from shields.fast import DENSE_MAX, RowSet  # noqa: E402
+from shields.fast import RowSet  # noqa: E402
 
 DT = 0.033
 ARENA = (-1.0, 1.0, -1.0, 1.0)
@@ -105,11 +106,13 @@ def calls(monkeypatch):
     return counts
 
 
-ROW_KERNELS = ("rows_eval", "rows_fill", "rows_fill_metric", "rows_values_metric")
+ROW_KERNELS = ("table_fill", "table_values_metric", "rows_eval", "rows_fill",
+               "rows_fill_metric", "rows_values_metric")
 
 
 def twin_calls(counts, f, *args, **kwargs):
-    """``f(*args, **kwargs)`` with RowSet's numpy paths on; assert it called no row kernel."""
+    """``f(*args, **kwargs)`` with RowSet's kernels run as Python; assert it called no
+    compiled row kernel of RowSet."""
     before = sum(counts[k] for k in ROW_KERNELS)
     with twins():
         out = f(*args, **kwargs)
@@ -179,7 +182,7 @@ def fill_both(counts, ra, rb, P, rows_before, m, sign, seed):
         G = g[:-1].reshape(-1, m)
         Pz = RowSet.padded(P)
         if on:
-            name = "rows_fill_metric" if rows.metric else "rows_fill"
+            name = "table_fill"
             h = kernel_calls(counts, name, rows.fill, Pz, G, g, rows_before, sign)
         else:
             h = twin_calls(counts, rows.fill, Pz, G, g, rows_before, sign)
@@ -191,7 +194,6 @@ def fill_both(counts, ra, rb, P, rows_before, m, sign, seed):
 @pytest.mark.parametrize("generic", [False, True])
 def test_rowset_fill_and_values_match_numpy(n, generic, calls):
     rng = np.random.default_rng(200 + n + 1000 * generic)
-    elementwise = False
     for trial in range(12):
         bars = random_bars(rng, n, generic)
         ra, rb = pair(lambda bars=bars: RowSet(bars))
@@ -203,16 +205,19 @@ def test_rowset_fill_and_values_match_numpy(n, generic, calls):
                 (ha, Ga), (hb, Gb) = fill_both(calls, ra, rb, P, 2, m, sign, trial)
                 np.testing.assert_allclose(ha, hb, rtol=1e-12, atol=1e-13)
                 np.testing.assert_allclose(Ga, Gb, rtol=1e-12, atol=1e-13)
-            va = kernel_calls(calls, "rows_eval", ra.values, P)
+                # the reference: each term's own evaluate (the buffers hold garbage
+                # outside each row's sparsity pattern: compare the nonzeros of J)
+                J = np.vstack([b.evaluate(P)[1].reshape(b.k, m) for b in bars])
+                nz = J != 0
+                np.testing.assert_allclose(Ga.reshape(-1, m)[2 : 2 + ra.k][nz], sign * J[nz],
+                                           rtol=1e-12, atol=1e-13)
+                np.testing.assert_allclose(ha, np.concatenate([b.evaluate(P)[0] for b in bars]),
+                                           rtol=1e-12, atol=1e-13)
+            va = kernel_calls(calls, "table_fill", ra.values, P)
             vb = twin_calls(calls, rb.values, P)
             np.testing.assert_allclose(va, vb, rtol=1e-12, atol=1e-13)
             np.testing.assert_allclose(va, np.concatenate([b.value(P) for b in bars]),
                                        rtol=1e-12, atol=1e-13)
-        elementwise |= rb._dense_form(2 * n + 2) is None
-    # large teams: the numpy twin is the elementwise path (dense map above DENSE_MAX)
-    assert elementwise == (n == 30)
-    if n == 30:
-        assert ra.kq * 4 * (2 * n + 2) > DENSE_MAX
 
 
 @pytest.mark.parametrize("n", [1, 3, 10])
@@ -245,9 +250,9 @@ def test_rowset_metric_fill_matches_numpy(n, generic, calls):
 
 @pytest.mark.parametrize("n", [1, 3, 10])
 def test_rowset_values_metric_matches_numpy(n, calls):
-    """``(metric of the first k rows, h)``: one kernel call for a set on the compact
-    form (disc / ellipse metrics from ``h``, connectivity's by its own metric_value),
-    the numpy fallback otherwise; equal to the twin's and to each barrier's metric."""
+    """``(metric of the first k rows, h)``: one kernel call (disc / ellipse metrics
+    from ``h``; connectivity's and a half-plane's by their own metric_value after it);
+    equal to the Python run's and to each barrier's metric."""
     rng = np.random.default_rng(400 + n)
     kinds = set()
     for trial in range(24):
@@ -263,10 +268,10 @@ def test_rowset_values_metric_matches_numpy(n, calls):
         k = sum(b.k for b in props)
         for _ in range(3):
             P = rng.uniform(-1, 1, size=(n, 2))
-            before = calls["rows_values_metric"]
+            before = calls["table_values_metric"]
             ma, ha = ra.values_metric(P, k)
-            kernel = calls["rows_values_metric"] > before
-            assert kernel == ra.pure
+            kernel = calls["table_values_metric"] > before
+            assert kernel  # (one compiled call whatever the rows)
             kinds.add((kernel, len(ra._mplan[k][3]) > 0))  # (kernel, rows not from h)
             mb, hb = twin_calls(calls, rb.values_metric, P, k)
             np.testing.assert_allclose(ha, hb, rtol=1e-12, atol=1e-13)
@@ -274,7 +279,7 @@ def test_rowset_values_metric_matches_numpy(n, calls):
             want = np.concatenate([b.metric(P)[0] for b in props])
             np.testing.assert_allclose(ma, want, rtol=1e-9, atol=1e-10)
             assert ma.shape == (k,) and ha.shape == (ra.k,)
-    assert (True, False) in kinds and (False, True) in kinds
+    assert (True, False) in kinds
     if n >= 2:
         assert (True, True) in kinds
 
@@ -314,9 +319,9 @@ def test_task_world_and_encode_match_numpy(name, calls):
             task.phi = -rng.uniform(0, 3) if task is ta else ta.phi
         if t % 2:
             P.flags.writeable = False  # (world caches read-only points)
-        before = calls["rows_values_metric"]
+        before = calls["table_values_metric"]
         ma, ha = ta.world(P)
-        kernel_world += calls["rows_values_metric"] > before
+        kernel_world += calls["table_values_metric"] > before
         mb, hb = twin_calls(calls, tb.world, P)
         np.testing.assert_allclose(ha, hb, rtol=1e-12, atol=1e-13)
         np.testing.assert_allclose(ma, mb, rtol=1e-12, atol=1e-12)
@@ -346,10 +351,7 @@ def goal_points(rng, task, P):
 @pytest.mark.parametrize("name", ["corridor", "swarm10"])
 def test_world_non_finite_point(name, calls, monkeypatch):
     """A NaN labelled point: the rows that read it are NaN, and the kernel leaves every
-    other row as it is, like the numpy elementwise path (the numpy dense product
-    ``L @ Pz`` spreads a NaN into every row, as 0 * NaN is NaN)."""
-    import shields.fast
-
+    other row as it is (compiled and run as Python alike)."""
     ea, _ = env_pair(name)
     with twins():
         eb = LassoEnv(name)
@@ -358,10 +360,7 @@ def test_world_non_finite_point(name, calls, monkeypatch):
         P = ea.sim.points().copy()
         P[i, 0] = np.nan
         ma, ha = ea.sim.task.world(P)
-        with monkeypatch.context() as m:
-            m.setattr(shields.fast, "DENSE_MAX", 0)
-            eb.sim.task._world_h._dense.clear()
-            mb, hb = twin_calls(calls, eb.sim.task.world, P)
+        mb, hb = twin_calls(calls, eb.sim.task.world, P)
         assert np.isnan(ha).any() and not np.isnan(ha).all(), f"NaN at robot {i} of {n}"
         np.testing.assert_allclose(ha, hb, rtol=0, atol=1e-12, err_msg=f"h, NaN at robot {i}")
         np.testing.assert_allclose(ma, mb, rtol=0, atol=1e-12, err_msg=f"metric, NaN at {i}")
@@ -463,10 +462,10 @@ def env_maker(name, shielded, **kw):
 @pytest.mark.parametrize("name", SCENARIOS)
 def test_random_rollout_matches_numpy(name, shielded, calls):
     uni = cbf_envs.load_scenario(name).dynamics_kind == "unicycle"
-    used = ["clip_saturate", "outside", "encode", "rows_values_metric", "signed_min",
+    used = ["clip_saturate", "outside", "encode", "table_values_metric", "signed_min",
             "neg_sum_min"] + (["unicycle_advance"] if uni else [])
     if shielded:
-        used += ["shield_fill", "prefilter"]
+        used += ["shield_fill_table", "prefilter"]
     A = compare_rollouts(calls, env_maker(name, shielded), 300, SCENARIOS.index(name),
                          random_policy, used)
     if shielded:  # the shield did something to compare
@@ -481,7 +480,7 @@ def test_random_rollout_matches_numpy(name, shielded, calls):
 def test_algorithm2_rollout_matches_numpy(name, steps, shielded, rungs, calls):
     make = env_maker(name, shielded, include_reach=True)
     A = compare_rollouts(calls, make, steps, 3, algorithm2_policy,
-                         ["rows_fill_metric", "prefilter", "encode"])
+                         ["table_fill", "prefilter", "encode"])
     if name == "surveillance":
         assert any(s[4]["reached"] for s in A[1:])
         assert len({s[4]["stage"] for s in A}) > 1
@@ -496,7 +495,7 @@ def test_random_map_rollout_matches_numpy(seed, calls):
         return ShieldWrapper(gym.make("cbf_envs/RandomLasso-v0", check=False))
 
     A = compare_rollouts(calls, make, 300, seed, random_policy,
-                         ["shield_fill", "prefilter", "rows_values_metric", "encode"])
+                         ["shield_fill_table", "prefilter", "table_values_metric", "encode"])
     assert any(s[4]["shield"]["intervened"] for s in A[1:])
 
 
@@ -517,9 +516,9 @@ def test_parallel_env_rollout_matches_numpy(calls):
                 break
         return out
 
-    before = calls["shield_fill"]
+    before = calls["shield_fill_table"]
     A = run()
-    assert calls["shield_fill"] > before and calls["encode"] > 0
+    assert calls["shield_fill_table"] > before and calls["encode"] > 0
     B = twin_calls(calls, run)
     assert len(A) == len(B) == 301
     for t, (a, b) in enumerate(zip(A, B, strict=True)):
