@@ -17,19 +17,11 @@ SQRT2 = math.sqrt(2.0)
 
 
 def region_metric(reg: Region, pts: np.ndarray) -> np.ndarray:
-    """Signed distance-like value of ``reg`` at ``pts`` (..., 2), m, > 0 inside.
-
-    Exact for discs; for ellipses ``min(a, b) * (1 - s)`` with ``s`` the ellipse's
-    scaled radius, a lower bound of the distance outside (conservative for obstacles).
+    """Signed distance-like value of ``reg`` at ``pts`` (..., 2), m, > 0 inside: its
+    shape's :meth:`~cbf_envs.shapes.Shape.distance` (exact for discs and rectangles, a
+    lower bound of the distance outside an ellipse: conservative for obstacles).
     """
-    d = pts - np.asarray(reg.center, dtype=float)
-    if reg.shape == "disc":
-        return reg.radius - np.linalg.norm(d, axis=-1)
-    a, b = reg.axes
-    c, s = math.cos(reg.angle), math.sin(reg.angle)
-    u = (d[..., 0] * c + d[..., 1] * s) / a
-    v = (-d[..., 0] * s + d[..., 1] * c) / b
-    return min(a, b) * (1.0 - np.sqrt(u * u + v * v))
+    return reg.geometry.distance(pts)
 
 
 class Grid:

@@ -197,8 +197,7 @@ def _target(grid: Grid, objective, r: str, free, movers, taken, depth: float):
 
 
 def _min_radius(sc: Scenario, regions) -> float:
-    rs = [sc.regions[g].radius if sc.regions[g].shape == "disc" else min(sc.regions[g].axes)
-          for g in regions]
+    rs = [sc.regions[g].geometry.inradius() for g in regions]
     return min(rs) if rs else 1.0
 
 

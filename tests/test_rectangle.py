@@ -219,3 +219,55 @@ def test_rectangle_renders_and_plots(tmp_path):
     out = plot_run(sc, sim.trajectory(), None, tmp_path / "rect.png")
     png = iio.imread(out)
     assert png.ndim == 3 and png.shape[0] > 100
+
+
+def test_shape_distance_is_the_barrier_metric_or_a_lower_bound():
+    """The planner's distance (``Shape.distance``): exact for discs and rectangles (the
+    barrier's own metric), a lower bound of the Euclidean distance outside an ellipse.
+    """
+    from cbf_envs.shapes.disc import Disc
+    from cbf_envs.shapes.ellipse import Ellipse
+
+    rng = np.random.default_rng(4)
+    pts = rng.uniform(-1.0, 1.0, (400, 2))
+    for shape in (Rectangle((0.1, -0.2), (0.6, 0.3), 0.4, 0.05),
+                  Rectangle((0.0, 0.1), (0.2, 0.9), -1.0, 0.1), Disc((0.2, 0.1), 0.3)):
+        b = shape.barrier(0, "O")
+        ref = np.array([b.metric(p[None])[0][0] for p in pts])
+        np.testing.assert_allclose(shape.distance(pts), ref, atol=1e-12)
+        assert shape.distance(pts.reshape(20, 20, 2)).shape == (20, 20)
+    e = Ellipse((0.1, 0.0), (0.5, 0.2), 0.7)
+    inside = np.array([e.contains(p) for p in pts])
+    d = e.distance(pts)
+    assert np.array_equal(d > 0, inside)
+    # outside: the distance to a dense sample of the boundary is at least the value
+    t = np.linspace(0, 2 * np.pi, 4000)
+    co, si = np.cos(0.7), np.sin(0.7)
+    bd = np.stack([0.5 * np.cos(t), 0.2 * np.sin(t)], 1) @ np.array([[co, si], [-si, co]])
+    bd += (0.1, 0.0)
+    true = np.min(np.linalg.norm(pts[:, None] - bd[None], axis=2), axis=1)
+    assert np.all(-d[~inside] <= true[~inside] + 1e-3)
+    assert Rectangle((0, 0), (0.6, 0.3)).inradius() == 0.15
+
+
+def test_planner_detours_around_a_rectangle_wall_to_a_rectangle_goal():
+    """A rectangle as goal and as unsafe set on the planner reference's path: the wall
+    stands between the start and the goal, the plan goes around it, and the planner
+    tracked through the shield reaches the goal with zero cost.
+    """
+    from cbf_envs.planner import plan_lasso
+    from cbf_envs.trap_maps import reference_solves
+
+    d = rect_dict("G !r1.W & F r1.O", {"center": [0.9, 0.0], "size": [0.3, 0.3]},
+                  start=(-0.9, 0.0))
+    d["regions"]["W"] = {"shape": "rectangle", "center": [0.0, 0.0], "size": [0.1, 1.2],
+                         "angle": 0.0, "corner_radius": 0.03}
+    sc = scenario_from_dict(d)
+    ok, why, plans = plan_lasso(sc)
+    assert ok, why
+    path = np.asarray(plans[0]["r1"])
+    assert np.max(np.abs(path[:, 1])) > 0.6  # around the wall, whose ends are at |y| = 0.6
+    wall = sc.regions["W"].geometry
+    assert np.all(wall.distance(path) < 0)
+    solved, why = reference_solves(sc, 3000)
+    assert solved, why

@@ -55,6 +55,21 @@ class Shape:
         hx, hy = self.half_extent()
         return math.hypot(hx, hy)
 
+    def distance(self, pts: np.ndarray) -> np.ndarray:
+        """Signed distance-like value (m, > 0 inside) at points ``pts`` (..., 2): exact or
+        a lower bound of the Euclidean distance to the boundary outside (the grid planner,
+        :mod:`cbf_envs.grid`, keeps clear of unsafe regions by it).
+        """
+        raise NotImplementedError(
+            f"shape {self.kind!r} has no distance(): the planner (cbf_envs.grid) needs it; "
+            "add it to the shape's class")
+
+    def inradius(self) -> float:
+        """Radius (m) of the largest disc inside the region (how deep a goal can be)."""
+        raise NotImplementedError(
+            f"shape {self.kind!r} has no inradius(): the planner needs it; add it to the "
+            "shape's class")
+
     def label_offset(self) -> float:
         """How far (m) from the centre a label moves to leave a nested region visible."""
         return 0.65 * max(self.half_extent())

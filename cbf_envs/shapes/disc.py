@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from cbf_envs.schema import num, vec
 from cbf_envs.shapes.base import Shape, register_shape
 from shields import barriers
@@ -33,6 +35,12 @@ class Disc(Shape):
         return (self.radius, self.radius)
 
     def reach(self):
+        return self.radius
+
+    def distance(self, pts):
+        return self.radius - np.linalg.norm(np.asarray(pts, float) - self.center, axis=-1)
+
+    def inradius(self):
         return self.radius
 
     def patch(self, **kw):

@@ -7,6 +7,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 from cbf_envs.schema import ScenarioError, bounded, num, vec
 from cbf_envs.shapes.base import Shape, register_shape
 from shields import barriers
@@ -44,6 +46,19 @@ class Ellipse(Shape):
 
     def reach(self):
         return max(self.axes)
+
+    def distance(self, pts):
+        """``min(a, b) * (1 - s)``, ``s`` the ellipse's scaled radius: exact on a circle,
+        a lower bound of the distance outside.
+        """
+        d = np.asarray(pts, float) - self.center
+        (a, b), c, s = self.axes, math.cos(self.angle), math.sin(self.angle)
+        u = (d[..., 0] * c + d[..., 1] * s) / a
+        v = (-d[..., 0] * s + d[..., 1] * c) / b
+        return min(a, b) * (1.0 - np.sqrt(u * u + v * v))
+
+    def inradius(self):
+        return min(self.axes)
 
     def label_offset(self):
         return 0.65 * max(self.axes)

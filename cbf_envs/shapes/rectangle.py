@@ -173,6 +173,22 @@ class Rectangle(Shape):
     def reach(self):
         return 0.5 * math.hypot(*self.size)
 
+    def distance(self, pts):
+        """The signed distance to the boundary, exact (``rc - d_B`` outside the inner
+        rectangle ``B``, ``rc + depth`` inside it; see the module docstring).
+        """
+        d = np.asarray(pts, float) - self.center
+        co, si = math.cos(self.angle), math.sin(self.angle)
+        qx = np.abs(co * d[..., 0] + si * d[..., 1])
+        qy = np.abs(co * d[..., 1] - si * d[..., 0])
+        rc = self.corner_radius
+        ax, ay = qx - (self.size[0] / 2 - rc), qy - (self.size[1] / 2 - rc)
+        out = np.hypot(np.maximum(ax, 0.0), np.maximum(ay, 0.0))
+        return rc - out - np.minimum(np.maximum(ax, ay), 0.0)
+
+    def inradius(self):
+        return min(self.size) / 2
+
     def outline(self, per_corner: int = 8) -> np.ndarray:
         """The boundary as a closed polygon (K, 2), metres."""
         (w, h), rc = self.size, self.corner_radius
