@@ -197,8 +197,8 @@ def _train_extra(args) -> dict:
 
 
 def _map_kwargs(args) -> dict | None:
-    """Env kwargs of the map flags (``--raw-maps``, ``--checked-maps``, ``--difficulty``)
-    for the random-map ids; None when none is given.
+    """Env kwargs of the map flags (``--raw-maps``, ``--checked-maps``, ``--difficulty``,
+    ``--shapes``) for the random-map ids; None when none is given.
     """
     kw: dict = {}
     if getattr(args, "raw_maps", False):
@@ -209,6 +209,10 @@ def _map_kwargs(args) -> dict | None:
         if args.scenario != "trap":
             raise UsageError("cbf-envs: --difficulty is for the 'trap' scenario only")
         kw["difficulty"] = args.difficulty
+    if getattr(args, "shapes", None):
+        if args.scenario != "random":
+            raise UsageError("cbf-envs: --shapes is for the 'random' scenario only")
+        kw["shapes"] = args.shapes
     if kw and args.scenario not in ("random", "trap"):
         raise UsageError("cbf-envs: --raw-maps/--checked-maps are for 'random' and 'trap' only")
     return kw or None

@@ -160,3 +160,5 @@ def _map_flags(s) -> None:
                    help="random/trap: filtered maps (check=True; the default for random)")
     s.add_argument("--difficulty", choices=["easy", "hard"], default=None,
                    help="trap only: the map family (default hard)")
+    s.add_argument("--shapes", choices=["classic", "mixed"], default=None,
+                   help="random only: mixed draws rectangles among the regions (default classic)")

@@ -18,6 +18,13 @@ Distribution (all uniform unless said; the arena is the Robotarium's 3.2 m x 2 m
   3. ``GF (r1.X & r2.Y) & GF (r1.Y & r2.X)`` -- a joint patrol (the robots swap);
   4. ``F (r1.X & r2.Y) & FG (r1.Z & r2.Z)`` -- a joint visit, then persistence in Z.
 
+With ``shapes="mixed"`` (default ``"classic"``, the distribution above) every region's
+shape is drawn too: each goal a disc or a rounded rectangle (half diagonal ``r``, aspect
+angle in [pi/6, pi/3], a random angle), the obstacle an ellipse or a rounded rectangle of
+half sizes ``a x b`` (corner radius 0.02 m), each with probability 1/2; placement and
+gaps use the same bounding circles. ``"classic"`` maps are the same draws as before the
+option existed.
+
 With ``check=True`` a map is kept only if the Algorithm 2 baseline, run for
 ``check_steps`` steps, finishes the prefix and (when the suffix has goals) one suffix
 cycle, using only the hard QP and with zero cost; otherwise the next map is drawn from
@@ -36,7 +43,7 @@ from cbf_envs.env import LassoEnv
 from cbf_envs.scenario import Scenario, scenario_from_dict
 from cbf_envs.sim import Simulation
 
-__all__ = ["random_scenario", "RandomLassoEnv", "baseline_solves", "N_STAGES"]
+__all__ = ["random_scenario", "RandomLassoEnv", "baseline_solves", "N_STAGES", "SHAPE_MIXES"]
 
 ARENA = (-1.6, 1.6, -1.0, 1.0)
 N_STAGES = 4
@@ -48,20 +55,48 @@ TEMPLATES = (
 )
 
 
+SHAPE_MIXES = ("classic", "mixed")
+CORNER = 0.02  # m: the corner radius of the rectangles of "mixed" maps
+
+
+def _check_shapes(shapes: str) -> str:
+    if shapes not in SHAPE_MIXES:
+        raise ValueError(f"shapes must be one of {', '.join(map(repr, SHAPE_MIXES))}, "
+                         f"got {shapes!r}")
+    return shapes
+
+
+def _obstacle(rng, oc, a, b, angle, mixed: bool) -> dict:
+    if mixed and rng.random() < 0.5:
+        return {"shape": "rectangle", "center": list(oc), "size": [2 * a, 2 * b],
+                "angle": angle, "corner_radius": CORNER}
+    return {"shape": "ellipse", "center": list(oc), "axes": [a, b], "angle": angle}
+
+
+def _goal(rng, c, r, mixed: bool) -> dict:
+    if mixed and rng.random() < 0.5:
+        phi = float(rng.uniform(math.pi / 6, math.pi / 3))
+        return {"shape": "rectangle", "center": list(c),
+                "size": [2 * r * math.cos(phi), 2 * r * math.sin(phi)],
+                "angle": float(rng.uniform(0, math.pi)), "corner_radius": CORNER}
+    return {"shape": "disc", "center": list(c), "radius": r}
+
+
 def _far(c, r, placed, gap) -> bool:
     return all(math.dist(c, c2) >= r + r2 + gap for c2, r2 in placed)
 
 
-def random_scenario(rng: np.random.Generator, template: int | None = None) -> Scenario:
+def random_scenario(rng: np.random.Generator, template: int | None = None,
+                    shapes: str = "classic") -> Scenario:
     """Draw one map from the distribution of the module docstring (unchecked)."""
+    mixed = _check_shapes(shapes) == "mixed"
     xmin, xmax, ymin, ymax = ARENA
     for _ in range(1000):
         placed: list[tuple[tuple[float, float], float]] = []
         regions: dict[str, Any] = {}
         a, b = rng.uniform(0.15, 0.3), rng.uniform(0.08, 0.18)
         oc = (float(rng.uniform(-0.8, 0.8)), float(rng.uniform(-0.5, 0.5)))
-        regions["O"] = {"shape": "ellipse", "center": list(oc), "axes": [a, b],
-                        "angle": float(rng.uniform(0, math.pi))}
+        regions["O"] = _obstacle(rng, oc, a, b, float(rng.uniform(0, math.pi)), mixed)
         placed.append((oc, a))
         ok = True
         for g in "ABC":
@@ -74,7 +109,7 @@ def random_scenario(rng: np.random.Generator, template: int | None = None) -> Sc
             else:
                 ok = False
                 break
-            regions[g] = {"shape": "disc", "center": list(c), "radius": r}
+            regions[g] = _goal(rng, c, r, mixed)
             placed.append((c, r))
         if not ok:
             continue
@@ -134,17 +169,19 @@ class RandomLassoEnv(LassoEnv):
     The map is drawn from ``self.np_random`` (so ``reset(seed=s)`` fixes it); see the
     module docstring for the distribution and the solvability check. Extra arguments:
     ``check`` (default True), ``check_steps`` (2500), ``max_attempts`` (50),
-    ``template`` (fix one task template, 0-3). ``info["map_attempts"]`` and
+    ``template`` (fix one task template, 0-3), ``shapes`` (``"classic"`` or ``"mixed"``:
+    rectangles among the regions). ``info["map_attempts"]`` and
     ``info["map_check"]`` say how the map was accepted.
     """
 
     def __init__(self, render_mode: str | None = None, check: bool = True,
                  check_steps: int = 2500, max_attempts: int = 50, template: int | None = None,
-                 **kwargs):
+                 shapes: str = "classic", **kwargs):
+        self.shapes = _check_shapes(shapes)
         self.check, self.check_steps = bool(check), int(check_steps)
         self.max_attempts, self.template = int(max_attempts), template
         kwargs.setdefault("n_stages", N_STAGES)
-        sc = random_scenario(np.random.default_rng(0), template)
+        sc = random_scenario(np.random.default_rng(0), template, self.shapes)
         super().__init__(sc, render_mode=render_mode, **kwargs)
         self._map_info: dict[str, Any] = {}
 
@@ -153,7 +190,7 @@ class RandomLassoEnv(LassoEnv):
         why, attempts = "unchecked", 0
         for _ in range(self.max_attempts):
             attempts += 1
-            sc = random_scenario(self.np_random, self.template)
+            sc = random_scenario(self.np_random, self.template, self.shapes)
             if not self.check:
                 break
             ok, why = baseline_solves(sc, self.check_steps)
