@@ -1,0 +1,196 @@
+"""Compiled kernels of the input limits and the unicycle (re-exported by :mod:`shields.jit`).
+
+:func:`head_write` / :func:`head_gauge` -- the heading-dependent limit rows;
+:func:`clip_saturate`, :func:`gauges` -- saturation onto the input limits;
+:func:`unicycle_advance`, :func:`nid_points` -- the unicycle's exact step and its
+near-identity points (:mod:`shields.dynamics`, :mod:`shields.unicycle`);
+:func:`goal_reach` -- the rate along a goal row the limits deliver.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from shields.jit import kernel
+
+__all__ = ["head_write", "head_gauge", "gauges", "clip_saturate", "nid_points",
+           "unicycle_advance", "goal_reach"]
+
+
+@kernel(inline="always")
+def head_write(th, prm, buf, idx, o):  # pragma: no cover - compiled
+    """Write the heading-dependent limit rows of a unicycle (``Unicycle.limit_rows``
+    rows ``8:``) at heading ``th`` into ``buf[idx[o + 2k]], buf[idx[o + 2k + 1]]``;
+    ``prm = (wmax dt, L / 2l, delta, heads)``. Returns the number of rows.
+    """
+    om_c, wk, dl, nh = prm[0], prm[1], prm[2], int(prm[3])
+    sn, cs = math.sin(th), math.cos(th)
+    buf[idx[o]] = -sn
+    buf[idx[o + 1]] = cs
+    buf[idx[o + 2]] = sn
+    buf[idx[o + 3]] = -cs
+    k = 2
+    if om_c > 0.0:
+        buf[idx[o + 4]] = -sn - om_c * cs
+        buf[idx[o + 5]] = cs - om_c * sn
+        buf[idx[o + 6]] = sn - om_c * cs
+        buf[idx[o + 7]] = -cs - om_c * sn
+        k = 4
+    for hd in range(nh):
+        ph = th if nh == 1 else (th - dl if hd == 0 else th + dl)
+        sp, cp = math.sin(ph), math.cos(ph)
+        a1x, a1y = cp - wk * sp, sp + wk * cp  # e + wk n
+        a2x, a2y = cp + wk * sp, sp - wk * cp  # e - wk n
+        j = o + 2 * k
+        buf[idx[j]] = a1x
+        buf[idx[j + 1]] = a1y
+        buf[idx[j + 2]] = -a1x
+        buf[idx[j + 3]] = -a1y
+        buf[idx[j + 4]] = a2x
+        buf[idx[j + 5]] = a2y
+        buf[idx[j + 6]] = -a2x
+        buf[idx[j + 7]] = -a2y
+        k += 4
+    return k
+
+
+@kernel(inline="always")
+def head_gauge(th, ux, uy, prm, hinv):  # pragma: no cover - compiled
+    """``max_k (A_k u) / b_k`` over the heading-dependent rows (:func:`head_write`'s
+    order; ``hinv = 1 / b``); 0 without rows.
+    """
+    if hinv.shape[0] == 0:
+        return 0.0
+    om_c, wk, dl, nh = prm[0], prm[1], prm[2], int(prm[3])
+    sn, cs = math.sin(th), math.cos(th)
+    q = cs * uy - sn * ux  # n . u
+    v = cs * ux + sn * uy  # e . u
+    g = abs(q) * hinv[0]
+    k = 2
+    if om_c > 0.0:
+        g = max(g, (abs(q) - om_c * v) * hinv[2])
+        k = 4
+    for hd in range(nh):
+        ph = th if nh == 1 else (th - dl if hd == 0 else th + dl)
+        sp, cp = math.sin(ph), math.cos(ph)
+        v2 = cp * ux + sp * uy
+        q2 = cp * uy - sp * ux
+        g = max(g, max(abs(v2 + wk * q2), abs(v2 - wk * q2)) * hinv[k])
+        k += 4
+    return g
+
+
+@kernel(inline="always")
+def _gauge(ux, uy, th, uni, inv_a, prm, hinv):  # pragma: no cover - compiled
+    """One robot's gauge in its limit polytope: the octagon's
+    ``max(|u_x|, |u_y|, (|u_x| + |u_y|) / sqrt 2) * inv_a`` and, for a unicycle (``uni``,
+    heading ``th``), its heading-dependent rows (:func:`head_gauge`).
+    """
+    ax, ay = abs(ux), abs(uy)
+    g = max(max(ax, ay), (ax + ay) * math.sqrt(0.5)) * inv_a
+    if uni:
+        gw = head_gauge(th, ux, uy, prm, hinv)
+        if gw > g or gw != gw:
+            g = gw
+    return g
+
+
+@kernel
+def gauges(x, u, uni, inv_a, prm, hinv, out):  # pragma: no cover - compiled
+    """``out[i]`` = the gauge of robot ``i``'s input ``u[i]`` (N, 2) in its limit polytope
+    (``max_k A_k u_i / b_k`` over :meth:`shields.dynamics.Dynamics.limit_rows`; <= 1
+    inside); headings ``x[:, 2]`` for a unicycle (``uni``).
+    """
+    for i in range(u.shape[0]):
+        out[i] = _gauge(u[i, 0], u[i, 1], x[i, 2] if uni else 0.0, uni, inv_a, prm, hinv)
+
+
+@kernel
+def clip_saturate(a, lim, scale, x, uni, inv_a, prm, hinv, out):  # pragma: no cover - compiled
+    """``out`` (N, 2) = ``clip(a, -lim, lim) * scale`` (``a`` flat, 2N), each robot
+    divided by its gauge (:func:`gauges`) where that exceeds 1: scaled into its input
+    limits along its own direction (``Dynamics.saturate``); headings ``x[:, 2]`` for a
+    unicycle (``uni``). ``lim = inf`` skips the clip. Returns -1 if an entry of ``a`` is
+    not finite (``out`` then holds ``u / max(gauge, 1)``: NaN for a robot with a NaN
+    entry), 1 if a robot was scaled, 0 otherwise.
+    """
+    n = out.shape[0]
+    code = 0
+    for i in range(n):
+        ax, ay = a[2 * i], a[2 * i + 1]
+        ux = min(max(ax, -lim), lim) * scale
+        uy = min(max(ay, -lim), lim) * scale
+        if not (math.isfinite(ax) and math.isfinite(ay)):
+            code = -1
+            if ax != ax or ay != ay:  # (min/max do not propagate NaN)
+                ux = uy = np.nan
+        g = _gauge(ux, uy, x[i, 2] if uni else 0.0, uni, inv_a, prm, hinv)
+        if not (g <= 1.0):
+            ux /= g
+            uy /= g
+            if code == 0:
+                code = 1
+        out[i, 0] = ux
+        out[i, 1] = uy
+    return code
+
+
+@kernel
+def nid_points(x, l, out):  # pragma: no cover - compiled
+    """The unicycle's labelled points ``out`` (N, 2) = ``(x, y) + l (cos theta, sin theta)``
+    of the states ``x`` (N, 3).
+    """
+    for i in range(x.shape[0]):
+        out[i, 0] = x[i, 0] + l * math.cos(x[i, 2])
+        out[i, 1] = x[i, 1] + l * math.sin(x[i, 2])
+
+
+@kernel
+def unicycle_advance(x, u, dt, l, x1, P1):  # pragma: no cover - compiled
+    """Exact unicycle step (see ``Unicycle.step``): state ``x1`` (N, 3), points ``P1``."""
+    k = -dt / l
+    pi = math.pi
+    two_pi = 2.0 * math.pi
+    for i in range(x.shape[0]):
+        bx, by, th = x[i, 0], x[i, 1], x[i, 2]
+        ux, uy = u[i, 0], u[i, 1]
+        px = bx + l * math.cos(th) + ux * dt
+        py = by + l * math.sin(th) + uy * dt
+        speed = math.hypot(ux, uy)
+        if speed == 0.0:
+            theta = th
+        else:
+            phi = math.atan2(uy, ux)
+            psi = (th - phi + pi) % two_pi - pi
+            if abs(abs(psi) - pi) >= 1e-12:  # psi = +-pi (backwards) stays
+                psi = 2.0 * math.atan(math.tan(0.5 * psi) * math.exp(speed * k))
+            theta = phi + psi
+        theta = (theta + pi) % two_pi - pi
+        x1[i, 0] = px - l * math.cos(theta)
+        x1[i, 1] = py - l * math.sin(theta)
+        x1[i, 2] = theta
+        P1[i, 0] = px
+        P1[i, 1] = py
+
+
+
+@kernel
+def goal_reach(x, g, uni, inv_a, prm, hinv, frac, out):  # pragma: no cover - compiled
+    """``out[k] = frac * sum_r |g_r| / gauge_r(g_r / |g_r|)`` for the rows ``g`` (k, 2N):
+    the rate along each row the input limits deliver
+    (:meth:`shields.problem.Problem._deliverable`; gauge as :func:`clip_saturate`).
+    """
+    n = g.shape[1] // 2
+    for k in range(g.shape[0]):
+        acc = 0.0
+        for r in range(n):
+            gx, gy = g[k, 2 * r], g[k, 2 * r + 1]
+            nr = math.hypot(gx, gy)
+            if not nr > 1e-12:
+                continue
+            gm = _gauge(gx / nr, gy / nr, x[r, 2] if uni else 0.0, uni, inv_a, prm, hinv)
+            if gm > 0.0:
+                acc += nr / gm
+        out[k] = frac * acc
