@@ -131,6 +131,14 @@ from shields.fillkernels import (  # noqa: E402  (the shield's QP fill)
     zcbf_rhs,
 )
 from shields.qpkernels import all_finite, prefilter, residual  # noqa: E402  (QP first tries)
+from shields.dynkernels import _gauge  # noqa: E402, F401  (importable from here as before)
+from shields.fillkernels import (  # noqa: E402, F401  (importable from here as before)
+    _NO_PF,
+    _NO_RI,
+    _class_k,
+    _fill_shield,
+)
+from shields.rowkernels import _fill  # noqa: E402, F401  (importable from here as before)
 from shields.rowkernels import (  # noqa: E402  (barrier rows: the row table, any shape)
     crossed,
     rows_eval,
