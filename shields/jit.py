@@ -111,6 +111,7 @@ def kernel(f=None, **options):
 
 # -- the kernels, one module per concept (each imports kernel, above) ---------------------
 from shields.dynkernels import (  # noqa: E402  (input limits, saturation, the unicycle)
+    _gauge,  # noqa: F401  (private names: importable from here as before)
     clip_saturate,
     gauges,
     goal_reach,
@@ -120,8 +121,12 @@ from shields.dynkernels import (  # noqa: E402  (input limits, saturation, the u
     unicycle_advance,
 )
 from shields.fillkernels import (  # noqa: E402  (the shield's QP fill)
+    _NO_PF,  # noqa: F401
+    _NO_RI,  # noqa: F401
     BodyRows,
     FillTables,
+    _class_k,  # noqa: F401
+    _fill_shield,  # noqa: F401
     body_fill,
     fill_body,
     fill_shield,
@@ -131,15 +136,8 @@ from shields.fillkernels import (  # noqa: E402  (the shield's QP fill)
     zcbf_rhs,
 )
 from shields.qpkernels import all_finite, prefilter, residual  # noqa: E402  (QP first tries)
-from shields.dynkernels import _gauge  # noqa: E402, F401  (importable from here as before)
-from shields.fillkernels import (  # noqa: E402, F401  (importable from here as before)
-    _NO_PF,
-    _NO_RI,
-    _class_k,
-    _fill_shield,
-)
-from shields.rowkernels import _fill  # noqa: E402, F401  (importable from here as before)
 from shields.rowkernels import (  # noqa: E402  (barrier rows: the row table, any shape)
+    _fill,  # noqa: F401
     crossed,
     rows_eval,
     rows_fill,

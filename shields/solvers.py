@@ -51,15 +51,13 @@ class SolverFault(ShieldError):
 
 # -- the built-in backends (each raises SolverFault, above) ----------------------------
 from shields.backends import (  # noqa: E402
+    _QPSOLVERS_KW,  # noqa: F401  (importable from here as before)
     _QPSOLVERS_PROOF,
     _Daqp,
     _Piqp,
+    _piqp_proof,  # noqa: F401
     _QPSolvers,
-)
-from shields.backends import (  # noqa: E402, F401  (importable from here as before)
-    _QPSOLVERS_KW,
-    _piqp_proof,
-    _quadprog_proof,
+    _quadprog_proof,  # noqa: F401
 )
 
 
