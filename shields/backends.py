@@ -14,6 +14,8 @@ import numpy as np
 
 from shields.solvers import _INF, SolverFault
 
+__all__: list[str] = []  # (private: shields.solvers registers them by name)
+
 
 class _Daqp:
     """Native DAQP. Only its exit flag -1 (``DAQP_EXIT_INFEASIBLE``: the feasible set is

@@ -1,0 +1,123 @@
+"""The split of the long ``shields`` modules (issue 16 point 5): files end where a concept
+ends, every name stays where callers import it from, old pickles still load.
+"""
+
+import ast
+import importlib
+import pathlib
+import pickle
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+# new module -> (old module, names moved there from the old module)
+MOVED = {
+    "shields.dynkernels": ("shields.jit", [
+        "head_write", "head_gauge", "_gauge", "gauges", "clip_saturate", "nid_points",
+        "unicycle_advance", "goal_reach"]),
+    "shields.fillkernels": ("shields.jit", [
+        "FillTables", "fill_shield", "_fill_shield", "shield_fill", "shield_fill_table",
+        "zcbf_rhs", "BodyRows", "fill_body", "body_fill", "head_fill", "_class_k",
+        "_NO_RI", "_NO_PF"]),
+    "shields.qpkernels": ("shields.jit", ["residual", "prefilter", "all_finite"]),
+    "shields.regionbarriers": ("shields.barriers", ["Disc", "Ellipse", "Halfplane", "Arena"]),
+    "shields.pairbarriers": ("shields.barriers", ["Connectivity", "PairDistance"]),
+    "shields.problemsetup": ("shields.problem", ["BODY_WEIGHT"]),
+    "shields.backends": ("shields.solvers", [
+        "_Daqp", "_Piqp", "_QPSolvers", "_QPSOLVERS_KW", "_QPSOLVERS_PROOF",
+        "_quadprog_proof", "_piqp_proof"]),
+    "shields.shieldtypes": ("shields.shield", [
+        "TIMING_KEYS", "_ATOMIC", "InfoDict", "SafetyTerm", "GoalSpec", "StepContext",
+        "_new_context", "ShieldResult", "alpha_dt_error"]),
+}
+
+SPLIT_FILES = ["jit", "barriers", "problem", "solvers", "shield", *(
+    m.split(".")[1] for m in MOVED)]
+
+
+@pytest.mark.parametrize("new", sorted(MOVED))
+def test_moved_names_are_the_same_objects_at_the_old_path(new):
+    old, names = MOVED[new]
+    mnew, mold = importlib.import_module(new), importlib.import_module(old)
+    for name in names:
+        assert getattr(mnew, name) is getattr(mold, name), (new, name)
+
+
+@pytest.mark.parametrize("mod", ["shields.jit", "shields.barriers", "shields.problem",
+                                 "shields.solvers", "shields.shield", *sorted(MOVED)])
+def test_every_public_name_is_importable(mod):
+    m = importlib.import_module(mod)
+    missing = [n for n in m.__all__ if not hasattr(m, n)]
+    assert not missing
+
+
+def test_problem_setup_is_a_base_of_problem():
+    from shields.problem import Problem
+    from shields.problemsetup import ProblemSetup
+
+    assert issubclass(Problem, ProblemSetup)
+    assert Problem.__module__ == "shields.problem"  # (its pickle path is unchanged)
+
+
+def _old_path_pickle(obj, old: str) -> bytes:
+    """``obj`` pickled as if its class still lived in ``old`` (a pickle of the old code)."""
+    data = pickle.dumps(obj, protocol=0)
+    new = type(obj).__module__.encode()
+    assert b"c" + new + b"\n" in data
+    return data.replace(b"c" + new + b"\n", b"c" + old.encode() + b"\n")
+
+
+def test_pickles_of_the_old_module_paths_still_load():
+    from shields.barriers import Connectivity, Disc, Ellipse, PairDistance
+    from shields.shield import GoalSpec, SafetyTerm
+
+    P = np.array([[0.3, 0.1], [-0.4, 0.2]])
+    for obj, old in [
+        (Disc(0, [1.0, 2.0], 0.5), "shields.barriers"),
+        (Ellipse(1, [0.0, 0.0], [1.0, 0.5], 0.3), "shields.barriers"),
+        (PairDistance(np.array([[0, 1]]), 0.2), "shields.barriers"),
+        (Connectivity(0, 1, 0.1, 0.5), "shields.barriers"),
+    ]:
+        back = pickle.loads(_old_path_pickle(obj, old))
+        assert type(back) is type(obj)
+        np.testing.assert_array_equal(back.evaluate(P)[0], obj.evaluate(P)[0])
+    term = pickle.loads(_old_path_pickle(SafetyTerm(Disc(0, [0.0, 0.0], 1.0), 2.0),
+                                         "shields.shield"))
+    assert type(term) is SafetyTerm and term.weight == 2.0
+    goal = pickle.loads(_old_path_pickle(GoalSpec([Disc(0, [0.0, 0.0], 1.0)], 0.2),
+                                         "shields.shield"))
+    assert type(goal) is GoalSpec and goal.gamma == 0.2
+
+
+def _longest_function(path: pathlib.Path) -> tuple[int, str]:
+    worst = (0, "")
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            body = node.body
+            if (isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant)
+                    and isinstance(body[0].value.value, str)):
+                body = body[1:]
+            if body:
+                worst = max(worst, (node.end_lineno - body[0].lineno + 1, node.name))
+    return worst
+
+
+@pytest.mark.parametrize("name", SPLIT_FILES)
+def test_split_files_are_short_and_their_functions_read_as_steps(name):
+    path = ROOT / "shields" / f"{name}.py"
+    assert len(path.read_text().splitlines()) <= 400, path
+    n, fn = _longest_function(path)
+    assert n <= 60, (path, fn, n)
+
+
+def test_shields_still_imports_neither_cbf_envs_nor_agents():
+    mods = ", ".join(["shields", "shields.shield", *sorted(MOVED)])
+    code = (f"import sys, importlib\nfor m in '{mods}'.split(', '): importlib.import_module(m)\n"
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('cbf_envs', 'agents')))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                         text=True, check=True).stdout.strip()
+    assert out == "[]"
