@@ -67,9 +67,7 @@ def test_dual_qp_matches_daqp_on_bench_instances(scenario):
         tb, bt = vec._tables, vec._sb
         for b in np.flatnonzero(bt.path == 2):
             i = stage[b]
-            R, m = tb.rows[i], bt.u.shape[1]
-            G = bt.buf[b, : R * m].reshape(R, m)
-            h = bt.hx[b, :R]
+            G, h = sb.dense_rows(tb, bt, b, i)
             want, flag = _daqp(G, h, bt.u_nom[b])
             assert flag == 1
             u, st = sb.solve_dense(G, h, bt.u_nom[b])
