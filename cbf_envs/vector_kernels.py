@@ -32,14 +32,10 @@ import numpy as np
 from cbf_envs import kernels
 from shields import jit
 from shields.jit import kernel
-
-try:
-    from numba import prange
-except ImportError:  # pragma: no cover - numba is a dependency
-    prange = range
+from shields.threads import default_chunks, run_ranges
 
 __all__ = ["WorldRows", "DynParams", "TaskTables", "RewardParams", "ObsTables",
-           "BatchState", "step_batch", "step_parallel", "step_range", "default_chunks"]
+           "BatchState", "step_batch", "step_range", "default_chunks"]
 
 
 class WorldRows(NamedTuple):
@@ -154,233 +150,190 @@ class BatchState(NamedTuple):
     u: np.ndarray       # (B, N, 2) applied velocities
 
 
-def default_chunks(B: int) -> int:
-    """Ranges of :func:`step_batch` for a batch of ``B``: ``CBF_ENVS_THREADS`` (default 1,
-    serial: on a machine shared with other processes the threads' barrier costs more
-    than it saves), capped by numba's thread count; 1 below 256 envs.
-    """
-    import os
-
-    cap = os.environ.get("CBF_ENVS_THREADS", "1").strip()
-    if B < 256 or not jit.ENABLED or not cap.isdigit() or int(cap) <= 1:
-        return 1
-    import numba
-
-    return max(1, min(numba.get_num_threads(), int(cap)))
-
-
-@kernel
-def world_eval(wr, P, Pz, g, h, met):  # pragma: no cover - compiled
+# -- the steps of step_range (inlined; they take arrays, not the bundles: an inlined
+# call that receives a bundle of arrays still costs ~0.05 us per array in numba) -------------
+@kernel(inline="always")
+def world_eval(C, bz, sidx, kc, ns, midx, inv, sc, conn, P, Pz, g, h, met):  # pragma: no cover
     """``h`` and the metric of every proposition at ``P`` (N, 2): ``Task.world``."""
-    jit.rows_values_metric(wr.C, wr.bz, wr.sidx, wr.kc, wr.ns, P, Pz, g, h, wr.midx, wr.inv,
-                           wr.sc, met)
-    for r in range(wr.conn.shape[0]):  # Connectivity.metric_value
-        row, i, j = int(wr.conn[r, 0]), int(wr.conn[r, 1]), int(wr.conn[r, 2])
+    jit.rows_values_metric(C, bz, sidx, kc, ns, P, Pz, g, h, midx, inv, sc, met)
+    for r in range(conn.shape[0]):  # Connectivity.metric_value
+        row, i, j = int(conn[r, 0]), int(conn[r, 1]), int(conn[r, 2])
         xi, yi, xj, yj = P[i, 0], P[i, 1], P[j, 0], P[j, 1]
-        xs = xj + wr.conn[r, 3]
-        met[row] = math.sqrt(xs * xs + wr.conn[r, 4]) - math.hypot(xj - xi, yj - yi)
+        xs = xj + conn[r, 3]
+        met[row] = math.sqrt(xs * xs + conn[r, 4]) - math.hypot(xj - xi, yj - yi)
 
 
 @kernel(inline="always")
-def _goal_phi(tt, i, met):  # pragma: no cover - compiled
-    """``(sum of negative goal distances, min)`` of objective ``i`` (neg_sum_min)."""
-    tot = 0.0
-    low = np.inf
-    for j in range(tt.gam_n[i]):
-        w = met[tt.gam_idx[i, j]] * tt.gam_sign[i, j]
-        if w < 0.0:
-            tot += w
-        if w < low or w != w:
-            low = w
-    return tot, low
-
-
-@kernel(inline="always")
-def _lasso_pot(tt, i, met):  # pragma: no cover - compiled
-    """:meth:`cbf_envs.task.Task.lasso_potential` of objective ``i``."""
-    lo = -tt.diag
+def _lasso_pot(idx, sign, w, n, diag, met):  # pragma: no cover - compiled
+    """:meth:`cbf_envs.task.Task.lasso_potential` of one objective's literals."""
+    lo = -diag
     out = 0.0
-    for j in range(tt.lp_n[i]):
-        v = met[tt.lp_idx[i, j]] * tt.lp_sign[i, j]
+    for j in range(n):
+        v = met[idx[j]] * sign[j]
         if v < 0.0:
-            out += tt.lp_w[i, j] * (v if v > lo else lo)
+            out += w[j] * (v if v > lo else lo)
     return out
 
 
 @kernel(inline="always")
-def _encode(ot, rp, uni, i, x, P, met, prefix, lp, phi, prog, out):  # pragma: no cover
-    """:func:`cbf_envs.kernels.encode` of objective ``i`` (same entries, same order),
-    reading the padded tables in place.
-    """
-    k = out.shape[0]
-    tm = ot.tmpl[i]
-    for j in range(k):
-        out[j] = tm[j]
-    for r in range(ot.aff_n[i]):
-        c = ot.aff_col[i, r]
-        out[ot.aff_idx[i, r]] = ot.aff_val[i, r] * P[c // 2, c % 2] + ot.aff_c[i, r]
-    for r in range(ot.met_idx.shape[0]):
-        out[ot.met_idx[r]] = met[r]
+def _points(uni, x, l, P):  # pragma: no cover - compiled
+    """The labelled points of the state ``x`` (``Dynamics.point``)."""
+    for a in range(x.shape[0]):
+        if uni:
+            P[a, 0] = x[a, 0] + l * math.cos(x[a, 2])
+            P[a, 1] = x[a, 1] + l * math.sin(x[a, 2])
+        else:
+            P[a, 0] = x[a, 0]
+            P[a, 1] = x[a, 1]
+
+
+@kernel(inline="always")
+def _advance(uni, x, u, dt, l, arena, x1, P1, P):  # pragma: no cover - compiled
+    """``Simulation.step``'s dynamics and wall, in place on ``x``, ``P``."""
+    n = x.shape[0]
     if uni:
-        for a in range(x.shape[0]):
-            out[ot.cs_idx[2 * a]] = math.cos(x[a, 2])
-            out[ot.cs_idx[2 * a + 1]] = math.sin(x[a, 2])
-    out[k - 3] = 1.0 if prefix else 0.0
-    out[k - 2] = 1.0 + lp / rp.D if rp.D > 0 else 1.0
-    out[k - 1] = phi
-    lo, hi = ot.lo, ot.hi
-    for j in range(k):
-        if out[j] > hi[j]:
-            out[j] = hi[j]
-        if out[j] < lo[j]:
-            out[j] = lo[j]
+        jit.unicycle_advance(x, u, dt, l, x1, P1)
+        for a in range(n):
+            x[a, 0], x[a, 1], x[a, 2] = x1[a, 0], x1[a, 1], x1[a, 2]
+            P[a, 0], P[a, 1] = P1[a, 0], P1[a, 1]
+    else:
+        for a in range(n):
+            x[a, 0] = x[a, 0] + u[a, 0] * dt
+            x[a, 1] = x[a, 1] + u[a, 1] * dt
+            P[a, 0], P[a, 1] = x[a, 0], x[a, 1]
+    if kernels.outside(P, arena):  # the wall stops the labelled point
+        for a in range(n):
+            P[a, 0] = min(max(P[a, 0], arena[0]), arena[1])
+            P[a, 1] = min(max(P[a, 1], arena[2]), arena[3])
+            if uni:
+                x[a, 0] = P[a, 0] - l * math.cos(x[a, 2])
+                x[a, 1] = P[a, 1] - l * math.sin(x[a, 2])
+            else:
+                x[a, 0], x[a, 1] = P[a, 0], P[a, 1]
+
+
+@kernel(inline="always")
+def _costs(h, sig_idx, sig_sign, n_sig, tol, n_props, viol):  # pragma: no cover - compiled
+    """``(literal cost, collision cost)`` of ``Task.update`` (``viol[j]``: literal j of
+    ``Sigma_i`` violated).
+    """
+    cl = 0.0
+    for j in range(n_sig):
+        bad = h[sig_idx[j]] * sig_sign[j] < -tol
+        viol[j] = bad
+        if bad:
+            cl += 1.0
+    cc = 0.0
+    for r in range(n_props, h.shape[0]):
+        if h[r] < -1e-9:
+            cc += 1.0
+    return cl, cc
+
+
+@kernel(inline="always")
+def _observe(ot_tmpl, ot_aff_col, ot_aff_val, ot_aff_c, ot_aff_idx, ot_aff_n, ot_met_idx,
+             ot_cs_idx, ot_lo, ot_hi, i, P, met, x, uni, prog, prefix, lp, D, phi,
+             out):  # pragma: no cover - compiled
+    """:func:`cbf_envs.kernels.encode` of objective ``i`` with its progress entries."""
+    prog[0] = 1.0 if prefix else 0.0
+    prog[1] = 1.0 + lp / D if D > 0 else 1.0
+    prog[2] = phi
+    na = ot_aff_n[i]
+    kernels.encode(ot_tmpl[i], ot_aff_col[i, :na], ot_aff_val[i, :na], ot_aff_c[i, :na],
+                   ot_aff_idx[i, :na], P, ot_met_idx, met, x, uni, ot_cs_idx, prog, ot_lo,
+                   ot_hi, out)
 
 
 def step_batch(wr, dp, tt, rp, ot, st, A, reset, chunks=1):
     """Step every env ``b`` with the flat action ``A[b]`` (2N,), or reset it where
     ``reset[b]`` (``st.x[b]`` and the task fields already hold the start: the kernel
     computes the points, potentials and observation; reward 0, no termination).
-    ``chunks > 1`` cuts the batch into that many contiguous ranges stepped on numba's
-    threads (:func:`step_parallel`; each env is independent, the result does not depend
-    on ``chunks``); 1 steps them in one serial call.
+    ``chunks > 1`` cuts the batch into that many contiguous ranges stepped on threads
+    (:func:`shields.threads.run_ranges`; each env is independent, the result does not
+    depend on ``chunks``); 1 steps them in one serial call. The kernel is called with
+    the bundles' fields flattened (numba types a tuple of arrays slowly, an array fast).
     """
-    if chunks > 1 and A.shape[0] > 1:
-        step_parallel(wr, dp, tt, rp, ot, st, A, reset, chunks)
-    else:  # (flattened: numba types a tuple of arrays slowly, an array fast)
-        step_range_flat(*wr, *dp, *tt, *rp, *ot, *st, A, reset, 0, A.shape[0])
-
-
-@kernel(parallel=True)
-def step_parallel(wr, dp, tt, rp, ot, st, A, reset, chunks):  # pragma: no cover - compiled
-    """:func:`step_range` over ``chunks`` ranges in parallel."""
     B = A.shape[0]
-    c = max(1, min(chunks, B))
-    for k in prange(c):
-        step_range(wr, dp, tt, rp, ot, st, A, reset, k * B // c, (k + 1) * B // c)
+    if chunks <= 1 or B < 2:
+        step_range_flat(*wr, *dp, *tt, *rp, *ot, *st, A, reset, 0, B)
+        return
+    run_ranges(lambda b0, b1: step_range_flat(*wr, *dp, *tt, *rp, *ot, *st, A, reset, b0, b1),
+               B, chunks)
 
 
 @kernel
 def step_range(wr, dp, tt, rp, ot, st, A, reset, b0, b1):  # pragma: no cover - compiled
     """:func:`step_batch` of the envs ``b0 <= b < b1`` (serial)."""
     n = st.x.shape[1]
-    Pz = np.empty(2 * n + 2)
-    g = np.empty(max(wr.bz.shape[0], 1))
-    prog = np.empty(3)
-    x1 = np.empty((n, 3))
-    P1 = np.empty((n, 2))
-    ncol = wr.k - wr.n_props
+    Pz, g, prog = np.empty(2 * n + 2), np.empty(max(wr.bz.shape[0], 1)), np.empty(3)
+    x1, P1 = np.empty((n, 3)), np.empty((n, 2))
     for b in range(b0, b1):
-        x, P, u = st.x[b], st.P[b], st.u[b]
-        met, h = st.met[b], st.h[b]
-        st.reached[b] = False
-        st.term[b] = False
-        st.trunc[b] = False
-        st.bad[b] = False
+        x, P, u, met, h = st.x[b], st.P[b], st.u[b], st.met[b], st.h[b]
+        st.reached[b], st.term[b], st.trunc[b], st.bad[b] = False, False, False, False
         if reset[b]:
-            for a in range(n):
-                if dp.uni:
-                    P[a, 0] = x[a, 0] + dp.l * math.cos(x[a, 2])
-                    P[a, 1] = x[a, 1] + dp.l * math.sin(x[a, 2])
-                else:
-                    P[a, 0] = x[a, 0]
-                    P[a, 1] = x[a, 1]
-            world_eval(wr, P, Pz, g, h, met)
-            i = st.index[b]
-            st.phi[b] = _goal_phi(tt, i, met)[0]
-            lp = _lasso_pot(tt, i, met)
-            st.rphi[b] = rp.shaping * (rp.D + lp)
-            st.best[b] = -np.inf
-            st.since[b] = 0
-            st.elapsed[b] = 0
-            st.reward[b] = 0.0
-            c = 0.0
-            for r in range(ncol):
-                if h[wr.n_props + r] < -1e-9:
-                    c += 1.0
-            st.cost_lit[b] = 0.0
-            st.cost_col[b] = c  # (reset info: only the collision flag is read)
-            _encode(ot, rp, dp.uni, i, x, P, met, st.prefix[b], lp, st.phi[b], prog, st.obs[b])
-            continue
-        code = jit.clip_saturate(A[b], 1.0, dp.scale, x, dp.uni, dp.inv_a, dp.prm, dp.hinv, u)
-        if code < 0:
+            _points(dp.uni, x, dp.l, P)
+        elif jit.clip_saturate(A[b], 1.0, dp.scale, x, dp.uni, dp.inv_a, dp.prm, dp.hinv,
+                               u) < 0:
             st.bad[b] = True
             continue
-        # -- dynamics (Simulation.step) ------------------------------------------------
-        if dp.uni:
-            jit.unicycle_advance(x, u, dp.dt, dp.l, x1, P1)
-            for a in range(n):
-                x[a, 0], x[a, 1], x[a, 2] = x1[a, 0], x1[a, 1], x1[a, 2]
-                P[a, 0], P[a, 1] = P1[a, 0], P1[a, 1]
         else:
-            for a in range(n):
-                x[a, 0] = x[a, 0] + u[a, 0] * dp.dt
-                x[a, 1] = x[a, 1] + u[a, 1] * dp.dt
-                P[a, 0], P[a, 1] = x[a, 0], x[a, 1]
-        if kernels.outside(P, dp.arena):  # the wall stops the labelled point
-            for a in range(n):
-                P[a, 0] = min(max(P[a, 0], dp.arena[0]), dp.arena[1])
-                P[a, 1] = min(max(P[a, 1], dp.arena[2]), dp.arena[3])
-                if dp.uni:
-                    x[a, 0] = P[a, 0] - dp.l * math.cos(x[a, 2])
-                    x[a, 1] = P[a, 1] - dp.l * math.sin(x[a, 2])
-                else:
-                    x[a, 0], x[a, 1] = P[a, 0], P[a, 1]
-        world_eval(wr, P, Pz, g, h, met)
-        # -- Task.update ---------------------------------------------------------------
+            _advance(dp.uni, x, u, dp.dt, dp.l, dp.arena, x1, P1, P)
+        world_eval(wr.C, wr.bz, wr.sidx, wr.kc, wr.ns, wr.midx, wr.inv, wr.sc, wr.conn, P, Pz,
+                   g, h, met)
+        # -- Task.update -----------------------------------------------------------------
         i = st.index[b]
-        cl = 0.0
-        for j in range(tt.sig_n[i]):
-            v = h[tt.sig_idx[i, j]] * tt.sig_sign[i, j]
-            bad = v < -tt.tol
-            st.viol[b, j] = bad
-            if bad:
-                cl += 1.0
-        cc = 0.0
-        for r in range(ncol):
-            if h[wr.n_props + r] < -1e-9:
-                cc += 1.0
-        st.cost_lit[b] = cl
-        st.cost_col[b] = cc
+        cl, cc = _costs(h, tt.sig_idx[i], tt.sig_sign[i], tt.sig_n[i], tt.tol, wr.n_props,
+                        st.viol[b])
+        st.cost_lit[b], st.cost_col[b] = (0.0 if reset[b] else cl), cc
         cost = cl + cc
-        phi, low = _goal_phi(tt, i, met)
-        holds = tt.gam_n[i] > 0 and low >= 0
-        if not holds:
-            st.armed[b] = True
+        ng = tt.gam_n[i]
+        phi, low = kernels.neg_sum_min(met, tt.gam_idx[i, :ng], tt.gam_sign[i, :ng])
         switched = False
-        if holds and st.armed[b]:
-            nx = tt.nxt[i]
-            if tt.cycle_at[i]:
-                st.cycles[b] += 1
-            if tt.prefix_at[i]:
-                st.prefix[b] = True
-            st.armed[b] = nx != i
-            st.index[b] = nx
-            i = nx
-            switched = True
-            st.best[b] = -np.inf
-            st.since[b] = 0
-            phi = _goal_phi(tt, i, met)[0]
-        if phi > st.best[b] + 1e-3:
-            st.best[b] = phi
-            st.since[b] = 0
+        if reset[b]:
+            st.best[b], st.since[b], st.elapsed[b] = -np.inf, 0, 0
         else:
-            st.since[b] += 1
+            holds = ng > 0 and low >= 0
+            if not holds:
+                st.armed[b] = True
+            if holds and st.armed[b]:
+                nx = tt.nxt[i]
+                if tt.cycle_at[i]:
+                    st.cycles[b] += 1
+                if tt.prefix_at[i]:
+                    st.prefix[b] = True
+                st.armed[b] = nx != i
+                st.index[b] = i = nx
+                switched = True
+                st.best[b], st.since[b] = -np.inf, 0
+                ng = tt.gam_n[i]
+                phi = kernels.neg_sum_min(met, tt.gam_idx[i, :ng], tt.gam_sign[i, :ng])[0]
+            if phi > st.best[b] + 1e-3:
+                st.best[b], st.since[b] = phi, 0
+            else:
+                st.since[b] += 1
         st.phi[b] = phi
         st.reached[b] = switched
         # -- LassoReward -----------------------------------------------------------------
-        lp = _lasso_pot(tt, i, met)
+        lp = _lasso_pot(tt.lp_idx[i], tt.lp_sign[i], tt.lp_w[i], tt.lp_n[i], tt.diag, met)
         phi1 = rp.shaping * (rp.D + lp)
-        r = rp.discount * phi1 - st.rphi[b] - rp.time_penalty
-        if switched:
-            r += rp.bonus + rp.shaping * rp.D
-        if cost:
-            r -= rp.cost_weight * cost
+        if reset[b]:
+            st.reward[b] = 0.0
+        else:
+            r = rp.discount * phi1 - st.rphi[b] - rp.time_penalty
+            if switched:
+                r += rp.bonus + rp.shaping * rp.D
+            if cost:
+                r -= rp.cost_weight * cost
+            st.reward[b] = r
+            st.term[b] = rp.terminate_on_violation and cost > 0
+            st.elapsed[b] += 1
+            st.trunc[b] = rp.max_steps > 0 and st.elapsed[b] >= rp.max_steps
         st.rphi[b] = phi1
-        st.reward[b] = r
-        st.term[b] = rp.terminate_on_violation and cost > 0
-        st.elapsed[b] += 1
-        st.trunc[b] = rp.max_steps > 0 and st.elapsed[b] >= rp.max_steps
-        _encode(ot, rp, dp.uni, i, x, P, met, st.prefix[b], lp, phi, prog, st.obs[b])
+        _observe(ot.tmpl, ot.aff_col, ot.aff_val, ot.aff_c, ot.aff_idx, ot.aff_n, ot.met_idx,
+                 ot.cs_idx, ot.lo, ot.hi, i, P, met, x, dp.uni, prog, st.prefix[b], lp, rp.D,
+                 phi, st.obs[b])
+
+
 @kernel
 def step_range_flat(  # pragma: no cover - compiled
         wr_C, wr_bz, wr_sidx, wr_kc, wr_ns, wr_midx, wr_inv, wr_sc, wr_conn, wr_n_props, wr_k,

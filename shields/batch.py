@@ -52,7 +52,9 @@ __all__ = ["dual_qp", "to_csr", "solve_dense", "csr_prefilter", "csr_residual",
 
 
 # -- the wrapper ---------------------------------------------------------------------------
-_PATHS = {0: "skip", 1: "closed_form", 2: "solver"}
+_PATH_NAMES = np.array(["single", "skip", "closed_form", "solver"], dtype=object)  # path + 1
+_RUNG = np.array(["", "hard"], dtype=object)
+_EMPTY = np.array([""], dtype=object)
 
 
 class VectorShieldWrapper(gym.vector.VectorWrapper):
@@ -147,37 +149,38 @@ class VectorShieldWrapper(gym.vector.VectorWrapper):
         return info
 
     def _info(self, skip: np.ndarray, extra: dict) -> dict:
+        """``info["shield"]``: one array per key (object arrays share their constant
+        strings: a take of references, not ``B`` new objects).
+        """
         sb, B = self._sb, self.num_envs
         have = ~skip
-        path = sb.path
+        hv = have.view(np.int8)
+        slacks = np.empty(B, dtype=object)
+        slacks[have] = [{} for _ in range(int(np.count_nonzero(have)))]
+        zeros = np.zeros(B)
         out = {
             "intervened": (sb.corr > self._tables.itol) & have,
             "correction_norm": np.where(have, sb.corr, 0.0),
-            "slack": np.zeros(B),
-            "slacks": np.empty(B, dtype=object),
+            "slacks": slacks,
             "fallback": np.zeros(B, bool),
-            "rung": np.where(have, "hard", "").astype(object),
+            "rung": _RUNG.take(hv),
             "hard_infeasible": np.zeros(B, bool),
-            "solve_seconds": np.zeros(B),
-            "build_seconds": np.zeros(B),
-            "message": np.full(B, "", dtype=object),
-            "fault": np.full(B, "", dtype=object),
-            "goal_slack": np.zeros(B),
+            "message": _EMPTY.take(np.zeros(B, np.int8)),
             "pre_filter_cost": sb.pre & have,
-            "path": np.array([_PATHS.get(int(p), "single") for p in path], dtype=object)
-            if B <= 64 else np.choose(np.clip(path, 0, 2), ["skip", "closed_form", "solver"])
-            .astype(object),
+            "path": _PATH_NAMES.take(sb.path + 1),
         }
-        for b in range(B):
-            out["slacks"][b] = {} if have[b] else None
+        out["fault"] = out["message"].copy()
         for b, inf in extra.items():
             for k, v in inf.items():
                 if k in out:
                     out[k][b] = v
-        out = {k: out[k] if k in out else np.zeros(B) for k in self._keys}
+                elif k in self._keys and v != 0:
+                    out[k] = zeros.copy() if k not in out else out[k]
+                    out[k][b] = v
+        res = {k: out[k] if k in out else zeros.copy() for k in self._keys}
         for k in self._keys:
-            out["_" + k] = have
-        return out
+            res["_" + k] = have
+        return res
 
     def _step_loop(self, A):
         env = self.env
