@@ -25,10 +25,42 @@ import warnings
 
 import numpy as np
 
-__all__ = ["batched_figures", "ppo_wall_clock"]
+__all__ = ["batched_figures", "ppo_wall_clock", "targets", "TARGETS"]
 
 SIZES = (1, 64, 1024)
 SCENARIOS = ("surveillance", "swarm20")
+
+#: Issue 13's targets: (name, key of the measured figure, lower bound).
+TARGETS = (
+    ("surveillance_B1024_raw", "batched.surveillance.B1024.raw_env_steps_per_s", 1_000_000.0),
+    ("surveillance_B1024_shielded", "batched.surveillance.B1024.shielded_env_steps_per_s",
+     250_000.0),
+    *((f"{s}_B{B}_shielded_vs_sync", f"batched.{s}.B{B}.shielded_speedup_vs_sync", 20.0)
+      for s in SCENARIOS for B in (64, 1024)),
+    ("swarm20_B64_shielded", "batched.swarm20.B64.shielded_env_steps_per_s", 20_000.0),
+)
+
+
+def targets(out: dict) -> dict:
+    """``targets.<name>.{measured, target, met}`` for every target of :data:`TARGETS`
+    whose figure is in ``out`` (and the PPO one when ``ppo.*`` figures are there: the
+    batched run no slower than DummyVecEnv).
+    """
+    res = {}
+    for name, key, bound in TARGETS:
+        if key in out:
+            v = float(out[key])
+            res[f"targets.{name}.measured"] = v
+            res[f"targets.{name}.target"] = bound
+            res[f"targets.{name}.met"] = bool(v >= bound)
+    for key in [k for k in out if k.startswith("ppo.") and k.endswith(".batched_seconds")]:
+        dummy = key.replace(".batched_seconds", ".dummy_seconds")
+        if dummy in out:
+            name = key[len("ppo."): -len(".batched_seconds")]
+            res[f"targets.ppo_{name}.measured"] = float(out[key])
+            res[f"targets.ppo_{name}.target"] = float(out[dummy])
+            res[f"targets.ppo_{name}.met"] = bool(out[key] <= out[dummy])
+    return res
 
 
 def _median_step(step, actions, budget_s: float, min_steps: int) -> tuple[float, int]:
@@ -51,14 +83,19 @@ def _median_step(step, actions, budget_s: float, min_steps: int) -> tuple[float,
 
 def batched_figures(out: dict, quick: bool = False, progress=None) -> dict:
     """Add the ``batched.*`` keys to ``out`` (see the module docstring)."""
+    import os
+
     import gymnasium as gym
 
     import cbf_envs
     from cbf_envs.vector import LassoVectorEnv
     from shields import ShieldWrapper, VectorShieldWrapper
+    from shields.threads import default_chunks
 
     say = progress or (lambda s: None)
     budget = 0.5 if quick else 2.0
+    out["batched.load_average_1min_start"] = os.getloadavg()[0]
+    out["batched.threads_default_B1024"] = default_chunks(1024)
     for name in SCENARIOS:
         eid = cbf_envs.env_id(name)
         for B in SIZES if not quick else SIZES[:2]:  # (quick: no 1024 single envs to build)
@@ -70,7 +107,7 @@ def batched_figures(out: dict, quick: bool = False, progress=None) -> dict:
             raw.step(acts[0])  # (compiles / loads the kernels)
             t, k = _median_step(raw.step, acts, budget, 5)
             out[f"batched.{name}.B{B}.raw_env_steps_per_s"] = B / t
-            if B >= 256:  # the same on numba's threads (CBF_ENVS_THREADS=2 to make it default)
+            if B >= 256:  # the same on 2 threads (CBF_ENVS_THREADS=2 makes it the default)
                 raw._chunks = 2
                 t, k = _median_step(raw.step, acts, budget, 5)
                 out[f"batched.{name}.B{B}.raw_2threads_env_steps_per_s"] = B / t
@@ -95,6 +132,8 @@ def batched_figures(out: dict, quick: bool = False, progress=None) -> dict:
             out[f"batched.{name}.B{B}.shielded_speedup_vs_sync"] = (
                 out[f"batched.{name}.B{B}.shielded_env_steps_per_s"]
                 / out[f"batched.{name}.B{B}.sync_shielded_env_steps_per_s"])
+    out["batched.load_average_1min_end"] = os.getloadavg()[0]
+    out.update(targets(out))
     return out
 
 
@@ -127,6 +166,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.ppo:
         res = ppo_wall_clock(args.n_envs, args.steps)
+        res.update(targets(res))
     else:
         res = batched_figures({}, quick=args.quick,
                               progress=lambda s: print(f"bench: {s}", file=sys.stderr))

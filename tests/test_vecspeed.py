@@ -1,0 +1,172 @@
+"""The speed work on the batched env and shield (issue 13 targets): the dual QP's warm
+start and row skipping give the cold full-scan solution (and DAQP's), threads give the
+same batch, the bench reports every target."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cbf_envs.vector import LassoVectorEnv
+from shields import VectorShieldWrapper, batch_qp, threads
+from shields import batch as sb
+
+pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
+daqp = pytest.importorskip("daqp")
+
+
+def _daqp(G, h, r):
+    from ctypes import c_int
+
+    m = G.shape[1]
+    x, _, flag, _ = daqp.solve(2.0 * np.eye(m), -2.0 * r, np.ascontiguousarray(G), h,
+                               -1e30 * np.ones(len(h)), np.zeros(len(h), dtype=c_int))
+    return x, flag
+
+
+def _recorded(scenario, B=16, steps=12, seed=0):
+    """``(G, h, u_nom, previous step's active set)`` of every env the compiled solver took,
+    over a few steps of random actions (the bench's instances)."""
+    vec = VectorShieldWrapper(LassoVectorEnv(B, scenario))
+    vec.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(steps):
+        tb, bt = vec._tables, vec._sb
+        prev = [bt.act[b, : bt.nact[b]].copy() for b in range(B)]
+        vec.step(rng.uniform(-1, 1, vec.action_space.shape).astype(np.float32))
+        stage = vec.unwrapped.stages
+        for b in np.flatnonzero(bt.path == 2):
+            G, h = sb.dense_rows(tb, bt, b, stage[b])
+            out.append((G, h, bt.u_nom[b].copy(), prev[b], bt.u[b].copy()))
+    return out
+
+
+@pytest.mark.parametrize("scenario", ["surveillance", "swarm20"])
+def test_warm_start_gives_the_cold_solution_and_daqps(scenario):
+    inst = _recorded(scenario)
+    assert len(inst) > 20
+    warm_used = 0
+    for G, h, r, prev, u_batch in inst:
+        cold, st, it_cold, act = batch_qp.solve_dense(G, h, r, full=True)
+        assert st == 0
+        want, flag = _daqp(G, h, r)
+        assert flag == 1
+        np.testing.assert_allclose(cold, want, atol=1e-8)
+        np.testing.assert_allclose(u_batch, cold, atol=1e-10)  # the batch's (warm) solve
+        warm, st, it_warm, _ = batch_qp.solve_dense(G, h, r, warm=prev, full=True)
+        assert st == 0
+        np.testing.assert_allclose(warm, cold, atol=1e-10)
+        # started at its own solution's active set, the method only checks it
+        again, st, it, _ = batch_qp.solve_dense(G, h, r, warm=act, full=True)
+        assert st == 0 and it == 1
+        np.testing.assert_allclose(again, cold, atol=1e-10)
+        warm_used += len(prev) > 0
+    assert warm_used > 0
+
+
+def test_a_warm_start_that_is_not_dual_feasible_starts_cold():
+    G = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
+    h = np.array([1.0, 1.0, 5.0])
+    r = np.array([3.0, 0.0])  # only row 0 binds
+    cold, st, it, act = batch_qp.solve_dense(G, h, r, full=True)
+    # row 1 (u_y <= 1) is not active at r: its multiplier would be negative
+    warm, st2, it2, act2 = batch_qp.solve_dense(G, h, r, warm=[1, 2], full=True)
+    assert st == st2 == 0
+    np.testing.assert_array_equal(warm, cold)
+    assert act2.tolist() == act.tolist() == [0]
+
+
+@pytest.mark.parametrize("scenario", ["surveillance", "swarm20"])
+def test_row_skipping_is_a_full_scan(scenario):
+    """With every row a candidate at every iteration (l1 = inf: the full scan of the
+    previous solver) the iterates are the same, bit for bit."""
+    for G, h, r, _, _ in _recorded(scenario, steps=6):
+        R, m = G.shape
+        rp, ci, cv = np.empty(R + 1, np.intp), np.empty(R * m, np.intp), np.empty(R * m)
+        batch_qp.to_csr(G, rp, ci, cv)
+        res = []
+        for l1 in (np.abs(G).sum(axis=1), np.full(R, np.inf)):
+            s = batch_qp.QPScratch(m, R)
+            s.s0[:] = G @ r - h
+            s.l1[:] = l1
+            u = np.empty(m)
+            st, it, q = batch_qp.dual_qp(rp, ci, cv, h, r, u, s.act, s.lam, s.Qt, s.Rm, s.z,
+                                         s.w, s.gp, s.rw, s.s0, s.l1, s.cand, 0, 500)
+            res.append((u, st, it, s.act[:q].tolist()))
+        (u1, *a), (u2, *b) = res
+        np.testing.assert_array_equal(u1, u2)
+        assert a == b
+
+
+def test_warm_and_cold_batched_shields_agree_over_episodes():
+    B, T = 8, 60
+    envs = [VectorShieldWrapper(LassoVectorEnv(B, "swarm10", max_episode_steps=25))
+            for _ in range(2)]
+    envs[1]._tables = envs[1]._tables._replace(warm=False)
+    for v in envs:
+        v.reset(seed=4)
+    rng = np.random.default_rng(4)
+    iters = [0, 0]
+    for _ in range(T):
+        A = rng.uniform(-1, 1, envs[0].action_space.shape).astype(np.float32)
+        outs = [v.step(A) for v in envs]
+        np.testing.assert_allclose(envs[0].unwrapped.points, envs[1].unwrapped.points,
+                                   atol=1e-9, rtol=0)
+        np.testing.assert_allclose(outs[0][1], outs[1][1], atol=1e-9)
+        assert (outs[0][4]["shield"]["path"] == outs[1][4]["shield"]["path"]).all()
+        for k, v in enumerate(envs):
+            iters[k] += int(v._sb.iters.sum())
+    assert iters[0] < iters[1]  # the warm start saved iterations
+
+
+def test_threads_give_the_same_batch(monkeypatch):
+    B = threads.MIN_BATCH + 4
+    runs = []
+    for n in ("1", "2"):
+        monkeypatch.setenv("CBF_ENVS_THREADS", n)
+        vec = VectorShieldWrapper(LassoVectorEnv(B, "surveillance", max_episode_steps=20))
+        assert vec._chunks == int(n) and vec.env.unwrapped._chunks == int(n)
+        vec.reset(seed=1)
+        rng = np.random.default_rng(1)
+        seq = []
+        for _ in range(25):
+            obs, rew, term, trunc, info = vec.step(
+                rng.uniform(-1, 1, vec.action_space.shape).astype(np.float32))
+            seq.append((obs, rew, term | trunc, info["shield"]["correction_norm"]))
+        runs.append(seq)
+    for a, b in zip(*runs, strict=True):
+        for x, y in zip(a, b, strict=True):
+            np.testing.assert_array_equal(x, y)
+
+
+def test_threads_env_var_is_checked(monkeypatch):
+    monkeypatch.setenv("CBF_ENVS_THREADS", "two")
+    with pytest.raises(ValueError, match="CBF_ENVS_THREADS"):
+        threads.default_chunks(1024)
+    monkeypatch.setenv("CBF_ENVS_THREADS", "2")
+    assert threads.default_chunks(1024) == min(2, __import__("os").cpu_count() or 1)
+    assert threads.default_chunks(threads.MIN_BATCH - 1) == 1
+
+
+def test_run_ranges_covers_the_batch_once():
+    seen = []
+    threads.run_ranges(lambda b0, b1: seen.extend(range(b0, b1)), 1001, 3)
+    assert sorted(seen) == list(range(1001))
+
+
+def test_bench_reports_every_target():
+    from agents.bench_vector import TARGETS, targets
+
+    out = {key: bound * (2.0 if k % 2 else 0.5) for k, (_, key, bound) in enumerate(TARGETS)}
+    out["ppo.surveillance.n16.dummy_seconds"] = 20.0
+    out["ppo.surveillance.n16.batched_seconds"] = 15.0
+    res = targets(out)
+    for k, (name, key, bound) in enumerate(TARGETS):
+        assert res[f"targets.{name}.measured"] == out[key]
+        assert res[f"targets.{name}.target"] == bound
+        assert res[f"targets.{name}.met"] is bool(k % 2)
+    assert res["targets.ppo_surveillance.n16.met"] is True
+    names = {n for n, _, _ in TARGETS}
+    assert {"surveillance_B1024_raw", "surveillance_B1024_shielded", "swarm20_B64_shielded",
+            "surveillance_B64_shielded_vs_sync", "swarm20_B1024_shielded_vs_sync"} <= names
