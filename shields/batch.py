@@ -29,6 +29,8 @@ logic.
 
 from __future__ import annotations
 
+from types import MappingProxyType
+
 import gymnasium as gym
 import numpy as np
 
@@ -55,6 +57,7 @@ __all__ = ["dual_qp", "to_csr", "solve_dense", "csr_prefilter", "csr_residual",
 _PATH_NAMES = np.array(["single", "skip", "closed_form", "solver"], dtype=object)  # path + 1
 _RUNG = np.array(["", "hard"], dtype=object)
 _EMPTY = np.array([""], dtype=object)
+_SLACKS = np.array([None, MappingProxyType({})], dtype=object)
 
 
 class VectorShieldWrapper(gym.vector.VectorWrapper):
@@ -150,13 +153,13 @@ class VectorShieldWrapper(gym.vector.VectorWrapper):
 
     def _info(self, skip: np.ndarray, extra: dict) -> dict:
         """``info["shield"]``: one array per key (object arrays share their constant
-        strings: a take of references, not ``B`` new objects).
+        entries -- strings, the empty read-only ``slacks`` mapping of the hard rung: a
+        take of references, not ``B`` new objects).
         """
         sb, B = self._sb, self.num_envs
         have = ~skip
         hv = have.view(np.int8)
-        slacks = np.empty(B, dtype=object)
-        slacks[have] = [{} for _ in range(int(np.count_nonzero(have)))]
+        slacks = _SLACKS.take(hv)  # the hard rung's (empty) slacks, a read-only mapping
         zeros = np.zeros(B)
         out = {
             "intervened": (sb.corr > self._tables.itol) & have,

@@ -9,6 +9,7 @@ in ``docs/notes/vecspeed.md``.
 from __future__ import annotations
 
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 __all__ = ["run_ranges", "default_chunks", "MIN_BATCH"]
@@ -34,19 +35,57 @@ def default_chunks(B: int, default: int = 1) -> int:
     return max(1, min(os.cpu_count() or 1, want))
 
 
-def run_ranges(fn, B: int, chunks: int) -> None:
-    """``fn(b0, b1)`` over ``chunks`` contiguous ranges of ``range(B)``, in parallel."""
+class _Job:
+    """Pieces of a batch taken one at a time by whichever thread is free (the caller
+    included): a pool thread that wakes late finds nothing left and returns, so the
+    caller never waits for a thread the OS has not scheduled yet.
+    """
+
+    def __init__(self, fn, bounds: list[int]):
+        self.fn, self.bounds, self.n = fn, bounds, len(bounds) - 1
+        self.next = self.done = 0
+        self.err: BaseException | None = None
+        self.cv = threading.Condition()
+
+    def work(self) -> None:
+        while True:
+            with self.cv:
+                k = self.next
+                if k >= self.n:
+                    return
+                self.next = k + 1
+            try:
+                self.fn(self.bounds[k], self.bounds[k + 1])
+            except BaseException as e:  # (re-raised in the caller)
+                self.err = e
+            with self.cv:
+                self.done += 1
+                if self.done == self.n:
+                    self.cv.notify_all()
+
+    def wait(self) -> None:
+        with self.cv:
+            while self.done < self.n:
+                self.cv.wait()
+        if self.err is not None:
+            raise self.err
+
+
+def run_ranges(fn, B: int, chunks: int, pieces_per_thread: int = 4) -> None:
+    """``fn(b0, b1)`` over contiguous ranges of ``range(B)`` on ``chunks`` threads (the
+    caller and ``chunks - 1`` pool threads), ``pieces_per_thread`` ranges each, taken
+    dynamically (a thread slowed by other processes takes fewer).
+    """
     chunks = max(1, min(int(chunks), B))
-    bounds = [k * B // chunks for k in range(chunks + 1)]
     if chunks == 1:
         fn(0, B)
         return
+    n = min(B, chunks * max(1, int(pieces_per_thread)))
+    job = _Job(fn, [k * B // n for k in range(n + 1)])
     pool = _pools.get(chunks - 1)
     if pool is None:
         pool = _pools[chunks - 1] = ThreadPoolExecutor(chunks - 1, thread_name_prefix="cbf")
-    futs = [pool.submit(fn, bounds[k], bounds[k + 1]) for k in range(1, chunks)]
-    try:
-        fn(bounds[0], bounds[1])
-    finally:
-        for f in futs:
-            f.result()
+    for _ in range(chunks - 1):
+        pool.submit(job.work)
+    job.work()
+    job.wait()
