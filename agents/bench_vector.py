@@ -9,9 +9,11 @@ steps at large ``B``), and their ratio (``quick``: ``B = 1, 64`` only). Random a
 Each figure is ``B`` over the median step time (the lowest median of 5 consecutive
 chunks, as ``agents.bench._stats``).
 
-``python -m agents.bench_vector --ppo [--n-envs 16] [--steps 20000]`` times shielded
-PPO on surveillance with ``--vec dummy`` and ``--vec batched`` (each in a fresh
-process, so both pay their imports alike).
+``python -m agents.bench_vector --ppo [--n-envs 16] [--steps 20000] [--repeat 3]`` times
+shielded PPO on surveillance with ``--vec dummy`` and ``--vec batched`` (each in a fresh
+process, so both pay their imports alike; alternated ``--repeat`` times, the lowest
+wall-clock kept with its CPU seconds). Every figure that has a target in issue 13 is
+repeated under ``targets.*`` with the target and whether it is met.
 """
 
 from __future__ import annotations
@@ -138,22 +140,35 @@ def batched_figures(out: dict, quick: bool = False, progress=None) -> dict:
 
 
 def ppo_wall_clock(n_envs: int = 16, steps: int = 20_000, scenario: str = "surveillance",
-                   vecs=("dummy", "batched")) -> dict:
+                   vecs=("dummy", "batched"), repeat: int = 1) -> dict:
     """Seconds of ``agents.train.train(... shield=True, vec=v)`` per ``v``, each in a
-    fresh process (imports included alike).
+    fresh process (imports included alike), alternated ``repeat`` times: the lowest
+    wall-clock (``ppo.<scenario>.n<N>.<v>_seconds``) and the child's CPU seconds of that
+    run (``..._cpu_seconds``: user + system, less sensitive to other processes).
     """
-    res = {}
-    for v in vecs:
-        code = (
-            "import time, tempfile; t0 = time.perf_counter(); from agents.train import train; "
-            f"train({scenario!r}, algo='ppo', shield=True, timesteps={int(steps)}, "
-            f"n_envs={int(n_envs)}, vec={v!r}, seed=0, out=tempfile.mkdtemp(), "
-            "checkpoint_freq=10**9); print('WALL', time.perf_counter() - t0)"
-        )
-        p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                           check=True)
-        wall = [ln for ln in p.stdout.splitlines() if ln.startswith("WALL")][-1]
-        res[f"ppo.{scenario}.n{n_envs}.{v}_seconds"] = float(wall.split()[1])
+    import resource
+
+    res: dict = {}
+    for _ in range(max(1, int(repeat))):
+        for v in vecs:
+            code = (
+                "import time, tempfile; t0 = time.perf_counter(); from agents.train import train; "
+                f"train({scenario!r}, algo='ppo', shield=True, timesteps={int(steps)}, "
+                f"n_envs={int(n_envs)}, vec={v!r}, seed=0, out=tempfile.mkdtemp(), "
+                "checkpoint_freq=10**9); print('WALL', time.perf_counter() - t0)"
+            )
+            r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                               check=True)
+            r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            wall = float([ln for ln in p.stdout.splitlines() if ln.startswith("WALL")][-1]
+                         .split()[1])
+            cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+            key = f"ppo.{scenario}.n{n_envs}.{v}"
+            res.setdefault(key + "_runs_seconds", []).append(round(wall, 2))
+            if wall < res.get(key + "_seconds", float("inf")):
+                res[key + "_seconds"] = wall
+                res[key + "_cpu_seconds"] = cpu
     return res
 
 
@@ -163,9 +178,10 @@ def main(argv=None) -> int:
     ap.add_argument("--n-envs", type=int, default=16)
     ap.add_argument("--steps", type=int, default=20_000)
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--repeat", type=int, default=1, help="--ppo: alternate the runs N times")
     args = ap.parse_args(argv)
     if args.ppo:
-        res = ppo_wall_clock(args.n_envs, args.steps)
+        res = ppo_wall_clock(args.n_envs, args.steps, repeat=args.repeat)
         res.update(targets(res))
     else:
         res = batched_figures({}, quick=args.quick,

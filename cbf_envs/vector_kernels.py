@@ -231,6 +231,49 @@ def _costs(h, sig_idx, sig_sign, n_sig, tol, n_props, viol):  # pragma: no cover
 
 
 @kernel(inline="always")
+def _switch(gam_idx, gam_sign, gam_n, nxt, cycle_at, prefix_at, i, met, b, armed, cycles,
+            prefix, index, best, since):  # pragma: no cover - compiled
+    """``Task.update``'s objective switch and stall counter for env ``b`` at objective
+    ``i``: ``(objective now, its goal potential, switched)``.
+    """
+    ng = gam_n[i]
+    phi, low = kernels.neg_sum_min(met, gam_idx[i, :ng], gam_sign[i, :ng])
+    holds = ng > 0 and low >= 0
+    if not holds:
+        armed[b] = True
+    switched = False
+    if holds and armed[b]:
+        nx = nxt[i]
+        if cycle_at[i]:
+            cycles[b] += 1
+        if prefix_at[i]:
+            prefix[b] = True
+        armed[b] = nx != i
+        index[b] = i = nx
+        switched = True
+        best[b], since[b] = -np.inf, 0
+        ng = gam_n[i]
+        phi = kernels.neg_sum_min(met, gam_idx[i, :ng], gam_sign[i, :ng])[0]
+    if phi > best[b] + 1e-3:
+        best[b], since[b] = phi, 0
+    else:
+        since[b] += 1
+    return i, phi, switched
+
+
+@kernel(inline="always")
+def _reward(bonus, shaping, discount, cost_weight, time_penalty, D, phi1, rphi, switched,
+            cost):  # pragma: no cover - compiled
+    """:class:`cbf_envs.rewards.LassoReward` of one step (``phi1``: the new potential)."""
+    r = discount * phi1 - rphi - time_penalty
+    if switched:
+        r += bonus + shaping * D
+    if cost:
+        r -= cost_weight * cost
+    return r
+
+
+@kernel(inline="always")
 def _observe(ot_tmpl, ot_aff_col, ot_aff_val, ot_aff_c, ot_aff_idx, ot_aff_n, ot_met_idx,
              ot_cs_idx, ot_lo, ot_hi, i, P, met, x, uni, prog, prefix, lp, D, phi,
              out):  # pragma: no cover - compiled
@@ -280,51 +323,29 @@ def step_range(wr, dp, tt, rp, ot, st, A, reset, b0, b1):  # pragma: no cover - 
             _advance(dp.uni, x, u, dp.dt, dp.l, dp.arena, x1, P1, P)
         world_eval(wr.C, wr.bz, wr.sidx, wr.kc, wr.ns, wr.midx, wr.inv, wr.sc, wr.conn, P, Pz,
                    g, h, met)
-        # -- Task.update -----------------------------------------------------------------
-        i = st.index[b]
+        i = st.index[b]  # -- Task.update
         cl, cc = _costs(h, tt.sig_idx[i], tt.sig_sign[i], tt.sig_n[i], tt.tol, wr.n_props,
                         st.viol[b])
         st.cost_lit[b], st.cost_col[b] = (0.0 if reset[b] else cl), cc
         cost = cl + cc
-        ng = tt.gam_n[i]
-        phi, low = kernels.neg_sum_min(met, tt.gam_idx[i, :ng], tt.gam_sign[i, :ng])
-        switched = False
         if reset[b]:
+            ng = tt.gam_n[i]
+            phi = kernels.neg_sum_min(met, tt.gam_idx[i, :ng], tt.gam_sign[i, :ng])[0]
             st.best[b], st.since[b], st.elapsed[b] = -np.inf, 0, 0
+            switched = False
         else:
-            holds = ng > 0 and low >= 0
-            if not holds:
-                st.armed[b] = True
-            if holds and st.armed[b]:
-                nx = tt.nxt[i]
-                if tt.cycle_at[i]:
-                    st.cycles[b] += 1
-                if tt.prefix_at[i]:
-                    st.prefix[b] = True
-                st.armed[b] = nx != i
-                st.index[b] = i = nx
-                switched = True
-                st.best[b], st.since[b] = -np.inf, 0
-                ng = tt.gam_n[i]
-                phi = kernels.neg_sum_min(met, tt.gam_idx[i, :ng], tt.gam_sign[i, :ng])[0]
-            if phi > st.best[b] + 1e-3:
-                st.best[b], st.since[b] = phi, 0
-            else:
-                st.since[b] += 1
+            i, phi, switched = _switch(tt.gam_idx, tt.gam_sign, tt.gam_n, tt.nxt, tt.cycle_at,
+                                       tt.prefix_at, i, met, b, st.armed, st.cycles,
+                                       st.prefix, st.index, st.best, st.since)
         st.phi[b] = phi
         st.reached[b] = switched
-        # -- LassoReward -----------------------------------------------------------------
         lp = _lasso_pot(tt.lp_idx[i], tt.lp_sign[i], tt.lp_w[i], tt.lp_n[i], tt.diag, met)
         phi1 = rp.shaping * (rp.D + lp)
         if reset[b]:
             st.reward[b] = 0.0
         else:
-            r = rp.discount * phi1 - st.rphi[b] - rp.time_penalty
-            if switched:
-                r += rp.bonus + rp.shaping * rp.D
-            if cost:
-                r -= rp.cost_weight * cost
-            st.reward[b] = r
+            st.reward[b] = _reward(rp.bonus, rp.shaping, rp.discount, rp.cost_weight,
+                                   rp.time_penalty, rp.D, phi1, st.rphi[b], switched, cost)
             st.term[b] = rp.terminate_on_violation and cost > 0
             st.elapsed[b] += 1
             st.trunc[b] = rp.max_steps > 0 and st.elapsed[b] >= rp.max_steps

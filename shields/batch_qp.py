@@ -184,6 +184,70 @@ def _warm_start(rp, ci, cv, h, r, u, act, q0, lam, Qt, Rm, z, w, m):  # pragma: 
     return q0
 
 
+@kernel(inline="always")
+def _add_row(rp, ci, cv, h, u, p, act, lam, Qt, Rm, z, w, gp, rw, q, it,
+             max_iter):  # pragma: no cover - compiled
+    """Goldfarb-Idnani's step for the violated row ``p``: partial steps (each dropping
+    the active row whose multiplier reaches 0, and rebuilding the QR) until the full
+    step that makes ``p`` active. Returns ``(code, q, it)``: code 0 added, 1 infeasible,
+    2 iteration limit.
+    """
+    m = u.shape[0]
+    for j in range(m):
+        gp[j] = 0.0
+    for k in range(rp[p], rp[p + 1]):
+        gp[ci[k]] = cv[k]
+    lam_p = 0.0
+    while True:
+        zz = _project(Qt, q, gp, z, w, m)
+        gg = 0.0
+        for j in range(m):
+            gg += gp[j] * gp[j]
+        for k in range(q):  # (the R column of p if it is added)
+            rw[k] = w[k]
+        _back_solve(Rm, w, q)  # multiplier direction
+        t1 = np.inf  # partial step: the first active multiplier to reach 0
+        kdrop = -1
+        for k in range(q):
+            if w[k] > 1e-14 and lam[k] / w[k] < t1:
+                t1 = lam[k] / w[k]
+                kdrop = k
+        dep = zz <= 1e-20 * max(gg, 1e-300)
+        s = -h[p]
+        for j in range(m):
+            s += gp[j] * u[j]
+        t2 = np.inf if dep else s / zz
+        t = min(t1, t2)
+        if t == np.inf:
+            return 1, q, it
+        for k in range(q):
+            lam[k] -= t * w[k]
+        lam_p += t
+        if not dep:
+            for j in range(m):
+                u[j] -= t * z[j]
+        if t2 <= t1:  # full step: p joins the active set
+            nz = math.sqrt(zz)
+            for j in range(m):
+                Qt[q, j] = z[j] / nz
+            for k in range(q):
+                Rm[k, q] = rw[k]
+                Rm[q, k] = 0.0
+            Rm[q, q] = nz
+            act[q] = p
+            lam[q] = lam_p
+            return 0, q + 1, it
+        for k in range(kdrop, q - 1):  # drop kdrop; rebuild the QR of the rest
+            act[k] = act[k + 1]
+            lam[k] = lam[k + 1]
+        q -= 1
+        if not _rebuild_qr(rp, ci, cv, act, q, Qt, Rm, z, m):
+            return 1, q, it
+        it += 1
+        if it >= max_iter:
+            return 2, q, it
+
+
 @kernel
 def dual_qp(rp, ci, cv, h, r, u, act, lam, Qt, Rm, z, w, gp, rw, s0, l1, cand, q0,
             max_iter):  # pragma: no cover - compiled
@@ -225,60 +289,10 @@ def dual_qp(rp, ci, cv, h, r, u, act, lam, Qt, Rm, z, w, gp, rw, s0, l1, cand, q
             return 1, it, q
         if p < 0:
             return 0, it, q
-        for j in range(m):
-            gp[j] = 0.0
-        for k in range(rp[p], rp[p + 1]):
-            gp[ci[k]] = cv[k]
-        lam_p = 0.0
-        while True:
-            zz = _project(Qt, q, gp, z, w, m)
-            gg = 0.0
-            for j in range(m):
-                gg += gp[j] * gp[j]
-            for k in range(q):  # (the R column of p if it is added)
-                rw[k] = w[k]
-            _back_solve(Rm, w, q)  # multiplier direction
-            t1 = np.inf  # partial step: the first active multiplier to reach 0
-            kdrop = -1
-            for k in range(q):
-                if w[k] > 1e-14 and lam[k] / w[k] < t1:
-                    t1 = lam[k] / w[k]
-                    kdrop = k
-            dep = zz <= 1e-20 * max(gg, 1e-300)
-            s = -h[p]
-            for j in range(m):
-                s += gp[j] * u[j]
-            t2 = np.inf if dep else s / zz
-            t = min(t1, t2)
-            if t == np.inf:
-                return 1, it, q
-            for k in range(q):
-                lam[k] -= t * w[k]
-            lam_p += t
-            if not dep:
-                for j in range(m):
-                    u[j] -= t * z[j]
-            if t2 <= t1:  # full step: p joins the active set
-                nz = math.sqrt(zz)
-                for j in range(m):
-                    Qt[q, j] = z[j] / nz
-                for k in range(q):
-                    Rm[k, q] = rw[k]
-                    Rm[q, k] = 0.0
-                Rm[q, q] = nz
-                act[q] = p
-                lam[q] = lam_p
-                q += 1
-                break
-            for k in range(kdrop, q - 1):  # drop kdrop; rebuild the QR of the rest
-                act[k] = act[k + 1]
-                lam[k] = lam[k + 1]
-            q -= 1
-            if not _rebuild_qr(rp, ci, cv, act, q, Qt, Rm, z, m):
-                return 1, it, q
-            it += 1
-            if it >= max_iter:
-                return 2, it, q
+        code, q, it = _add_row(rp, ci, cv, h, u, p, act, lam, Qt, Rm, z, w, gp, rw, q, it,
+                               max_iter)
+        if code:
+            return code, it, q
     return 2, it, q
 
 
