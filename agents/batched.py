@@ -14,7 +14,22 @@ from __future__ import annotations
 
 import gymnasium as gym
 
-__all__ = ["make_batched_vec"]
+__all__ = ["make_batched_vec", "auto_vec"]
+
+
+def auto_vec(mode: str, reward, residual, include_reach: bool, log=None) -> str:
+    """``vec="auto"`` (the default of ``cbf-envs train``): ``"batched"`` where it supports
+    the options (faster than ``DummyVecEnv`` at 16 envs: ``docs/notes/vecspeed.md``),
+    otherwise ``"dummy"``, with the reason logged.
+    """
+    bad = [name for name, on in (("mode='shared'", mode != "joint"),
+                                 ("reward='progress'", reward == "progress"),
+                                 ("residual", residual is not None),
+                                 ("include_reach", include_reach)) if on]
+    if not bad:
+        return "batched"
+    (log or gym.logger.info)(f"vec='auto': DummyVecEnv ({', '.join(bad)} is not batched)")
+    return "dummy"
 
 
 def make_batched_vec(scenario, shield, n_envs, seed, max_episode_steps, env_kwargs,

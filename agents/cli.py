@@ -522,8 +522,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--timesteps", type=_int_at_least(1, "--timesteps"), default=200_000)
     s.add_argument("--n-envs", type=_int_at_least(1, "--n-envs"), default=4,
                    help="parallel envs (rllib: envs per env runner)")
-    s.add_argument("--vec", choices=["dummy", "subproc", "batched"], default="dummy",
-                   help="batched: cbf_envs.vector's compiled batch (joint mode, env reward)")
+    s.add_argument("--vec", choices=["auto", "dummy", "subproc", "batched"], default="auto",
+                   help="batched: cbf_envs.vector's compiled batch (joint mode, env reward); "
+                        "auto (default): batched where it supports the options, else dummy")
     s.add_argument("--seed", type=_seed, default=0)
     s.add_argument("--out", default=None)
     s.add_argument("--mode", choices=["joint", "shared", "independent"], default=None,

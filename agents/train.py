@@ -265,7 +265,7 @@ def train(
     shield: bool = True,
     timesteps: int = 100_000,
     n_envs: int = 4,
-    vec: str = "dummy",
+    vec: str = "auto",
     seed: int = 0,
     out: str | Path | None = None,
     mode: str = "joint",
@@ -363,6 +363,8 @@ def train(
         raise ValueError(f"algo must be 'ppo' or 'sac', got {algo!r}")
     if mode not in ("joint", "shared"):
         raise ValueError(f"mode must be 'joint' or 'shared', got {mode!r}")
+    if vec == "auto":  # batched where it supports the options, else dummy (agents/batched.py)
+        vec = __import__("agents.batched").batched.auto_vec(mode, reward, residual, include_reach)
     if vec not in ("dummy", "subproc", "batched"):
         raise ValueError(f"vec must be 'dummy', 'subproc' or 'batched', got {vec!r}")
     if int(timesteps) < 1 or int(n_envs) < 1:

@@ -170,3 +170,23 @@ def test_bench_reports_every_target():
     names = {n for n, _, _ in TARGETS}
     assert {"surveillance_B1024_raw", "surveillance_B1024_shielded", "swarm20_B64_shielded",
             "surveillance_B64_shielded_vs_sync", "swarm20_B1024_shielded_vs_sync"} <= names
+
+
+def test_train_defaults_to_the_batched_env_where_it_can(tmp_path):
+    """``cbf-envs train`` without --vec: the batched env (faster at 16 envs in
+    ``python -m agents.bench_vector --ppo``); options it does not take fall back to
+    DummyVecEnv with the reason logged."""
+    import json
+
+    from agents.batched import auto_vec
+    from agents.train import train
+
+    out = train("corridor", timesteps=64, n_envs=2, out=tmp_path / "r", progress=False,
+                checkpoint_freq=10**9, max_episode_steps=40,
+                algo_kwargs={"n_steps": 32, "batch_size": 32, "n_epochs": 1})
+    assert json.loads((out / "config.json").read_text())["vec"] == "batched"
+    said = []
+    assert auto_vec("joint", "env", None, False, log=said.append) == "batched" and not said
+    assert auto_vec("joint", "env", "greedy", False, log=said.append) == "dummy"
+    assert auto_vec("shared", "progress", None, True, log=said.append) == "dummy"
+    assert "residual" in said[0] and "mode='shared'" in said[1] and "include_reach" in said[1]
