@@ -36,7 +36,7 @@ from typing import NamedTuple
 import numpy as np
 
 from shields import jit
-from shields.batch_qp import csr_prefilter, csr_residual, dual_qp
+from shields.batch_qp import csr_prefilter, csr_residual, dual_qp, row_l1
 from shields.jit import kernel
 
 __all__ = ["ShieldTables", "ShieldBatch", "compile_shield", "new_batch", "shield_range",
@@ -264,6 +264,7 @@ def _qp(rp, ci, cv, hx, K, un, u, warm, act_b, nact, qs, max_iter, accept):  # p
     single shield's acceptance check: ``(ok, residual, iterations, active rows kept)``.
     """
     act, lam, Qt, Rm, z, w, gp, rw, s0, l1, rows = qs
+    row_l1(rp, cv, l1[: hx.shape[0]])
     q0 = nact if warm else 0
     for k in range(q0):
         act[k] = act_b[k]
@@ -303,7 +304,7 @@ def shield_range(tb, sb, X, Pts, stage, A, skip, b0, b1):  # pragma: no cover - 
     qs = (np.empty(m + 1, np.intp), np.empty(m + 1), np.empty((m + 1, m)),
           np.empty((m + 1, m + 1)), np.empty(m), np.empty(m + 1), np.empty(m), np.empty(m + 1),
           np.empty(Rx), np.empty(Rx), np.empty(Rx, np.intp))
-    s0, l1 = qs[8], qs[9]
+    s0 = qs[8]
     Gb = np.zeros((max(tb.K.max(), 1), m))
     inv = 1.0 / tb.scale
     for b in range(b0, b1):
@@ -332,8 +333,7 @@ def shield_range(tb, sb, X, Pts, stage, A, skip, b0, b1):  # pragma: no cover - 
             _body_rows(x, P, tb.bI, tb.bJ, tb.b_beta, tb.b_ratio, tb.b_dist, tb.b_margin,
                        tb.alpha, Gb, hx, K, tb.bmap[i], cv)
         rp, ci = tb.rp[i], tb.ci[i]
-        path, res = csr_prefilter(rp, ci, cv, hx, K, un, lo, hi, _CLOSED_FORM_TOL, cand, s0,
-                                  l1)
+        path, res = csr_prefilter(rp, ci, cv, hx, K, un, lo, hi, _CLOSED_FORM_TOL, cand, s0)
         if path == 2:
             ok, res, sb.iters[b], sb.nact[b] = _qp(rp, ci, cv, hx, K, un, u, tb.warm, sb.act[b],
                                                    sb.nact[b], qs, tb.max_iter, tb.accept)

@@ -3,9 +3,9 @@ compressed rows, and the first tries of :meth:`shields.problem.Problem.solve` on
 
 ``min ||u - r||^2 s.t. G u <= h`` with ``G`` (R, m) as compressed rows ``rp, ci, cv``
 (:func:`to_csr`). :func:`csr_prefilter` is :func:`shields.jit.prefilter` on compressed
-rows (``u = r`` itself, the one-row or box projection), and it leaves behind what
-:func:`dual_qp` needs to skip rows: each row's residual at ``r`` (``s0``) and the 1-norm
-of its gradient (``l1``). A row can only be violated at ``u`` if
+rows (``u = r`` itself, the one-row or box projection), and it leaves behind each row's
+residual at ``r`` (``s0``); with the 1-norm of each row (``l1``, :func:`row_l1`) that is
+what :func:`dual_qp` needs to skip rows. A row can only be violated at ``u`` if
 ``s0 + l1 * max|u - r| > 0``, so each iteration of :func:`dual_qp` scans the rows of a
 candidate list (rebuilt when ``u`` moves further from ``r`` than the list allows),
 not all ``R``; the rows it leaves out are provably satisfied (with a rounding margin
@@ -30,7 +30,7 @@ import numpy as np
 
 from shields.jit import kernel
 
-__all__ = ["to_csr", "dual_qp", "csr_residual", "csr_prefilter", "solve_dense",
+__all__ = ["to_csr", "dual_qp", "csr_residual", "csr_prefilter", "row_l1", "solve_dense",
            "QPScratch"]
 
 _MARGIN = 1e-6  # rounding margin of a skipped row (see the module docstring)
@@ -257,7 +257,8 @@ def dual_qp(rp, ci, cv, h, r, u, act, lam, Qt, Rm, z, w, gp, rw, s0, l1, cand, q
     active rows while their multipliers stay >= 0 (dropping one that reaches 0). The
     active rows' QR (``Qt`` = Q transposed, ``Rm``; modified Gram-Schmidt, twice) is
     extended on an add and rebuilt on a drop. ``s0``, ``l1``: each row's residual at
-    ``r`` and gradient 1-norm (:func:`csr_prefilter`), ``cand`` (R,) scratch.
+    ``r`` (:func:`csr_prefilter`) and gradient 1-norm (:func:`row_l1`), ``cand`` (R,)
+    scratch.
 
     Writes ``u`` and the final active set ``act[:q]``; returns ``(status, iterations,
     q)``: status 0 solved (no row violated by more than ``1e-12 (1 + |h_i|)``), 1
@@ -297,6 +298,16 @@ def dual_qp(rp, ci, cv, h, r, u, act, lam, Qt, Rm, z, w, gp, rw, s0, l1, cand, q
 
 
 @kernel
+def row_l1(rp, cv, l1):  # pragma: no cover - compiled
+    """The 1-norm of every compressed row (for :func:`dual_qp`'s row skipping)."""
+    for i in range(l1.shape[0]):
+        a = 0.0
+        for k in range(rp[i], rp[i + 1]):
+            a += abs(cv[k])
+        l1[i] = a
+
+
+@kernel
 def csr_residual(rp, ci, cv, h, u):  # pragma: no cover - compiled
     """``max_i (G u - h)_i`` on compressed rows (NaN if a row is NaN): jit.residual."""
     res = -np.inf
@@ -312,10 +323,10 @@ def csr_residual(rp, ci, cv, h, u):  # pragma: no cover - compiled
 
 
 @kernel
-def csr_prefilter(rp, ci, cv, h, K, u_ref, lb, ub, tol, out, s0, l1):  # pragma: no cover
+def csr_prefilter(rp, ci, cv, h, K, u_ref, lb, ub, tol, out, s0):  # pragma: no cover
     """:func:`shields.jit.prefilter` on compressed rows (same paths, same arithmetic
     order: the zeros a dense row adds are exact); also each row's residual at ``u_ref``
-    (``s0``) and gradient 1-norm (``l1``), for :func:`dual_qp`.
+    (``s0``, for :func:`dual_qp`).
     """
     R = h.shape[0]
     m = u_ref.shape[0]
@@ -325,12 +336,9 @@ def csr_prefilter(rp, ci, cv, h, K, u_ref, lb, ub, tol, out, s0, l1):  # pragma:
     kv = 0
     for i in range(R):
         s = -h[i]
-        a = 0.0
         for k in range(rp[i], rp[i + 1]):
             s += cv[k] * u_ref[ci[k]]
-            a += abs(cv[k])
         s0[i] = s
-        l1[i] = a
         if not (s <= 0.0):
             nv += 1
             if i < K:
