@@ -28,7 +28,11 @@ def auto_vec(mode: str, reward, residual, include_reach: bool, log=None) -> str:
                                  ("include_reach", include_reach)) if on]
     if not bad:
         return "batched"
-    (log or gym.logger.info)(f"vec='auto': DummyVecEnv ({', '.join(bad)} is not batched)")
+    if log is None:
+        import logging
+
+        log = logging.getLogger("agents.train").info
+    log(f"vec='auto': DummyVecEnv ({', '.join(bad)} is not batched)")
     return "dummy"
 
 
