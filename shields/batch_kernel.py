@@ -97,6 +97,8 @@ class ShieldTables(NamedTuple):
     warm: bool         # warm-start dual_qp from the previous step's active set
     rp: np.ndarray     # (Kobj, max rows + 1): the fixed sparsity pattern, compressed rows
     ci: np.ndarray     # (Kobj, max nnz) column of each structural nonzero
+    cq: np.ndarray     # (Kobj, nq) ZCBF row r: its curvature bound ||C_r||_F times its robot
+    #                    slots (-1: not a quadratic with gradient g, always evaluated)
 
 
 class ShieldBatch(NamedTuple):
@@ -195,8 +197,29 @@ def compile_shield(qp, x: np.ndarray, objectives: list, scale: float,
         jf[0][3], jf[0][4], np.asarray(jf[0][5], float), float(jf[0][6]), *body, bmap,
         float(dyn._inv_a), np.asarray(dyn._head_inv, float), float(scale), float(qp.dt),
         np.asarray(arena, float), float(qp.solver.tol), float(qp.intervention_tol), 500,
-        bool(warm), rp, ci,
+        bool(warm), rp, ci, _pad2([_curvature(C, b, si, nq_, ns_, m)
+                                   for C, b, si, nq_, ns_ in zip(
+                                       Cs, [j[8] for j in jf], [j[9] for j in jf],
+                                       [len(j[10]) for j in jf], [j[11] for j in jf],
+                                       strict=True)])[0],
     )
+
+
+def _curvature(C, bz, sidx, nq: int, ns: int, m: int) -> np.ndarray:
+    """Per ZCBF row: ``||C_r||_F * (robot slots)``, the bound of ``|d^T C_r d| / |d|_inf^2``
+    that :func:`_crossed` uses, where the row's polynomial is ``h = y^T C y / 2 + c.y + k``
+    (``C_r`` symmetric, ``bz = c``: then its gradient is the row's ``g`` and
+    ``h(y + d) = h + g.d + d^T C d / 2`` exactly); -1 where it is not.
+    """
+    out = np.full(nq, -1.0)
+    for r in range(nq):
+        blk = np.asarray(C[r * ns: (r + 1) * ns], dtype=float)
+        lin, c = blk[:, :ns], blk[:, ns]
+        if np.array_equal(lin, lin.T) and np.array_equal(np.asarray(bz[r * ns: (r + 1) * ns]),
+                                                         c):
+            slots = np.asarray(sidx[r * ns: (r + 1) * ns])
+            out[r] = float(np.sqrt((lin ** 2).sum())) * int(np.count_nonzero(slots < m))
+    return out
 
 
 def _pattern(p) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -283,6 +306,46 @@ def _qp(rp, ci, cv, hx, K, un, u, warm, act_b, nact, qs, max_iter, accept):  # p
 
 
 @kernel(inline="always")
+def _crossed(C, bz, sidx, kc, ns, P, un2, dt, h0, arena, Pz, hq, g, s0, hx, k0,
+             cq):  # pragma: no cover - compiled
+    """:func:`shields.jit.crossed` (the same answer): a ZCBF row whose value at
+    ``P + u dt`` is provably positive from its value ``h0``, its slope along ``u`` (from the
+    pre-filter's residual ``s0``: its matrix row is ``-g``) and its curvature bound ``cq``
+    is not evaluated; the others are, one row each by :func:`shields.jit.rows_eval`;
+    non-finite ``u`` and the arena walls by ``jit.crossed`` itself (on no rows).
+    """
+    n = P.shape[0]
+    umax = 0.0
+    for a in range(n):
+        umax = max(umax, abs(un2[a, 0]), abs(un2[a, 1]))
+    d2 = dt * dt * umax * umax
+    ready = False
+    for r in range(kc.shape[0]):
+        if not h0[r] >= 0.0:
+            continue
+        if cq[r] >= 0.0:
+            gu = -(s0[k0 + r] + hx[k0 + r])  # g . u
+            low = h0[r] + dt * gu - 0.5 * cq[r] * d2
+            tol = 1e-9 * (1.0 + abs(h0[r]) + abs(kc[r]) + dt * (abs(s0[k0 + r]) + abs(
+                hx[k0 + r])) + cq[r] * d2)
+            if low > tol:
+                continue
+        if not ready:
+            for a in range(n):
+                Pz[2 * a] = P[a, 0] + un2[a, 0] * dt
+                Pz[2 * a + 1] = P[a, 1] + un2[a, 1] * dt
+            Pz[2 * n] = 0.0
+            Pz[2 * n + 1] = 1.0
+            ready = True
+        b = r * ns
+        jit.rows_eval(C[b: b + ns], bz[b: b + ns], sidx[b: b + ns], kc[r: r + 1], ns, Pz,
+                      hq[r: r + 1], g[b: b + ns])
+        if hq[r] < 0.0:
+            return True
+    return jit.crossed(C, bz, sidx, kc[:0], ns, P, un2, dt, h0[:0], arena, Pz, hq, g)
+
+
+@kernel(inline="always")
 def _correction(u, un):  # pragma: no cover - compiled
     c = 0.0
     for j in range(u.shape[0]):
@@ -344,8 +407,9 @@ def shield_range(tb, sb, X, Pts, stage, A, skip, b0, b1):  # pragma: no cover - 
             u[:] = cand
         sb.path[b], sb.res[b] = path, res
         sb.corr[b] = _correction(u, un) if path != 0 else 0.0
-        sb.pre[b] = path != 0 and jit.crossed(C, bz, sidx, kc, ns, P, un2, tb.dt, h0[:nq],
-                                              tb.arena, Pz, hq[:nq], g[: nq * ns])
+        sb.pre[b] = path != 0 and _crossed(C, bz, sidx, kc, ns, P, un2, tb.dt, h0[:nq],
+                                           tb.arena, Pz, hq[:nq], g[: nq * ns], s0, hx,
+                                           tb.k0[i], tb.cq[i])
         for j in range(m):
             sb.action[b, j] = min(max(u[j] * inv, -1.0), 1.0)
 
@@ -356,7 +420,7 @@ def shield_range_flat(  # pragma: no cover - compiled
         tb_ns, tb_sidx, tb_cidx, tb_nidx, tb_margin, tb_uni, tb_com, tb_prm, tb_box_hi,
         tb_box_lo, tb_walls, tb_alpha, tb_bI, tb_bJ, tb_b_beta, tb_b_ratio, tb_b_dist,
         tb_b_margin, tb_bmap, tb_inv_a, tb_hinv, tb_scale, tb_dt, tb_arena, tb_accept,
-        tb_itol, tb_max_iter, tb_warm, tb_rp, tb_ci, sb_cv, sb_hx, sb_u, sb_u_nom, sb_path,
+        tb_itol, tb_max_iter, tb_warm, tb_rp, tb_ci, tb_cq, sb_cv, sb_hx, sb_u, sb_u_nom, sb_path,
         sb_corr, sb_pre, sb_res, sb_action, sb_last, sb_act, sb_nact, sb_iters, X, Pts, stage,
         A, skip, b0, b1,
 ):
@@ -365,7 +429,7 @@ def shield_range_flat(  # pragma: no cover - compiled
         tb_nC, tb_bz, tb_kc, tb_nq, tb_ns, tb_sidx, tb_cidx, tb_nidx, tb_margin, tb_uni,
         tb_com, tb_prm, tb_box_hi, tb_box_lo, tb_walls, tb_alpha, tb_bI, tb_bJ, tb_b_beta,
         tb_b_ratio, tb_b_dist, tb_b_margin, tb_bmap, tb_inv_a, tb_hinv, tb_scale, tb_dt,
-        tb_arena, tb_accept, tb_itol, tb_max_iter, tb_warm, tb_rp, tb_ci),
+        tb_arena, tb_accept, tb_itol, tb_max_iter, tb_warm, tb_rp, tb_ci, tb_cq),
         ShieldBatch(sb_cv, sb_hx, sb_u, sb_u_nom, sb_path, sb_corr, sb_pre, sb_res, sb_action,
                     sb_last, sb_act, sb_nact, sb_iters), X, Pts, stage, A, skip, b0, b1)
 

@@ -190,3 +190,50 @@ def test_train_defaults_to_the_batched_env_where_it_can(tmp_path):
     assert auto_vec("joint", "env", "greedy", False, log=said.append) == "dummy"
     assert auto_vec("shared", "progress", None, True, log=said.append) == "dummy"
     assert "residual" in said[0] and "mode='shared'" in said[1] and "include_reach" in said[1]
+
+
+@pytest.mark.parametrize("scenario", ["surveillance", "swarm20", "corridor"])
+def test_pre_filter_cost_skips_only_rows_that_cannot_cross(scenario):
+    """The batched shield's crossing check (rows provably positive at P + u dt are not
+    evaluated) answers as shields.jit.crossed on every row, over states and velocities
+    from small to far past the limits."""
+    from shields import jit
+    from shields.batch_kernel import _crossed
+    from shields.batch_qp import csr_prefilter
+
+    vec = VectorShieldWrapper(LassoVectorEnv(8, scenario))
+    vec.reset(seed=3)
+    rng = np.random.default_rng(3)
+    tb, bt = vec._tables, vec._sb
+    n_true = n = 0
+    for _ in range(10):
+        vec.step(rng.uniform(-1, 1, vec.action_space.shape).astype(np.float32))
+        x, P, stage, skip = vec.unwrapped.shield_batch_state()
+        sb.run_shield(tb, bt, x, P, stage, np.zeros((8, bt.u.shape[1])), skip)  # (a fill at P)
+        for b in range(8):
+            i = int(stage[b])
+            if skip[b] or bt.last[b] != i:
+                continue
+            ns, nq, R = int(tb.ns[i]), int(tb.nq[i]), int(tb.rows[i])
+            C, bz = tb.C[i, : tb.nC[i], : ns + 1].copy(), tb.bz[i, : nq * ns].copy()
+            sidx, kc = tb.sidx[i, : nq * ns].copy(), tb.kc[i, :nq].copy()
+            m = bt.u.shape[1]
+            Pz, hq, g = np.empty(m + 2), np.empty(max(nq, 1)), np.empty(max(nq * ns, 1))
+            h0 = np.empty(max(nq, 1))
+            jit.rows_eval(C, bz, sidx, kc, ns, np.r_[P[b].ravel(), 0.0, 1.0], h0, g)
+            for scale in (0.01, 0.3, 1.0, 5.0, 50.0):
+                u = rng.normal(size=(m // 2, 2)) * scale
+                s0 = np.empty(R)
+                csr_prefilter(tb.rp[i], tb.ci[i], bt.cv[b], bt.hx[b, :R], int(tb.K[i]),
+                              u.ravel(), np.full(m, -1e9), np.full(m, 1e9), 1e-12,
+                              np.empty(m), s0)
+                want = jit.crossed(C, bz, sidx, kc, ns, P[b], u, tb.dt, h0[:nq], tb.arena,
+                                   Pz, hq[:nq], g[: nq * ns])
+                got = _crossed(C, bz, sidx, kc, ns, P[b], u, tb.dt, h0[:nq], tb.arena, Pz,
+                               hq[:nq], g[: nq * ns], s0, bt.hx[b, :R], int(tb.k0[i]),
+                               tb.cq[i, :nq])
+                assert got == want
+                n += 1
+                n_true += want
+    assert n > 100 and 0 < n_true < n
+    assert (tb.cq >= 0).any()  # the bound applies to the rows of these scenarios
