@@ -36,7 +36,7 @@ from typing import NamedTuple
 import numpy as np
 
 from shields import jit
-from shields.batch_qp import csr_prefilter, csr_residual, dual_qp, row_l1
+from shields.batch_qp import cand_residual, csr_prefilter, dual_qp, row_l1
 from shields.jit import kernel
 
 __all__ = ["ShieldTables", "ShieldBatch", "compile_shield", "new_batch", "shield_range",
@@ -291,13 +291,13 @@ def _qp(rp, ci, cv, hx, K, un, u, warm, act_b, nact, qs, max_iter, accept):  # p
     q0 = nact if warm else 0
     for k in range(q0):
         act[k] = act_b[k]
-    st, it, q = dual_qp(rp, ci, cv, hx, un, u, act, lam, Qt, Rm, z, w, gp, rw, s0, l1, rows,
-                        q0, max_iter)
+    st, it, q, nc = dual_qp(rp, ci, cv, hx, un, u, act, lam, Qt, Rm, z, w, gp, rw, s0, l1,
+                            rows, q0, max_iter)
     hmax = 1.0
     for k in range(K):
         if abs(hx[k]) > hmax:
             hmax = abs(hx[k])
-    res = csr_residual(rp, ci, cv, hx, u)
+    res = cand_residual(rp, ci, cv, hx, u, rows, nc)  # (= csr_residual's, clipped at 0)
     if st != 0 or not (res <= accept * hmax):
         return False, 0.0, it, 0
     for k in range(q):

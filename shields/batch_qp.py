@@ -30,7 +30,8 @@ import numpy as np
 
 from shields.jit import kernel
 
-__all__ = ["to_csr", "dual_qp", "csr_residual", "csr_prefilter", "row_l1", "solve_dense",
+__all__ = ["to_csr", "dual_qp", "csr_residual", "cand_residual", "csr_prefilter", "row_l1",
+           "solve_dense",
            "QPScratch"]
 
 _MARGIN = 1e-6  # rounding margin of a skipped row (see the module docstring)
@@ -261,10 +262,12 @@ def dual_qp(rp, ci, cv, h, r, u, act, lam, Qt, Rm, z, w, gp, rw, s0, l1, cand, q
     scratch.
 
     Writes ``u`` and the final active set ``act[:q]``; returns ``(status, iterations,
-    q)``: status 0 solved (no row violated by more than ``1e-12 (1 + |h_i|)``), 1
-    infeasible (a violated row is a non-negative combination of the active ones: no
-    step exists), 2 iteration limit. Scratch: ``act`` (m + 1,) intp, ``lam`` (m + 1,),
-    ``Qt`` (m + 1, m), ``Rm`` (m + 1, m + 1), ``z``, ``gp`` (m,), ``w``, ``rw`` (m + 1,).
+    q, nc)`` (``cand[:nc]``: the last candidate list, which holds every row that is not
+    provably satisfied at ``u``): status 0 solved (no row violated by more than
+    ``1e-12 (1 + |h_i|)``), 1 infeasible (a violated row is a non-negative combination
+    of the active ones: no step exists), 2 iteration limit. Scratch: ``act`` (m + 1,)
+    intp, ``lam`` (m + 1,), ``Qt`` (m + 1, m), ``Rm`` (m + 1, m + 1), ``z``, ``gp``
+    (m,), ``w``, ``rw`` (m + 1,).
     """
     m = u.shape[0]
     q = _warm_start(rp, ci, cv, h, r, u, act, q0, lam, Qt, Rm, z, w, m)
@@ -287,14 +290,14 @@ def dual_qp(rp, ci, cv, h, r, u, act, lam, Qt, Rm, z, w, gp, rw, s0, l1, cand, q
             nc = _candidates(s0, l1, h, rad, rnorm + rad, cand)
         p, nan = _most_violated(rp, ci, cv, h, u, cand, nc)
         if nan:
-            return 1, it, q
+            return 1, it, q, nc
         if p < 0:
-            return 0, it, q
+            return 0, it, q, nc
         code, q, it = _add_row(rp, ci, cv, h, u, p, act, lam, Qt, Rm, z, w, gp, rw, q, it,
                                max_iter)
         if code:
-            return code, it, q
-    return 2, it, q
+            return code, it, q, nc
+    return 2, it, q, nc
 
 
 @kernel
@@ -305,6 +308,24 @@ def row_l1(rp, cv, l1):  # pragma: no cover - compiled
         for k in range(rp[i], rp[i + 1]):
             a += abs(cv[k])
         l1[i] = a
+
+
+@kernel
+def cand_residual(rp, ci, cv, h, u, cand, nc):  # pragma: no cover - compiled
+    """:func:`csr_residual` over the rows ``cand[:nc]`` (ascending); with :func:`dual_qp`'s
+    last list, ``max(res, 0)`` is the full residual's (the other rows are negative).
+    """
+    res = -np.inf
+    for c in range(nc):
+        i = cand[c]
+        s = -h[i]
+        for k in range(rp[i], rp[i + 1]):
+            s += cv[k] * u[ci[k]]
+        if s != s:
+            return s
+        if s > res:
+            res = s
+    return res
 
 
 @kernel
@@ -411,8 +432,8 @@ def solve_dense(G: np.ndarray, h: np.ndarray, r: np.ndarray, max_iter: int = 500
         s.act[: len(warm)] = warm
         q0 = len(warm)
     u = np.empty(m)
-    st, it, q = dual_qp(rp, ci, cv, h, r, u, s.act, s.lam, s.Qt, s.Rm, s.z, s.w, s.gp, s.rw,
-                        s.s0, s.l1, s.cand, q0, int(max_iter))
+    st, it, q, _ = dual_qp(rp, ci, cv, h, r, u, s.act, s.lam, s.Qt, s.Rm, s.z, s.w, s.gp,
+                           s.rw, s.s0, s.l1, s.cand, q0, int(max_iter))
     if full:
         return u, int(st), int(it), s.act[:q].copy()
     return u, int(st)

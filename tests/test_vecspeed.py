@@ -91,9 +91,12 @@ def test_row_skipping_is_a_full_scan(scenario):
             s.s0[:] = G @ r - h
             s.l1[:] = l1
             u = np.empty(m)
-            st, it, q = batch_qp.dual_qp(rp, ci, cv, h, r, u, s.act, s.lam, s.Qt, s.Rm, s.z,
-                                         s.w, s.gp, s.rw, s.s0, s.l1, s.cand, 0, 500)
+            st, it, q, nc = batch_qp.dual_qp(rp, ci, cv, h, r, u, s.act, s.lam, s.Qt, s.Rm,
+                                             s.z, s.w, s.gp, s.rw, s.s0, s.l1, s.cand, 0, 500)
             res.append((u, st, it, s.act[:q].tolist()))
+            full = batch_qp.csr_residual(rp, ci, cv, h, u)  # the skipped rows are slack
+            assert max(batch_qp.cand_residual(rp, ci, cv, h, u, s.cand, nc), 0.0) == \
+                max(full, 0.0)
         (u1, *a), (u2, *b) = res
         np.testing.assert_array_equal(u1, u2)
         assert a == b
