@@ -7,7 +7,10 @@ at ``B = 1, 64, 1024``: raw and shielded env-steps/s of the batched env
 steps at large ``B``), and their ratio (``quick``: ``B = 1, 64`` only). Random actions
 (uniform in the action box), so the shield's rows bind on part of the batch as they do.
 Each figure is ``B`` over the median step time (the lowest median of 5 consecutive
-chunks, as ``agents.bench._stats``).
+chunks, as ``agents.bench._stats``). The batched figures use the default number of
+threads (``batched.<s>.B<B>.threads``: ``CBF_ENVS_THREADS``, else the cores the load
+leaves free, :func:`shields.threads.auto_threads`); at ``B >= 256`` the 1- and 2-thread
+figures are reported too (``raw_1thread_*``, ``raw_2threads_*``, ``shielded_*``).
 
 ``python -m agents.bench_vector --ppo [--n-envs 16] [--steps 20000] [--repeat 3]`` times
 shielded PPO on surveillance with ``--vec dummy`` and ``--vec batched`` (each in a fresh
@@ -107,17 +110,21 @@ def batched_figures(out: dict, quick: bool = False, progress=None) -> dict:
             acts = rng.uniform(-1, 1, (20,) + raw.action_space.shape).astype(np.float32)
             raw.reset(seed=0)
             raw.step(acts[0])  # (compiles / loads the kernels)
-            t, k = _median_step(raw.step, acts, budget, 5)
-            out[f"batched.{name}.B{B}.raw_env_steps_per_s"] = B / t
-            if B >= 256:  # the same on 2 threads (CBF_ENVS_THREADS=2 makes it the default)
-                raw._chunks = 2
-                t, k = _median_step(raw.step, acts, budget, 5)
-                out[f"batched.{name}.B{B}.raw_2threads_env_steps_per_s"] = B / t
             sh = VectorShieldWrapper(LassoVectorEnv(B, name))
             sh.reset(seed=0)
             sh.step(acts[0])
-            t, k = _median_step(sh.step, acts, budget, 5)
-            out[f"batched.{name}.B{B}.shielded_env_steps_per_s"] = B / t
+            # the default (shields.threads.default_chunks: the cores the load leaves free);
+            # at B >= 256 also 1 and 2 threads explicitly
+            pre = f"batched.{name}.B{B}"
+            out[f"{pre}.threads"] = raw._chunks
+            for tag, ch in [("", None)] + ([("_1thread", 1), ("_2threads", 2)] if B >= 256
+                                           else []):
+                if ch is not None:
+                    raw._chunks = sh._chunks = sh.env.unwrapped._chunks = ch
+                t, k = _median_step(raw.step, acts, budget, 5)
+                out[f"{pre}.raw{tag}_env_steps_per_s"] = B / t
+                t, k = _median_step(sh.step, acts, budget, 5)
+                out[f"{pre}.shielded{tag}_env_steps_per_s"] = B / t
             paths = sh._sb.path
             out[f"batched.{name}.B{B}.solver_share"] = float(np.mean(paths == 2))
             with warnings.catch_warnings():

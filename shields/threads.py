@@ -2,8 +2,9 @@
 of envs, one range on the calling thread and the others on a small persistent pool.
 
 Each env of a batch is independent, so the result does not depend on the number of
-ranges. ``CBF_ENVS_THREADS`` sets it (:func:`default_chunks`); the default is measured
-in ``docs/notes/vecspeed.md``.
+ranges. ``CBF_ENVS_THREADS`` sets it (:func:`default_chunks`); unset, the batch takes
+the cores the other processes leave free (:func:`auto_threads`, measured in
+``docs/notes/vecspeed.md``).
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
-__all__ = ["run_ranges", "default_chunks", "MIN_BATCH"]
+__all__ = ["run_ranges", "default_chunks", "auto_threads", "MIN_BATCH"]
 
 #: Batches below this size run in one range (a thread hand-off costs ~10-50 us).
 MIN_BATCH = 256
@@ -20,19 +21,41 @@ MIN_BATCH = 256
 _pools: dict[int, ThreadPoolExecutor] = {}
 
 
-def default_chunks(B: int, default: int = 1) -> int:
-    """Ranges for a batch of ``B``: ``CBF_ENVS_THREADS`` (an int >= 1; unset: ``default``),
-    capped by the CPU count; 1 below :data:`MIN_BATCH` envs or with the kernels off.
+def auto_threads(load: float, cpus: int, cap: int = 8) -> int:
+    """Threads for a batch when ``CBF_ENVS_THREADS`` is unset: one per core the other
+    processes leave free (``cpus - load``, the 1-minute load average, which counts this
+    process too) plus this one, within ``[1, min(cpus, cap)]``. On this project's
+    shared 2-core machine the second thread gained 1.4-1.8x with the machine quiet and
+    lost 10-40 % at load 3-5 (``docs/notes/vecspeed.md``).
+    """
+    free = int(round(float(cpus) - float(load)))
+    return max(1, min(int(cpus), int(cap), free + 1))
+
+
+def default_chunks(B: int, default: int | None = None) -> int:
+    """Ranges for a batch of ``B``: ``CBF_ENVS_THREADS`` (a whole number >= 1), else
+    ``default``, else :func:`auto_threads` at the current load; capped by the CPU count;
+    1 below :data:`MIN_BATCH` envs or with the kernels off. The result of a step does
+    not depend on it.
     """
     from shields import jit
 
     raw = os.environ.get("CBF_ENVS_THREADS", "").strip()
     if raw and not raw.isdigit():
         raise ValueError(f"CBF_ENVS_THREADS must be a whole number >= 1, got {raw!r}")
-    want = int(raw) if raw else int(default)
-    if B < MIN_BATCH or not jit.ENABLED or want <= 1:
+    cpus = os.cpu_count() or 1
+    if B < MIN_BATCH or not jit.ENABLED:
         return 1
-    return max(1, min(os.cpu_count() or 1, want))
+    if raw:
+        want = int(raw)
+    elif default is not None:
+        want = int(default)
+    else:
+        try:
+            want = auto_threads(os.getloadavg()[0], cpus)
+        except OSError:  # (no load average on this platform)
+            want = 1
+    return max(1, min(cpus, want))
 
 
 class _Job:

@@ -152,6 +152,19 @@ def test_threads_env_var_is_checked(monkeypatch):
     assert threads.default_chunks(threads.MIN_BATCH - 1) == 1
 
 
+def test_threads_default_follows_the_free_cores(monkeypatch):
+    assert threads.auto_threads(1.0, 2) == 2  # only this process running: both cores
+    assert threads.auto_threads(0.2, 2) == 2
+    assert threads.auto_threads(3.5, 2) == 1  # a loaded machine: serial
+    assert threads.auto_threads(0.0, 64) == 8  # (capped)
+    monkeypatch.delenv("CBF_ENVS_THREADS", raising=False)
+    monkeypatch.setattr(threads.os, "getloadavg", lambda: (9.0, 9.0, 9.0))
+    assert threads.default_chunks(1024) == 1
+    monkeypatch.setattr(threads.os, "getloadavg", lambda: (0.0, 0.0, 0.0))
+    assert threads.default_chunks(1024) == min(2, threads.os.cpu_count() or 1)
+    assert threads.default_chunks(threads.MIN_BATCH - 1) == 1
+
+
 def test_run_ranges_covers_the_batch_once():
     seen = []
     threads.run_ranges(lambda b0, b1: seen.extend(range(b0, b1)), 1001, 3)
