@@ -359,12 +359,12 @@ def train(
         (unless ``env_kwargs`` sets it), as potential-based shaping requires.
     """
     algo = algo.lower()
+    if vec == "auto":  # batched where it supports the options, else dummy (agents/batched.py)
+        vec = __import__("agents.batched").batched.auto_vec(mode, reward, residual, include_reach)
     if algo not in DEFAULT_ALGO_KWARGS:
         raise ValueError(f"algo must be 'ppo' or 'sac', got {algo!r}")
     if mode not in ("joint", "shared"):
         raise ValueError(f"mode must be 'joint' or 'shared', got {mode!r}")
-    if vec == "auto":  # batched where it supports the options, else dummy (agents/batched.py)
-        vec = __import__("agents.batched").batched.auto_vec(mode, reward, residual, include_reach)
     if vec not in ("dummy", "subproc", "batched"):
         raise ValueError(f"vec must be 'dummy', 'subproc' or 'batched', got {vec!r}")
     if int(timesteps) < 1 or int(n_envs) < 1:

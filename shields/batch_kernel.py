@@ -145,7 +145,7 @@ def compile_shield(qp, x: np.ndarray, objectives: list, scale: float,
     if not jit.ENABLED:
         return None
     probs = [qp._problem(x, terms, None) for terms in objectives]
-    if any(p._jfill is None or p.srows.kern for p in probs):
+    if any(p._jfill is None or getattr(p.srows, "kern", None) for p in probs):
         return None
     if len({p.kb for p in probs}) != 1:
         return None
