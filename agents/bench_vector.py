@@ -7,11 +7,16 @@ at ``B = 1, 64, 1024``: raw and shielded env-steps/s of the batched env
 steps at large ``B``), and their ratio (``quick``: ``B = 1, 64`` only). Random actions
 (uniform in the action box), so the shield's rows bind on part of the batch as they do.
 Each figure is ``B`` over the median step time (the lowest median of 5 consecutive
-chunks, as ``agents.bench._stats``).
+chunks, as ``agents.bench._stats``). The batched figures use the default number of
+threads (``batched.<s>.B<B>.threads``: ``CBF_ENVS_THREADS``, else the cores the load
+leaves free, :func:`shields.threads.auto_threads`); at ``B >= 256`` the 1- and 2-thread
+figures are reported too (``raw_1thread_*``, ``raw_2threads_*``, ``shielded_*``).
 
-``python -m agents.bench_vector --ppo [--n-envs 16] [--steps 20000]`` times shielded
-PPO on surveillance with ``--vec dummy`` and ``--vec batched`` (each in a fresh
-process, so both pay their imports alike).
+``python -m agents.bench_vector --ppo [--n-envs 16] [--steps 20000] [--repeat 3]`` times
+shielded PPO on surveillance with ``--vec dummy`` and ``--vec batched`` (each in a fresh
+process, so both pay their imports alike; alternated ``--repeat`` times, the lowest
+wall-clock kept with its CPU seconds). Every figure that has a target in issue 13 is
+repeated under ``targets.*`` with the target and whether it is met.
 """
 
 from __future__ import annotations
@@ -25,10 +30,42 @@ import warnings
 
 import numpy as np
 
-__all__ = ["batched_figures", "ppo_wall_clock"]
+__all__ = ["batched_figures", "ppo_wall_clock", "targets", "TARGETS"]
 
 SIZES = (1, 64, 1024)
 SCENARIOS = ("surveillance", "swarm20")
+
+#: Issue 13's targets: (name, key of the measured figure, lower bound).
+TARGETS = (
+    ("surveillance_B1024_raw", "batched.surveillance.B1024.raw_env_steps_per_s", 1_000_000.0),
+    ("surveillance_B1024_shielded", "batched.surveillance.B1024.shielded_env_steps_per_s",
+     250_000.0),
+    *((f"{s}_B{B}_shielded_vs_sync", f"batched.{s}.B{B}.shielded_speedup_vs_sync", 20.0)
+      for s in SCENARIOS for B in (64, 1024)),
+    ("swarm20_B64_shielded", "batched.swarm20.B64.shielded_env_steps_per_s", 20_000.0),
+)
+
+
+def targets(out: dict) -> dict:
+    """``targets.<name>.{measured, target, met}`` for every target of :data:`TARGETS`
+    whose figure is in ``out`` (and the PPO one when ``ppo.*`` figures are there: the
+    batched run no slower than DummyVecEnv).
+    """
+    res = {}
+    for name, key, bound in TARGETS:
+        if key in out:
+            v = float(out[key])
+            res[f"targets.{name}.measured"] = v
+            res[f"targets.{name}.target"] = bound
+            res[f"targets.{name}.met"] = bool(v >= bound)
+    for key in [k for k in out if k.startswith("ppo.") and k.endswith(".batched_seconds")]:
+        dummy = key.replace(".batched_seconds", ".dummy_seconds")
+        if dummy in out:
+            name = key[len("ppo."): -len(".batched_seconds")]
+            res[f"targets.ppo_{name}.measured"] = float(out[key])
+            res[f"targets.ppo_{name}.target"] = float(out[dummy])
+            res[f"targets.ppo_{name}.met"] = bool(out[key] <= out[dummy])
+    return res
 
 
 def _median_step(step, actions, budget_s: float, min_steps: int) -> tuple[float, int]:
@@ -51,14 +88,19 @@ def _median_step(step, actions, budget_s: float, min_steps: int) -> tuple[float,
 
 def batched_figures(out: dict, quick: bool = False, progress=None) -> dict:
     """Add the ``batched.*`` keys to ``out`` (see the module docstring)."""
+    import os
+
     import gymnasium as gym
 
     import cbf_envs
     from cbf_envs.vector import LassoVectorEnv
     from shields import ShieldWrapper, VectorShieldWrapper
+    from shields.threads import default_chunks
 
     say = progress or (lambda s: None)
     budget = 0.5 if quick else 2.0
+    out["batched.load_average_1min_start"] = os.getloadavg()[0]
+    out["batched.threads_default_B1024"] = default_chunks(1024)
     for name in SCENARIOS:
         eid = cbf_envs.env_id(name)
         for B in SIZES if not quick else SIZES[:2]:  # (quick: no 1024 single envs to build)
@@ -68,17 +110,21 @@ def batched_figures(out: dict, quick: bool = False, progress=None) -> dict:
             acts = rng.uniform(-1, 1, (20,) + raw.action_space.shape).astype(np.float32)
             raw.reset(seed=0)
             raw.step(acts[0])  # (compiles / loads the kernels)
-            t, k = _median_step(raw.step, acts, budget, 5)
-            out[f"batched.{name}.B{B}.raw_env_steps_per_s"] = B / t
-            if B >= 256:  # the same on numba's threads (CBF_ENVS_THREADS=2 to make it default)
-                raw._chunks = 2
-                t, k = _median_step(raw.step, acts, budget, 5)
-                out[f"batched.{name}.B{B}.raw_2threads_env_steps_per_s"] = B / t
             sh = VectorShieldWrapper(LassoVectorEnv(B, name))
             sh.reset(seed=0)
             sh.step(acts[0])
-            t, k = _median_step(sh.step, acts, budget, 5)
-            out[f"batched.{name}.B{B}.shielded_env_steps_per_s"] = B / t
+            # the default (shields.threads.default_chunks: the cores the load leaves free);
+            # at B >= 256 also 1 and 2 threads explicitly
+            pre = f"batched.{name}.B{B}"
+            out[f"{pre}.threads"] = raw._chunks
+            for tag, ch in [("", None)] + ([("_1thread", 1), ("_2threads", 2)] if B >= 256
+                                           else []):
+                if ch is not None:
+                    raw._chunks = sh._chunks = sh.env.unwrapped._chunks = ch
+                t, k = _median_step(raw.step, acts, budget, 5)
+                out[f"{pre}.raw{tag}_env_steps_per_s"] = B / t
+                t, k = _median_step(sh.step, acts, budget, 5)
+                out[f"{pre}.shielded{tag}_env_steps_per_s"] = B / t
             paths = sh._sb.path
             out[f"batched.{name}.B{B}.solver_share"] = float(np.mean(paths == 2))
             with warnings.catch_warnings():
@@ -95,26 +141,41 @@ def batched_figures(out: dict, quick: bool = False, progress=None) -> dict:
             out[f"batched.{name}.B{B}.shielded_speedup_vs_sync"] = (
                 out[f"batched.{name}.B{B}.shielded_env_steps_per_s"]
                 / out[f"batched.{name}.B{B}.sync_shielded_env_steps_per_s"])
+    out["batched.load_average_1min_end"] = os.getloadavg()[0]
+    out.update(targets(out))
     return out
 
 
 def ppo_wall_clock(n_envs: int = 16, steps: int = 20_000, scenario: str = "surveillance",
-                   vecs=("dummy", "batched")) -> dict:
+                   vecs=("dummy", "batched"), repeat: int = 1) -> dict:
     """Seconds of ``agents.train.train(... shield=True, vec=v)`` per ``v``, each in a
-    fresh process (imports included alike).
+    fresh process (imports included alike), alternated ``repeat`` times: the lowest
+    wall-clock (``ppo.<scenario>.n<N>.<v>_seconds``) and the child's CPU seconds of that
+    run (``..._cpu_seconds``: user + system, less sensitive to other processes).
     """
-    res = {}
-    for v in vecs:
-        code = (
-            "import time, tempfile; t0 = time.perf_counter(); from agents.train import train; "
-            f"train({scenario!r}, algo='ppo', shield=True, timesteps={int(steps)}, "
-            f"n_envs={int(n_envs)}, vec={v!r}, seed=0, out=tempfile.mkdtemp(), "
-            "checkpoint_freq=10**9); print('WALL', time.perf_counter() - t0)"
-        )
-        p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                           check=True)
-        wall = [ln for ln in p.stdout.splitlines() if ln.startswith("WALL")][-1]
-        res[f"ppo.{scenario}.n{n_envs}.{v}_seconds"] = float(wall.split()[1])
+    import resource
+
+    res: dict = {}
+    for _ in range(max(1, int(repeat))):
+        for v in vecs:
+            code = (
+                "import time, tempfile; t0 = time.perf_counter(); from agents.train import train; "
+                f"train({scenario!r}, algo='ppo', shield=True, timesteps={int(steps)}, "
+                f"n_envs={int(n_envs)}, vec={v!r}, seed=0, out=tempfile.mkdtemp(), "
+                "checkpoint_freq=10**9); print('WALL', time.perf_counter() - t0)"
+            )
+            r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                               check=True)
+            r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            wall = float([ln for ln in p.stdout.splitlines() if ln.startswith("WALL")][-1]
+                         .split()[1])
+            cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+            key = f"ppo.{scenario}.n{n_envs}.{v}"
+            res.setdefault(key + "_runs_seconds", []).append(round(wall, 2))
+            if wall < res.get(key + "_seconds", float("inf")):
+                res[key + "_seconds"] = wall
+                res[key + "_cpu_seconds"] = cpu
     return res
 
 
@@ -124,9 +185,11 @@ def main(argv=None) -> int:
     ap.add_argument("--n-envs", type=int, default=16)
     ap.add_argument("--steps", type=int, default=20_000)
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--repeat", type=int, default=1, help="--ppo: alternate the runs N times")
     args = ap.parse_args(argv)
     if args.ppo:
-        res = ppo_wall_clock(args.n_envs, args.steps)
+        res = ppo_wall_clock(args.n_envs, args.steps, repeat=args.repeat)
+        res.update(targets(res))
     else:
         res = batched_figures({}, quick=args.quick,
                               progress=lambda s: print(f"bench: {s}", file=sys.stderr))

@@ -110,7 +110,7 @@ def train(
     shield: bool = True,
     timesteps: int = 100_000,
     n_envs: int = 4,
-    vec: str = "dummy",
+    vec: str = "auto",
     seed: int = 0,
     out: str | Path | None = None,
     mode: str = "joint",
@@ -145,8 +145,11 @@ def train(
         Total environment steps (summed over the vectorised envs / agent slots).
     n_envs : int
         Parallel environments.
-    vec : {"dummy", "subproc"}
-        SB3 ``DummyVecEnv`` (one process) or ``SubprocVecEnv``.
+    vec : {"auto", "dummy", "subproc", "batched"}
+        SB3 ``DummyVecEnv`` (one process), ``SubprocVecEnv``, or ``cbf_envs.vector``'s
+        compiled batch (``to_sb3``; joint mode, the env's reward, no residual);
+        ``"auto"`` (default): batched where the options allow it, else dummy (the reason
+        is logged; :func:`agents.batched.auto_vec`).
     seed : int
         Seeds the model and the envs (env ``k`` gets ``seed + k``).
     out : path, optional
@@ -204,6 +207,8 @@ def train(
         (unless ``env_kwargs`` sets it), as potential-based shaping requires.
     """
     algo = algo.lower()
+    if vec == "auto":  # batched where it supports the options, else dummy (agents/batched.py)
+        vec = __import__("agents.batched").batched.auto_vec(mode, reward, residual, include_reach)
     _check_train_args(algo, mode, vec, timesteps, n_envs, scenario, max_episode_steps, residual)
     import torch
     from stable_baselines3 import PPO, SAC
