@@ -6,10 +6,11 @@ The pieces, one module each:
 * :mod:`shields.batch_qp` -- the QP solver: Goldfarb-Idnani's dual active-set method
   on compressed rows (:func:`dual_qp`, warm-started from the previous step's active
   set, scanning only the rows that can bind), the first tries (:func:`csr_prefilter`),
-  :func:`solve_dense`;
-* :mod:`shields.batch_kernel` -- the tables of a :class:`~shields.shield.CBFQP`'s
-  compiled problems (:func:`compile_shield`) and the compiled step over a batch
-  (:func:`shield_range`, :func:`run_shield`);
+  :func:`solve_dense`; its compressed-row helpers in :mod:`shields.batch_csr`;
+* :mod:`shields.batch_tables` -- the tables of a :class:`~shields.shield.CBFQP`'s
+  compiled problems (:func:`compile_shield`) and the per-env buffers;
+* :mod:`shields.batch_kernel` -- the compiled step over a batch (:func:`shield_range`,
+  :func:`run_shield`);
 * this module -- the wrapper: the single shield's ladder (``CBFQP.project``: the
   configured solver, relaxed, goal-relaxed and braking rungs) for an env whose
   compiled solve fails, that env only, and ``info["shield"]`` in the vector form.
