@@ -290,6 +290,7 @@ class RpsController:
             return a
         sim = self.sim
         u_nom = self.velocity_from_action(np.asarray(a, dtype=float))
-        res = sim.qp.project(sim.x, u_nom, sim.task.safety_terms(), None, points=sim.points())
+        res = sim.qp.project(sim.x, u_nom, sim.task.safety_terms(), None, points=sim.points(),
+                             problem=sim.task.problem(sim.qp, sim.x, False))
         self.last = res
         return self.action_from_velocity(res.u)

@@ -245,7 +245,14 @@ class CBFQP:
 
     # -- building ---------------------------------------------------------------------
     def _problem(self, x: np.ndarray, safety, goal) -> Problem:
-        """The compiled QP of ``(safety, goal)`` for this team size (cached)."""
+        """The compiled QP of ``(safety, goal)`` for this team size, for callers that pass
+        plain terms without ``problem=`` (the env, the wrappers, Algorithm 2 and the
+        Robotarium controller all pass the task's compiled problem explicitly). A
+        convenience memo: it holds the objects it was built from and checks every one of
+        them by identity (:func:`shields.problem.unchanged`), so a changed or new term
+        recompiles and a stale problem is never served; an equal copy only costs a
+        compile. Be explicit with ``problem=qp.compile(x, safety, goal)``.
+        """
         key = (id(safety), id(goal), x.shape)
         prob = self._cache.get(key)
         if prob is None or not unchanged(prob.objs, safety, goal):
