@@ -12,7 +12,8 @@ type or name.
   ``@register_shape`` -- TOML keys and bounds (``parse``, ``bounds``), ``barrier`` (a
   :class:`Barrier`: value, Jacobian, ``curvature`` / ``neg_curvature`` bounds for the
   discrete-time margin, the distance-like ``metric`` of the goal rows), extent
-  (``half_extent``, ``reach``, ``label_offset``) and drawing (``patch``) -- plus its
+  (``half_extent``, ``reach``, ``label_offset``), the grid planner's ``distance`` and
+  ``inradius``, and drawing (``patch``) -- plus its
   module on the import line of ``cbf_envs/shapes/__init__.py``. For the compiled path
   the barrier offers :meth:`Barrier.quadratic_rows` (a quadratic form) or
   :meth:`Barrier.kernel_rows`: a point kernel ``@kernel(inline="always") def
