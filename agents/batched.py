@@ -14,18 +14,32 @@ from __future__ import annotations
 
 import gymnasium as gym
 
-__all__ = ["make_batched_vec", "auto_vec"]
+__all__ = ["make_batched_vec", "auto_vec", "compiled_vector"]
 
 
-def auto_vec(mode: str, reward, residual, include_reach: bool, log=None) -> str:
-    """``vec="auto"`` (the default of ``cbf-envs train``): ``"batched"`` where it supports
-    the options (faster than ``DummyVecEnv`` at 16 envs: ``docs/notes/vecspeed.md``),
-    otherwise ``"dummy"``, with the reason logged.
+def compiled_vector(scenario) -> bool:
+    """Whether ``scenario``'s id has the compiled batched env (not a loop over single envs,
+    as ``RandomLasso-v0`` and ``TrapLasso-v0``, whose maps differ per env).
     """
+    from agents.train import resolve_scenario
+    from cbf_envs.vector import _looped
+
+    entry = gym.spec(resolve_scenario(scenario)[0]).vector_entry_point
+    return getattr(entry, "func", None) is not _looped
+
+
+def auto_vec(mode: str, reward, residual, include_reach: bool, log=None,
+             scenario=None) -> str:
+    """``vec="auto"`` (the default of ``cbf-envs train``): ``"batched"`` where it supports
+    the options (faster than ``DummyVecEnv`` at 16 envs: ``docs/notes/vecspeed.md``) and
+    the scenario has the compiled batch, otherwise ``"dummy"``, with the reason logged.
+    """
+    looped = scenario is not None and not compiled_vector(scenario)
     bad = [name for name, on in (("mode='shared'", mode != "joint"),
                                  ("reward='progress'", reward == "progress"),
                                  ("residual", residual is not None),
-                                 ("include_reach", include_reach)) if on]
+                                 ("include_reach", include_reach),
+                                 ("a map per env (loop mode)", looped)) if on]
     if not bad:
         return "batched"
     if log is None:
@@ -61,7 +75,7 @@ def make_batched_vec(scenario, shield, n_envs, seed, max_episode_steps, env_kwar
     if stagger and n_envs > 1:
         from agents.curriculum import stagger_lengths
 
-        T = vec.unwrapped.max_episode_steps
+        T = vec.unwrapped.max_episode_steps or max_episode_steps
         if T is None:
             raise ValueError("stagger needs a time limit: give max_episode_steps")
         first = list(stagger_lengths(int(T), int(n_envs)))

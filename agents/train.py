@@ -208,7 +208,8 @@ def train(
     """
     algo = algo.lower()
     if vec == "auto":  # batched where it supports the options, else dummy (agents/batched.py)
-        vec = __import__("agents.batched").batched.auto_vec(mode, reward, residual, include_reach)
+        vec = __import__("agents.batched").batched.auto_vec(mode, reward, residual, include_reach,
+                                                            scenario=scenario)
     _check_train_args(algo, mode, vec, timesteps, n_envs, scenario, max_episode_steps, residual)
     import torch
     from stable_baselines3 import PPO, SAC

@@ -60,7 +60,8 @@ class LassoVectorEnv(VectorEnv):
             self.single_observation_space = self._sync.single_observation_space
             self.single_action_space = self._sync.single_action_space
             self.metadata = dict(self._sync.metadata)
-            self.max_episode_steps = getattr(self, "max_episode_steps", None)
+            if not hasattr(self, "max_episode_steps"):  # (env_fn given: its own time limit)
+                self.max_episode_steps = int(max_episode_steps) if max_episode_steps else None
         else:
             self.mode = "batched"
             self._setup()

@@ -253,3 +253,30 @@ def test_pre_filter_cost_skips_only_rows_that_cannot_cross(scenario):
                 n_true += want
     assert n > 100 and 0 < n_true < n
     assert (tb.cq >= 0).any()  # the bound applies to the rows of these scenarios
+
+
+@pytest.mark.parametrize("scenario", ["trap", "random"])
+def test_train_default_vec_on_the_map_per_env_ids_falls_back_to_dummy(scenario, tmp_path):
+    """A map per env has no compiled batch: ``vec="auto"`` trains on ``DummyVecEnv`` (the
+    reason logged) instead of failing, and the looped vector env keeps its time limit.
+    """
+    import json
+
+    import gymnasium as gym
+
+    from agents.batched import auto_vec, compiled_vector
+    from agents.train import train
+
+    assert not compiled_vector(scenario) and compiled_vector("surveillance")
+    said = []
+    assert auto_vec("joint", "env", None, False, log=said.append, scenario=scenario) == "dummy"
+    assert "a map per env" in said[0]
+    out = train(scenario, timesteps=64, n_envs=2, out=tmp_path / "r", progress=False,
+                checkpoint_freq=10**9, max_episode_steps=40,
+                env_kwargs={"check": False},
+                algo_kwargs={"n_steps": 32, "batch_size": 32, "n_epochs": 1})
+    assert json.loads((out / "config.json").read_text())["vec"] == "dummy"
+    env_id = "cbf_envs/TrapLasso-v0" if scenario == "trap" else "cbf_envs/RandomLasso-v0"
+    vec = gym.make_vec(env_id, num_envs=2, vectorization_mode="vector_entry_point",
+                       max_episode_steps=40, check=False)
+    assert vec.unwrapped.max_episode_steps == 40
