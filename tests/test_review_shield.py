@@ -1,0 +1,159 @@
+"""Review guards for the compiled shield (onekernel, rectfast, vecspeed): the batched
+shield's dual QP against DAQP on adversarial sparse problems (any warm start, row
+skipping = full scan), the batched step at random (also unsafe, also non-finite)
+states against the single shield (same velocity, rows of the reference fill satisfied,
+same pre-filter cost), threads on the same random states."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from cbf_envs.vector import LassoVectorEnv
+from shields import VectorShieldWrapper, batch_qp
+from shields import batch as sb
+
+daqp = pytest.importorskip("daqp")
+pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
+
+
+def _daqp(G, h, r):
+    from ctypes import c_int
+
+    m = G.shape[1]
+    x, _, flag, _ = daqp.solve(2.0 * np.eye(m), -2.0 * r, np.ascontiguousarray(G), h,
+                               -1e30 * np.ones(len(h)), np.zeros(len(h), dtype=c_int))
+    return x, flag
+
+
+def _run(G, h, r, l1, warm):
+    R, m = G.shape
+    rp, ci, cv = np.empty(R + 1, np.intp), np.empty(R * m, np.intp), np.empty(R * m)
+    batch_qp.to_csr(G, rp, ci, cv)
+    s = batch_qp.QPScratch(m, R)
+    s.s0[:] = G @ r - h
+    s.l1[:] = l1
+    s.act[: len(warm)] = warm
+    u = np.empty(m)
+    st_, it, q, nc = batch_qp.dual_qp(rp, ci, cv, h, r, u, s.act, s.lam, s.Qt, s.Rm, s.z,
+                                      s.w, s.gp, s.rw, s.s0, s.l1, s.cand, len(warm), 500)
+    full = batch_qp.csr_residual(rp, ci, cv, h, u)
+    part = batch_qp.cand_residual(rp, ci, cv, h, u, s.cand, nc)
+    return u, st_, it, s.act[:q].tolist(), full, part
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**31 - 1), m=st.integers(2, 10), hscale=st.sampled_from(
+    [1e-3, 1.0, 1e3, 1e6]), rscale=st.sampled_from([1e-2, 1.0, 1e2]))
+def test_dual_qp_on_sparse_mixed_scale_rows_with_any_warm_start(seed, m, hscale, rscale):
+    """Rows touching <= 4 columns (the shield's), right-hand sides and references over
+    many scales, near-parallel rows, a random (maybe stale, repeated) warm start: the
+    same solution as DAQP; row skipping gives the full scan's iterates bit for bit, and
+    the candidate residual is the full one."""
+    rng = np.random.default_rng(seed)
+    R = int(rng.integers(1, 4 * m))
+    G = np.zeros((R, m))
+    for i in range(R):
+        cols = rng.choice(m, size=min(m, int(rng.integers(1, 5))), replace=False)
+        G[i, cols] = rng.normal(size=len(cols)) * rng.choice([1e-3, 1.0, 30.0])
+    if R > 1:  # a near-parallel pair
+        G[-1] = G[0] * (1 + 1e-9) + 1e-12
+    x0 = rng.normal(size=m) * rscale
+    h = G @ x0 + rng.uniform(0, 1, R) * hscale
+    r = rng.normal(size=m) * rscale * 3
+    warm = rng.integers(0, R, size=int(rng.integers(0, m + 1)))
+    want, flag = _daqp(G, h, r)
+    assert flag == 1
+    u, st_, _, act, full, part = _run(G, h, r, np.abs(G).sum(axis=1), warm)
+    assert st_ == 0
+    assert max(full, 0.0) == max(part, 0.0)
+    assert full <= 1e-9 * (1 + np.abs(h).max())
+    np.testing.assert_allclose(u, want, atol=1e-7 * (1 + np.abs(want).max()))
+    cold = _run(G, h, r, np.abs(G).sum(axis=1), [])
+    scan = _run(G, h, r, np.full(R, np.inf), [])
+    np.testing.assert_array_equal(cold[0], scan[0])
+    assert cold[1:4] == scan[1:4]
+
+
+def _random_states(vec, rng, B, spread):
+    base = vec.unwrapped
+    x, P, _, _ = base.shield_batch_state()
+    X = np.repeat(x[:1], B, axis=0).copy()
+    N = X.shape[1]
+    X[:, :, :2] += rng.normal(size=(B, N, 2)) * spread
+    if X.shape[2] > 2:
+        X[:, :, 2] = rng.uniform(-np.pi, np.pi, size=(B, N))
+    dyn = base._template.sim.dynamics
+    Pts = np.stack([dyn.point(X[b]) for b in range(B)])
+    return np.ascontiguousarray(X), np.ascontiguousarray(Pts)
+
+
+@pytest.mark.parametrize("scenario", ["surveillance", "swarm10", "corridor"])
+def test_batched_step_at_random_states_is_the_single_shield(scenario):
+    """At random states (robots inside obstacles, out of the arena, overlapping: rows
+    with h < 0 too) and actions beyond [-1, 1] (some NaN/inf), every env the batched
+    kernel solves (path >= 0) gets the single shield's velocity, satisfies the rows of the
+    reference fill (Problem.fill) and reports would_violate's pre-filter cost; an env
+    with a non-finite action or state goes to the single ladder (path -1)."""
+    B = 48
+    rng = np.random.default_rng(7)
+    vec = VectorShieldWrapper(LassoVectorEnv(B, scenario))
+    vec.reset(seed=3)
+    base, qp, objs = vec.unwrapped, vec._qp, vec._objectives
+    tb, bt = vec._tables, vec._sb
+    checked = bad = 0
+    for rep in range(4):
+        X, Pts = _random_states(vec, rng, B, spread=(0.05, 0.15, 0.3, 1.0)[rep])
+        stage = rng.integers(0, len(objs), size=B).astype(base.shield_batch_state()[2].dtype)
+        A = rng.uniform(-1.6, 1.6, size=(B, X.shape[1] * 2))
+        A[0, 0], A[1, 1], A[2, 0] = np.nan, np.inf, -np.inf
+        X[3, 0, 0] = np.nan
+        Pts[3] = np.stack([base._template.sim.dynamics.point(X[3])])[0]
+        skip = np.zeros(B, bool)
+        sb.run_shield(tb, bt, X, Pts, stage, np.ascontiguousarray(A), skip, 1)
+        assert (bt.path[:4] == -1).all(), bt.path[:4]
+        for b in range(B):
+            if bt.path[b] < 0:
+                bad += 1
+                continue
+            x = X[b].copy()
+            x.flags.writeable = False
+            terms = objs[int(stage[b])]
+            un = base.single_velocity(x, A[b])
+            np.testing.assert_allclose(bt.u_nom[b].reshape(-1, 2), un, atol=1e-12)
+            res = qp.project(x, un, terms, None, points=Pts[b].copy())
+            u = bt.u[b]
+            assert np.isfinite(u).all()
+            if res.fallback:  # (the single shield needed its ladder: the rows may be
+                continue  # infeasible; the compiled solve claimed success)
+            np.testing.assert_allclose(u, res.u.reshape(-1), atol=1e-6)
+            prob = qp._problem(x, terms, None)
+            lo, hi = prob.fill(x, Pts[b])
+            G, h = prob.G, prob.h
+            assert (G @ u - h).max() <= 1e-6 * (1 + np.abs(h).max())
+            pre = qp.would_violate(x, un, terms, saturated=True)
+            assert bool(bt.pre[b]) == (bool(pre) and bt.path[b] != 0), (b, bt.path[b])
+            checked += 1
+    assert checked > 40, (checked, bad)
+
+
+def test_threads_at_random_states_give_the_one_range_batch():
+    """The thread pool's ranges write the same outputs as one range (random states,
+    warm starts carried over two calls)."""
+    B = 64
+    rng = np.random.default_rng(11)
+    vecs = [VectorShieldWrapper(LassoVectorEnv(B, "swarm10")) for _ in range(2)]
+    for v in vecs:
+        v.reset(seed=2)
+    for _ in range(3):
+        X, Pts = _random_states(vecs[0], rng, B, spread=1.0)
+        stage = np.zeros(B, vecs[0].unwrapped.shield_batch_state()[2].dtype)
+        A = np.ascontiguousarray(rng.uniform(-1.2, 1.2, size=(B, X.shape[1] * 2)))
+        skip = rng.uniform(size=B) < 0.1
+        for v, ch in zip(vecs, (1, 4), strict=True):
+            sb.run_shield(v._tables, v._sb, X, Pts, stage, A, skip, ch)
+        a, b = vecs[0]._sb, vecs[1]._sb
+        for f in ("u", "path", "pre", "action", "nact", "iters", "corr"):
+            np.testing.assert_array_equal(getattr(a, f)[~skip], getattr(b, f)[~skip], err_msg=f)
