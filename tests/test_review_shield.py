@@ -157,3 +157,99 @@ def test_threads_at_random_states_give_the_one_range_batch():
         a, b = vecs[0]._sb, vecs[1]._sb
         for f in ("u", "path", "pre", "action", "nact", "iters", "corr"):
             np.testing.assert_array_equal(getattr(a, f)[~skip], getattr(b, f)[~skip], err_msg=f)
+
+
+@pytest.mark.parametrize("kind", ["linear", "cubic"])
+@pytest.mark.parametrize("scenario", ["surveillance", "swarm10", "surveillance_rect"])
+def test_fill_bounds_are_the_class_k_walls(kind, scenario):
+    """Problem.fill's bounds (and the +-I rows) at random points, also outside the arena:
+    ``min(box_hi, alpha(wall_hi - P))`` and ``max(box_lo, -alpha(P - wall_lo))`` lowered to
+    the upper bound (6e2eb31's statement, with shields.cbf.class_k), for both class-K
+    functions (the ZCBF rows against zcbf_rows: tests/test_cbf.py)."""
+    from cbf_envs.scenario import load_scenario
+    from cbf_envs.sim import Simulation
+    from shields import CBFQP
+    from shields.cbf import class_k
+
+    sc = load_scenario(scenario)
+    sim = Simulation(sc, record=False)
+    qp = CBFQP(sim.dynamics, sc.dt, sc.cbf.alpha, kind, arena=sc.arena)
+    rng = np.random.default_rng(5)
+    terms = sim.task.safety_terms(0)
+    prob = qp.compile(sim.x, terms)
+    xmin, xmax, ymin, ymax = prob.arena
+    for _ in range(40):
+        x = sim.x.copy()
+        x[:, :2] = rng.uniform(-2.5, 2.5, size=(len(x), 2))
+        if x.shape[1] > 2:
+            x[:, 2] = rng.uniform(-np.pi, np.pi, len(x))
+        P = sim.dynamics.point(x)
+        lo, hi = prob.fill(x, P)
+        bhi, blo = prob.box_hi, prob.box_lo
+        whi = np.minimum(bhi, class_k(np.array([xmax, ymax]) - P, qp.alpha, kind))
+        wlo = np.maximum(blo, -class_k(P - np.array([xmin, ymin]), qp.alpha, kind))
+        wlo = np.minimum(wlo, whi)
+        np.testing.assert_allclose(hi, whi.reshape(-1), rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(lo, wlo.reshape(-1), rtol=1e-12, atol=1e-12)
+        K, m = prob.K, prob.m
+        np.testing.assert_allclose(prob.hx[K: K + m], hi, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(prob.hx[K + m: K + 2 * m], -lo, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("kind", ["linear", "cubic"])
+@pytest.mark.parametrize("scenario", ["surveillance", "swarm10", "surveillance_rect"])
+def test_would_violate_is_the_barriers_reference(kind, scenario):
+    """CBFQP.would_violate (one path: Problem.crossed -> the row table's kernels, point
+    rows of rectangles included) against Barrier.value at ``P`` and ``P + u dt`` and the
+    raw arena's walls, at random states and (saturated) velocities, also near-tangent
+    ones (u scaled so that one row lands near 0)."""
+    from cbf_envs.scenario import load_scenario
+    from cbf_envs.sim import Simulation
+    from shields import CBFQP
+
+    sc = load_scenario(scenario)
+    sim = Simulation(sc, record=False)
+    dyn = sim.dynamics
+    qp = CBFQP(dyn, sc.dt, sc.cbf.alpha, kind, arena=sc.arena)
+    rng = np.random.default_rng(9)
+    arena = qp._arena_arr
+    n_true = 0
+    for i in range(len(sim.task.objectives)):
+        terms = sim.task.safety_terms(i)
+        bars = [t.barrier for t in terms]
+        for _ in range(150):
+            x = sim.x.copy()
+            x[:, :2] += rng.normal(scale=0.6, size=(len(x), 2))
+            if x.shape[1] > 2:
+                x[:, 2] = rng.uniform(-np.pi, np.pi, len(x))
+            P0 = dyn.point(x)
+            h0 = np.concatenate([b.value(P0) for b in bars]) if bars else np.zeros(0)
+            J = np.concatenate([b.evaluate(P0)[1] for b in bars]) if bars else None
+            ok = np.flatnonzero(h0 >= 0)
+            if len(ok) and rng.uniform() < 0.7:  # a Newton step to h = a few mm of a row
+                r = ok[np.argmin(h0[ok])]
+                gg = (J[r] ** 2).sum()
+                if gg > 1e-12:
+                    x[:, :2] -= J[r] * (h0[r] - rng.uniform(0, 0.01) * np.sqrt(gg)) / gg
+                    P0 = dyn.point(x)
+                    h0 = np.concatenate([b.value(P0) for b in bars])
+                    J = np.concatenate([b.evaluate(P0)[1] for b in bars])
+                    ok = np.flatnonzero(h0 >= 0)
+            w = rng.normal(scale=2.0, size=(len(x), 2))
+            if len(ok) and rng.uniform() < 0.7:  # straight down the nearest row
+                r = ok[np.argmin(h0[ok])]
+                w = w * 0.2 - J[r] * 50.0
+            u = dyn.saturate(x, w)
+            P1 = P0 + u * sc.dt
+            h1 = np.concatenate([b.value(P1) for b in bars]) if bars else np.zeros(0)
+            want = bool(np.any((h0 >= 0) & (h1 < 0)))
+            if len(arena) == 4:
+                a0, a1, b0, b1 = arena
+                px, py, qx, qy = P0[:, 0], P0[:, 1], P1[:, 0], P1[:, 1]
+                want |= bool(np.any(((px >= a0) & (a0 > qx)) | ((px <= a1) & (a1 < qx))
+                                    | ((py >= b0) & (b0 > qy)) | ((py <= b1) & (b1 < qy))))
+            got = qp.would_violate(x, u, terms, saturated=True)
+            if abs(h1).min(initial=1.0) > 1e-9:  # (no tie at the boundary)
+                assert got == want, (i, h0, h1)
+            n_true += got
+    assert n_true > 5
