@@ -253,3 +253,41 @@ def test_would_violate_is_the_barriers_reference(kind, scenario):
                 assert got == want, (i, h0, h1)
             n_true += got
     assert n_true > 5
+
+
+@pytest.mark.parametrize("scenario", ["surveillance", "swarm10", "corridor"])
+def test_batched_shield_keeps_every_safe_row_safe_under_extreme_actions(scenario):
+    """End to end: with actions at the corners of [-1, 1] (and past them), every env the
+    batched kernel shields (path >= 0) keeps each ZCBF row of its objective that is
+    >= 0 before the step >= 0 after it (Barrier.value at the env's points: the float32
+    action round trip, the env's own saturation and step included), and stays in the
+    arena it was in."""
+    B, T = 16, 150
+    vec = VectorShieldWrapper(LassoVectorEnv(B, scenario, max_episode_steps=100))
+    vec.reset(seed=12)
+    base, objs = vec.unwrapped, vec._objectives
+    arena = vec._qp._arena_arr
+    rng = np.random.default_rng(12)
+    shielded = 0
+    for t in range(T):
+        _, P, stage, skip = base.shield_batch_state()
+        P0, stage0, skip0 = P.copy(), stage.copy(), skip.copy()
+        if t % 25 == 0:  # a direction held for 25 steps: the robots run into things
+            A = np.sign(rng.normal(size=vec.action_space.shape)) * rng.choice(
+                [1.0, 1.5], size=(B, 1))
+        vec.step(A.astype(np.float32))
+        P1 = base.shield_batch_state()[1]
+        for b in np.flatnonzero(~skip0 & (vec._sb.path >= 0)):
+            bars = [t.barrier for t in objs[int(stage0[b])]]
+            h0 = np.concatenate([br.value(P0[b]) for br in bars])
+            h1 = np.concatenate([br.value(P1[b]) for br in bars])
+            assert not np.any((h0 >= 0) & (h1 < -1e-9)), (b, h0, h1)
+            if len(arena) == 4:
+                x0, x1, y0, y1 = arena
+                inside0 = (P0[b, :, 0] >= x0) & (P0[b, :, 0] <= x1) & (P0[b, :, 1] >= y0) & (
+                    P0[b, :, 1] <= y1)
+                inside1 = (P1[b, :, 0] >= x0 - 1e-9) & (P1[b, :, 0] <= x1 + 1e-9) & (
+                    P1[b, :, 1] >= y0 - 1e-9) & (P1[b, :, 1] <= y1 + 1e-9)
+                assert not np.any(inside0 & ~inside1), b
+            shielded += int(vec._sb.path[b] != 0)
+    assert shielded > 50
