@@ -131,8 +131,11 @@ def test_batched_step_at_random_states_is_the_single_shield(scenario):
             np.testing.assert_allclose(u, res.u.reshape(-1), atol=1e-6)
             prob = qp._problem(x, terms, None)
             lo, hi = prob.fill(x, Pts[b])
-            G, h = prob.G, prob.h
+            G, h = prob.Gx, prob.hx  # (the general rows and the +-I bounds)
             assert (G @ u - h).max() <= 1e-6 * (1 + np.abs(h).max())
+            want, flag = _daqp(np.ascontiguousarray(G), h.copy(), un.reshape(-1))
+            assert flag == 1
+            np.testing.assert_allclose(u, want, atol=1e-6)  # the reference QP's minimiser
             pre = qp.would_violate(x, un, terms, saturated=True)
             assert bool(bt.pre[b]) == (bool(pre) and bt.path[b] != 0), (b, bt.path[b])
             checked += 1
