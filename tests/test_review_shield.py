@@ -294,3 +294,43 @@ def test_batched_shield_keeps_every_safe_row_safe_under_extreme_actions(scenario
                 assert not np.any(inside0 & ~inside1), b
             shielded += int(vec._sb.path[b] != 0)
     assert shielded > 50
+
+
+@pytest.mark.parametrize("kind", ["linear", "cubic"])
+@pytest.mark.parametrize("scenario", ["surveillance_rect", "swarm10"])
+def test_single_shield_hard_rung_is_daqps_minimiser(kind, scenario):
+    """CBFQP.project on the hard rung (the one compiled fill, rectangle point rows and the
+    cubic class-K function included) returns DAQP's minimiser of the filled stacked rows
+    at random states, and satisfies them."""
+    from cbf_envs.scenario import load_scenario
+    from cbf_envs.sim import Simulation
+    from shields import CBFQP
+
+    sc = load_scenario(scenario)
+    sim = Simulation(sc, record=False)
+    dyn = sim.dynamics
+    qp = CBFQP(dyn, sc.dt, sc.cbf.alpha, kind, arena=sc.arena)
+    rng = np.random.default_rng(21)
+    hard = 0
+    for i in range(len(sim.task.objectives)):
+        terms = sim.task.safety_terms(i)
+        prob = qp.compile(sim.x, terms)
+        for _ in range(40):
+            x = sim.x.copy()
+            x[:, :2] += rng.normal(scale=0.3, size=(len(x), 2))
+            if x.shape[1] > 2:
+                x[:, 2] = rng.uniform(-np.pi, np.pi, len(x))
+            P = dyn.point(x)
+            un = dyn.saturate(x, rng.normal(scale=1.0, size=(len(x), 2)))
+            res = qp.project(x, un, terms, None, points=P, problem=prob)
+            if res.info()["rung"] != "hard" or res.fallback:
+                continue
+            prob.fill(x, P)
+            G, h = prob.Gx.copy(), prob.hx.copy()
+            u = res.u.reshape(-1)
+            assert (G @ u - h).max() <= 1e-7 * (1 + np.abs(h).max())
+            want, flag = _daqp(G, h, un.reshape(-1))
+            assert flag == 1
+            np.testing.assert_allclose(u, want, atol=1e-6)
+            hard += 1
+    assert hard > 20
