@@ -127,6 +127,15 @@ class RowSet:
         self._tables: dict[int, tuple] = {}
         self._scratch: dict[int, tuple] = {}
 
+    def __getstate__(self):
+        # the point rows' codes are addresses of compiled kernels in this process: a
+        # pickle carries the terms and rebuilds the set (and its codes) where it loads
+        return {"barriers": self.barriers, "metric": self.metric, "jit": self.jit}
+
+    def __setstate__(self, state: dict) -> None:
+        # (also an older pickle's whole __dict__: rebuilt from its terms, never its codes)
+        self.__init__(state["barriers"], state["metric"], state["jit"])
+
     def _quad_setup(self, parts: _Parts) -> None:
         q = self._q = np.array(parts.quad, dtype=float).reshape(-1, 12)
         self.qrow = np.array(parts.qrow, dtype=np.intp)

@@ -334,3 +334,37 @@ def test_single_shield_hard_rung_is_daqps_minimiser(kind, scenario):
             np.testing.assert_allclose(u, want, atol=1e-6)
             hard += 1
     assert hard > 20
+
+
+def test_a_pickled_env_with_point_rows_works_in_a_fresh_process(tmp_path):
+    """A RowSet's point rows hold their kernels' codes, addresses in the process that
+    built them: a pickled env of the rectangle map (its Task's world RowSet) loaded in a
+    new interpreter must evaluate the same rows and step (it crashed with a
+    segmentation fault: the old process's addresses were called)."""
+    import pickle
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from cbf_envs.env import LassoEnv
+
+    env = LassoEnv(scenario="surveillance_rect")
+    env.reset(seed=0)
+    sim = env.unwrapped.sim
+    want = sim.task._world_h.values(sim.dynamics.point(sim.x))
+    assert sim.task._world_h.kp > 0  # (the map has point rows)
+    (tmp_path / "env.pkl").write_bytes(pickle.dumps(env))
+    code = (
+        "import pickle, sys, numpy as np\n"
+        f"env = pickle.loads(open({str(tmp_path / 'env.pkl')!r}, 'rb').read())\n"
+        "sim = env.unwrapped.sim\n"
+        "v = sim.task._world_h.values(sim.dynamics.point(sim.x))\n"
+        "for _ in range(3): env.step(np.ones(env.action_space.shape, np.float32))\n"
+        "np.save(sys.argv[1], v)\n"
+    )
+    out = tmp_path / "v.npy"
+    root = str(Path(__file__).resolve().parents[1])
+    r = subprocess.run([sys.executable, "-W", "ignore", "-c", code, str(out)], cwd=root,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, (r.returncode, r.stderr[-2000:])
+    np.testing.assert_array_equal(np.load(out), want)
