@@ -368,3 +368,29 @@ def test_a_pickled_env_with_point_rows_works_in_a_fresh_process(tmp_path):
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, (r.returncode, r.stderr[-2000:])
     np.testing.assert_array_equal(np.load(out), want)
+
+
+def test_warm_start_survives_partial_resets_and_objective_changes():
+    """Partial resets (``reset_mask``: the kept active sets are of the last episode) and
+    objective switches: the warm-started batched shield moves every env as the cold one."""
+    B = 8
+    envs = [VectorShieldWrapper(LassoVectorEnv(B, "swarm10", max_episode_steps=40))
+            for _ in range(2)]
+    envs[1]._tables = envs[1]._tables._replace(warm=False)
+    for v in envs:
+        v.reset(seed=6)
+    rng = np.random.default_rng(6)
+    warm_used = 0
+    for t in range(90):
+        if t % 15 == 14:
+            mask = rng.uniform(size=B) < 0.5
+            for v in envs:
+                v.reset(options={"reset_mask": mask.copy()})
+        warm_used += int((envs[0]._sb.nact > 0).sum())
+        A = rng.uniform(-1, 1, envs[0].action_space.shape).astype(np.float32)
+        for v in envs:
+            v.step(A)
+        np.testing.assert_allclose(envs[0].unwrapped.points, envs[1].unwrapped.points,
+                                   atol=1e-9, rtol=0)
+        assert (envs[0]._sb.path == envs[1]._sb.path).all()
+    assert warm_used > 0
