@@ -15,7 +15,9 @@ costs forty calls. The kernels here do one such stage in one call of compiled co
   bundle), :func:`zcbf_rhs`, :func:`goal_reach`;
 * :func:`prefilter` / :func:`residual` -- :meth:`shields.problem.Problem.solve`'s first
   tries: ``u_ref`` itself, the projection onto the one violated row or onto the box,
-  each checked against the stacked rows;
+  each checked against the stacked rows, on compressed rows (the single shield's dense
+  matrix through :func:`dense_pattern`; the batched shield's sparsity pattern: the same
+  compiled functions);
 * :func:`table_crossed` (:func:`crossed`: the compact form alone) -- the pre-filter
   check of :meth:`shields.shield.CBFQP.would_violate`;
 * :func:`clip_saturate`, :func:`gauges`, :func:`unicycle_advance`, :func:`nid_points`
@@ -66,7 +68,8 @@ import os
 import warnings
 
 __all__ = ["ENABLED", "kernel", "rows_eval", "rows_fill", "rows_fill_metric",
-           "rows_values_metric", "shield_fill", "residual", "prefilter", "crossed",
+           "rows_values_metric", "shield_fill", "residual", "prefilter", "dense_pattern",
+           "crossed",
            "all_finite", "clip_saturate", "gauges", "unicycle_advance", "nid_points",
            "head_write", "head_gauge", "body_fill", "head_fill", "goal_reach", "zcbf_rhs",
            "FillTables", "fill_shield", "BodyRows", "fill_body", "table_fill",
@@ -135,7 +138,12 @@ from shields.fillkernels import (  # noqa: E402  (the shield's QP fill)
     shield_fill_table,
     zcbf_rhs,
 )
-from shields.qpkernels import all_finite, prefilter, residual  # noqa: E402  (QP first tries)
+from shields.qpkernels import (  # noqa: E402  (QP first tries, on compressed rows)
+    all_finite,
+    dense_pattern,
+    prefilter,
+    residual,
+)
 from shields.rowkernels import (  # noqa: E402  (barrier rows: the row table, any shape)
     _fill,  # noqa: F401
     crossed,

@@ -236,9 +236,10 @@ class Problem(ProblemSetup):
         ``zero_ref``: ``u_ref`` is all zeros (Algorithm 2's min-norm QP).
         """
         t0 = time.perf_counter()
-        Gx, hx, K = self.Gx, self.hx, self.K
+        hx, K = self.hx, self.K
         cand = np.empty(self.m)
-        path, res = jit.prefilter(Gx, hx, K, u_ref, lb, ub, _CLOSED_FORM_TOL, cand)
+        path, res = jit.prefilter(self.rp, self.ci, self.cv, hx, K, u_ref, lb, ub,
+                                  _CLOSED_FORM_TOL, cand, self.s0)
         if path == 0:
             return self._result(cand, t0, "skip", 0.0)
         if path == 1:  # the half-space (box) projection, feasible: the minimiser
@@ -250,11 +251,11 @@ class Problem(ProblemSetup):
         fault (see :class:`shields.qp.QPSolver`) brakes; only a proof of infeasibility
         moves down the ladder (goal rows first, with the safety rows kept hard).
         """
-        Gx, hx = self.Gx, self.hx
+        hx = self.hx
         u = solver.solve(self.P_qp, -2.0 * u_ref, self.G, self.h, lb, ub, check=False)
         if u is not None:  # QPSolver.solve's acceptance test, on the stacked rows
             # (solve returned a finite float vector of shape (m,): the kernel's types)
-            res = jit.residual(Gx, hx, u)
+            res = jit.residual(self.rp, self.ci, self.cv, hx, u)
             if res <= solver.accept_tol(self.h):
                 solver.last_residual = res
                 return self._result(u, t0, "solver", max(res, 0.0))

@@ -80,7 +80,9 @@ class ProblemSetup:
             self.kg = kt
 
     def _buffers(self) -> None:
-        """The stacked matrix (goal, limit, ZCBF, body rows, then ``+-I``) in one buffer."""
+        """The stacked matrix (goal, limit, ZCBF, body rows, then ``+-I``) in one buffer,
+        also read as compressed rows (``rp, ci, cv``: :func:`shields.jit.dense_pattern`).
+        """
         m, ks = self.m, self.ks
         self._zero_slack = np.zeros(ks + self.kb)
         self._zero_slack.flags.writeable = False  # shared by every hard-rung result
@@ -94,6 +96,11 @@ class ProblemSetup:
         self.Gx[K : K + m] = np.eye(m)
         self.Gx[K + m :] = -np.eye(m)
         self.P_qp = 2.0 * np.eye(m)
+        # Gx as compressed rows for the QP kernels (jit.prefilter / jit.residual): every
+        # entry (cv is Gx's own flat buffer, a view), and the rows' residual scratch
+        self.rp, self.ci = jit.dense_pattern(rows_all, m)
+        self.cv = self.buf[: rows_all * m]
+        self.s0 = np.empty(rows_all)
 
     def _limits_setup(self, A, b) -> None:
         """The input-limit rows (rows ``4:`` of :meth:`Dynamics.limit_rows`; the axis

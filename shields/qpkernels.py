@@ -1,8 +1,17 @@
-"""Compiled kernels of the QP's first tries (re-exported by :mod:`shields.jit`).
+"""Compiled kernels of the QP's first tries and its residual, on compressed rows (the
+one implementation, re-exported by :mod:`shields.jit` and :mod:`shields.batch_csr`).
+
+Rows ``G u <= h`` with ``G`` (R, m) as compressed rows ``rp`` (R + 1,), ``ci``, ``cv``
+(:func:`to_csr`). The single shield (:class:`shields.problem.Problem`) passes its dense
+matrix through the view :func:`dense_pattern` (every entry of a row, ``cv`` the matrix's
+own flat buffer: nothing is copied, and the arithmetic is that of a dense row); the
+batched shield (:mod:`shields.batch_kernel`) passes its fixed sparsity pattern (the
+zeros a dense row adds are exact, so the results are the same).
 
 :func:`prefilter` / :func:`residual` -- :meth:`shields.problem.Problem.solve`'s first
-tries: ``u_ref`` itself, the projection onto the one violated row or onto the box, each
-checked against the stacked rows; :func:`all_finite`.
+tries: ``u_ref`` itself, the projection onto the one violated row or onto the box,
+each checked against the stacked rows (``max_i (G u - h)_i``); :func:`cand_residual`
+(the residual over a list of rows), :func:`row_l1`, :func:`all_finite`.
 """
 
 from __future__ import annotations
@@ -13,18 +22,73 @@ import numpy as np
 
 from shields.jit import kernel
 
-__all__ = ["residual", "prefilter", "all_finite"]
+__all__ = ["residual", "prefilter", "all_finite", "cand_residual", "to_csr", "row_l1",
+           "dense_pattern"]
+
+
+def dense_pattern(R: int, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(rp, ci)`` of every entry of a C-ordered ``(R, m)`` matrix as compressed rows:
+    with ``cv = G.reshape(-1)`` (a view) the kernels here read ``G`` as it is.
+    """
+    rp = np.arange(R + 1, dtype=np.intp) * m
+    ci = np.tile(np.arange(m, dtype=np.intp), R)
+    return rp, ci
 
 
 @kernel
-def residual(Gx, hx, u):  # pragma: no cover - compiled
-    """``max_i (Gx u - hx)_i`` (NaN if a row is NaN)."""
-    R, m = Gx.shape
-    res = -np.inf
+def to_csr(G, rp, ci, cv):  # pragma: no cover - compiled
+    """The nonzeros of the dense ``G`` (R, m) as compressed rows ``rp`` (R + 1,), ``ci``,
+    ``cv`` (room for R * m). The rows here touch at most two robots (4 of 2N columns).
+    """
+    R, m = G.shape
+    k = 0
     for i in range(R):
-        s = -hx[i]
+        rp[i] = k
         for j in range(m):
-            s += Gx[i, j] * u[j]
+            v = G[i, j]
+            if v != 0.0:
+                ci[k] = j
+                cv[k] = v
+                k += 1
+    rp[R] = k
+
+
+@kernel(inline="always")
+def _row_dot(rp, ci, cv, i, u):  # pragma: no cover - compiled
+    """``G[i] . u`` on compressed rows."""
+    s = 0.0
+    for k in range(rp[i], rp[i + 1]):
+        s += cv[k] * u[ci[k]]
+    return s
+
+
+@kernel(inline="always")
+def _row_res(rp, ci, cv, h, i, u):  # pragma: no cover - compiled
+    """``G[i] . u - h[i]``, summed from ``-h[i]`` in column order (the dense order)."""
+    s = -h[i]
+    for k in range(rp[i], rp[i + 1]):
+        s += cv[k] * u[ci[k]]
+    return s
+
+
+@kernel
+def row_l1(rp, cv, l1):  # pragma: no cover - compiled
+    """The 1-norm of every compressed row (for ``dual_qp``'s row skipping)."""
+    for i in range(l1.shape[0]):
+        a = 0.0
+        for k in range(rp[i], rp[i + 1]):
+            a += abs(cv[k])
+        l1[i] = a
+
+
+@kernel
+def cand_residual(rp, ci, cv, h, u, cand, nc):  # pragma: no cover - compiled
+    """:func:`residual` over the rows ``cand[:nc]`` (ascending); with ``dual_qp``'s
+    last list, ``max(res, 0)`` is the full residual's (the other rows are negative).
+    """
+    res = -np.inf
+    for c in range(nc):
+        s = _row_res(rp, ci, cv, h, cand[c], u)
         if s != s:
             return s
         if s > res:
@@ -33,21 +97,37 @@ def residual(Gx, hx, u):  # pragma: no cover - compiled
 
 
 @kernel
-def prefilter(Gx, hx, K, u_ref, lb, ub, tol, out):  # pragma: no cover - compiled
-    """``(path, residual)``: 0 = ``u_ref`` meets every row; 1 = the closed-form point
-    (half-space or box projection) written to ``out`` meets them to ``tol``; 2 = neither
-    (call the solver). Rows are ``Gx u <= hx`` (bounds included as ``+-I`` rows; the
-    first ``K`` are general rows). A NaN row counts as violated.
+def residual(rp, ci, cv, h, u):  # pragma: no cover - compiled
+    """``max_i (G u - h)_i`` over the ``len(h)`` rows (NaN if a row is NaN)."""
+    res = -np.inf
+    for i in range(h.shape[0]):
+        s = _row_res(rp, ci, cv, h, i, u)
+        if s != s:
+            return s
+        if s > res:
+            res = s
+    return res
+
+
+@kernel
+def prefilter(rp, ci, cv, h, K, u_ref, lb, ub, tol, out, s0):  # pragma: no cover
+    """``(path, residual)`` of the first tries for ``min ||u - u_ref||^2`` s.t.
+    ``G u <= h`` (bounds included as ``+-I`` rows; the first ``K`` are general rows):
+    0 = ``u_ref`` meets every row; 1 = the closed-form point written to ``out`` -- the
+    projection onto the one violated row, or with only bound rows violated the box
+    clip ``min(max(u_ref, lb), ub)`` -- meets them to ``tol``; 2 = neither (call the
+    solver). A NaN row counts as violated. Also each row's residual at ``u_ref``
+    (``s0``, for ``dual_qp``).
     """
-    R, m = Gx.shape
+    R = h.shape[0]
+    m = u_ref.shape[0]
     imax = 0
     rmax = -np.inf
     nv = 0
     kv = 0
     for i in range(R):
-        s = -hx[i]
-        for j in range(m):
-            s += Gx[i, j] * u_ref[j]
+        s = _row_res(rp, ci, cv, h, i, u_ref)
+        s0[i] = s
         if not (s <= 0.0):
             nv += 1
             if i < K:
@@ -66,19 +146,21 @@ def prefilter(Gx, hx, K, u_ref, lb, ub, tol, out):  # pragma: no cover - compile
         return 0, 0.0
     if nv == 1:
         gg = 0.0
-        for j in range(m):
-            gg += Gx[imax, j] * Gx[imax, j]
+        for k in range(rp[imax], rp[imax + 1]):
+            gg += cv[k] * cv[k]
         if not (gg > 1e-300 and math.isfinite(rmax)):
             return 2, 0.0
         f = rmax / gg
         for j in range(m):
-            out[j] = u_ref[j] - f * Gx[imax, j]
+            out[j] = u_ref[j]
+        for k in range(rp[imax], rp[imax + 1]):
+            out[ci[k]] = u_ref[ci[k]] - f * cv[k]
     elif kv == 0:
         for j in range(m):
             out[j] = min(max(u_ref[j], lb[j]), ub[j])
     else:
         return 2, 0.0
-    res = residual(Gx, hx, out)
+    res = residual(rp, ci, cv, h, out)
     if res <= tol:
         return 1, max(res, 0.0)
     return 2, 0.0
@@ -91,4 +173,3 @@ def all_finite(a):  # pragma: no cover - compiled
         if not math.isfinite(a[j]):
             return False
     return True
-
