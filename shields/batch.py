@@ -100,7 +100,7 @@ class VectorShieldWrapper(gym.vector.VectorWrapper):
         if self._tables is not None:
             B, m = env.num_envs, 2 * x.shape[1]
             self._sb = new_batch(self._tables, B, m)
-            self._chunks = default_chunks(B)
+            self._chunks = default_chunks(B, rows=int(self._tables.rows.max()))
             self.mode = "batched"
         else:
             envs = getattr(base, "envs", None)

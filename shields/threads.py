@@ -13,10 +13,15 @@ import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
-__all__ = ["run_ranges", "default_chunks", "auto_threads", "MIN_BATCH"]
+__all__ = ["run_ranges", "default_chunks", "auto_threads", "MIN_BATCH", "MIN_WORK"]
 
 #: Batches below this size run in one range (a thread hand-off costs ~10-50 us).
 MIN_BATCH = 256
+#: With the rows per env given (the batched shield's QP, :func:`default_chunks`), a batch
+#: runs in one range below this much work, ``B x rows``: the batch of
+#: :data:`MIN_BATCH` surveillance envs (73 rows, ~2.5 us of shield per env), so a
+#: batch of 64 swarm20 envs (370 rows, ~19 us per env: 1.2 ms per call) may split.
+MIN_WORK = MIN_BATCH * 73
 
 _pools: dict[int, ThreadPoolExecutor] = {}
 
@@ -32,11 +37,12 @@ def auto_threads(load: float, cpus: int, cap: int = 8) -> int:
     return max(1, min(int(cpus), int(cap), free + 1))
 
 
-def default_chunks(B: int, default: int | None = None) -> int:
+def default_chunks(B: int, default: int | None = None, rows: int | None = None) -> int:
     """Ranges for a batch of ``B``: ``CBF_ENVS_THREADS`` (a whole number >= 1), else
     ``default``, else :func:`auto_threads` at the current load; capped by the CPU count;
-    1 below :data:`MIN_BATCH` envs or with the kernels off. The result of a step does
-    not depend on it.
+    1 below :data:`MIN_BATCH` envs (``rows`` given, the rows per env of the batched
+    shield's QP: below :data:`MIN_WORK` ``= B x rows``) or with the kernels off. The
+    result of a step does not depend on it.
     """
     from shields import jit
 
@@ -44,7 +50,8 @@ def default_chunks(B: int, default: int | None = None) -> int:
     if raw and not raw.isdigit():
         raise ValueError(f"CBF_ENVS_THREADS must be a whole number >= 1, got {raw!r}")
     cpus = os.cpu_count() or 1
-    if B < MIN_BATCH or not jit.ENABLED:
+    small = B < MIN_BATCH if rows is None else B < 2 or B * int(rows) < MIN_WORK
+    if small or not jit.ENABLED:
         return 1
     if raw:
         want = int(raw)

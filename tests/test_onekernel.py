@@ -160,3 +160,27 @@ def test_prefilter_nan_row_counts_as_violated():
                           -np.ones(2), np.ones(2), TOL, out, s0)
     assert path == 2
     assert np.isnan(J.residual(*J.dense_pattern(5, 2), G.reshape(-1), h, np.zeros(2)))
+
+
+# -- threads by work (shields.threads.default_chunks(rows=...)) --------------------------
+def test_thread_threshold_counts_rows_not_envs(monkeypatch):
+    from shields import threads
+
+    monkeypatch.setenv("CBF_ENVS_THREADS", "2")
+    two = min(2, threads.os.cpu_count() or 1)
+    assert threads.default_chunks(64) == 1  # without rows: the env-count rule, as before
+    assert threads.default_chunks(64, rows=370) == two  # 64 swarm20 envs: enough work
+    assert threads.default_chunks(64, rows=73) == 1  # 64 surveillance envs: not
+    assert threads.default_chunks(threads.MIN_BATCH, rows=73) == two
+    assert threads.default_chunks(1, rows=10**6) == 1
+
+
+def test_batched_swarm20_at_b64_may_split(monkeypatch):
+    from cbf_envs.vector import LassoVectorEnv
+    from shields import VectorShieldWrapper, threads
+
+    monkeypatch.setenv("CBF_ENVS_THREADS", "2")
+    vec = VectorShieldWrapper(LassoVectorEnv(64, "swarm20", max_episode_steps=5))
+    assert vec._chunks == min(2, threads.os.cpu_count() or 1)
+    one = VectorShieldWrapper(LassoVectorEnv(64, "surveillance", max_episode_steps=5))
+    assert one._chunks == 1
