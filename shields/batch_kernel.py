@@ -183,7 +183,7 @@ def shield_range(tb, sb, X, Pts, stage, A, skip, b0, b1):  # pragma: no cover - 
             _body_rows(x, P, tb.bI, tb.bJ, tb.b_beta, tb.b_ratio, tb.b_dist, tb.b_margin,
                        tb.alpha, Gb, hx, K, tb.bmap[i], cv)
         rp, ci = tb.rp[i], tb.ci[i]
-        path, res = csr_prefilter(rp, ci, cv, hx, K, un, lo, hi, _CLOSED_FORM_TOL, cand, s0)
+        path, res = csr_prefilter(rp, ci, cv, hx, K, un, _CLOSED_FORM_TOL, cand, s0)
         if path == 2:
             ok, res, sb.iters[b], sb.nact[b] = _qp(rp, ci, cv, hx, K, un, u, tb.warm, sb.act[b],
                                                    sb.nact[b], qs, tb.max_iter, tb.accept)

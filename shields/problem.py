@@ -238,8 +238,8 @@ class Problem(ProblemSetup):
         t0 = time.perf_counter()
         hx, K = self.hx, self.K
         cand = np.empty(self.m)
-        path, res = jit.prefilter(self.rp, self.ci, self.cv, hx, K, u_ref, lb, ub,
-                                  _CLOSED_FORM_TOL, cand, self.s0)
+        path, res = jit.prefilter(self.rp, self.ci, self.cv, hx, K, u_ref, _CLOSED_FORM_TOL,
+                                  cand, self.s0)  # (the box: hx's +-I rows, = lb, ub)
         if path == 0:
             return self._result(cand, t0, "skip", 0.0)
         if path == 1:  # the half-space (box) projection, feasible: the minimiser

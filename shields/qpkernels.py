@@ -3,10 +3,12 @@ one implementation, re-exported by :mod:`shields.jit` and :mod:`shields.batch_cs
 
 Rows ``G u <= h`` with ``G`` (R, m) as compressed rows ``rp`` (R + 1,), ``ci``, ``cv``
 (:func:`to_csr`). The single shield (:class:`shields.problem.Problem`) passes its dense
-matrix through the view :func:`dense_pattern` (every entry of a row, ``cv`` the matrix's
-own flat buffer: nothing is copied, and the arithmetic is that of a dense row); the
-batched shield (:mod:`shields.batch_kernel`) passes its fixed sparsity pattern (the
-zeros a dense row adds are exact, so the results are the same).
+matrix through :func:`dense_pattern` (``cv`` the matrix's own flat buffer, a view:
+nothing is copied; an empty ``ci`` marks dense rows, which the row helpers
+``_row_res`` / ``_row_sq`` / ``_row_step`` read with a plain loop, the arithmetic of a
+dense row); the batched shield (:mod:`shields.batch_kernel`) passes its fixed sparsity
+pattern (the zeros a dense row adds are exact, so the results are the same). The
+paths, tests and arithmetic of each kernel are written once.
 
 :func:`prefilter` / :func:`residual` -- :meth:`shields.problem.Problem.solve`'s first
 tries: ``u_ref`` itself, the projection onto the one violated row or onto the box,
@@ -27,12 +29,14 @@ __all__ = ["residual", "prefilter", "all_finite", "cand_residual", "to_csr", "ro
 
 
 def dense_pattern(R: int, m: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(rp, ci)`` of every entry of a C-ordered ``(R, m)`` matrix as compressed rows:
-    with ``cv = G.reshape(-1)`` (a view) the kernels here read ``G`` as it is.
+    """``(rp, ci)`` that make the kernels here read ``cv = G.reshape(-1)`` (a view of a
+    C-ordered ``(R, m)`` matrix, ``m = len(u)``) as the dense rows of ``G``: empty
+    ``ci`` (row ``i`` is ``cv[i m : (i + 1) m]``, every entry in column order, as a
+    compressed row holding all of them would be read; a dense loop is about twice as
+    fast on these short rows as an indexed one). ``rp = [0, m, 2m, ...]`` for callers
+    that read the pattern.
     """
-    rp = np.arange(R + 1, dtype=np.intp) * m
-    ci = np.tile(np.arange(m, dtype=np.intp), R)
-    return rp, ci
+    return np.arange(R + 1, dtype=np.intp) * m, np.zeros(0, dtype=np.intp)
 
 
 @kernel
@@ -64,11 +68,54 @@ def _row_dot(rp, ci, cv, i, u):  # pragma: no cover - compiled
 
 @kernel(inline="always")
 def _row_res(rp, ci, cv, h, i, u):  # pragma: no cover - compiled
-    """``G[i] . u - h[i]``, summed from ``-h[i]`` in column order (the dense order)."""
+    """``G[i] . u - h[i]``, summed from ``-h[i]`` in column order (the dense order);
+    empty ``ci``: dense rows (:func:`dense_pattern`).
+    """
     s = -h[i]
-    for k in range(rp[i], rp[i + 1]):
-        s += cv[k] * u[ci[k]]
+    if ci.shape[0] == 0:
+        m = u.shape[0]
+        for j in range(m):
+            s += cv[i * m + j] * u[j]
+    else:
+        for k in range(rp[i], rp[i + 1]):
+            s += cv[k] * u[ci[k]]
     return s
+
+
+@kernel(inline="always")
+def _row_sq(rp, ci, cv, i, m):  # pragma: no cover - compiled
+    """``|G[i]|^2`` (``m`` columns; empty ``ci``: dense rows)."""
+    k0, k1 = (i * m, i * m + m) if ci.shape[0] == 0 else (rp[i], rp[i + 1])
+    gg = 0.0
+    for k in range(k0, k1):
+        gg += cv[k] * cv[k]
+    return gg
+
+
+@kernel(inline="always")
+def _row_step(rp, ci, cv, i, f, u, out):  # pragma: no cover - compiled
+    """``out = u - f G[i]`` (empty ``ci``: dense rows)."""
+    m = u.shape[0]
+    if ci.shape[0] == 0:
+        for j in range(m):
+            out[j] = u[j] - f * cv[i * m + j]
+        return
+    for j in range(m):
+        out[j] = u[j]
+    for k in range(rp[i], rp[i + 1]):
+        out[ci[k]] = u[ci[k]] - f * cv[k]
+
+
+@kernel  # (not inlined: inside prefilter this block slowed its row loop 4x, measured)
+def _one_row(rp, ci, cv, i, r, u, out):  # pragma: no cover - compiled
+    """The projection ``out = u - r G[i] / |G[i]|^2`` onto row ``i`` (residual ``r``
+    at ``u``); False where it does not exist (a zero or non-finite row).
+    """
+    gg = _row_sq(rp, ci, cv, i, u.shape[0])
+    if not (gg > 1e-300 and math.isfinite(r)):
+        return False
+    _row_step(rp, ci, cv, i, r / gg, u, out)
+    return True
 
 
 @kernel
@@ -110,9 +157,10 @@ def residual(rp, ci, cv, h, u):  # pragma: no cover - compiled
 
 
 @kernel
-def prefilter(rp, ci, cv, h, K, u_ref, lb, ub, tol, out, s0):  # pragma: no cover
+def prefilter(rp, ci, cv, h, K, u_ref, tol, out, s0):  # pragma: no cover - compiled
     """``(path, residual)`` of the first tries for ``min ||u - u_ref||^2`` s.t.
-    ``G u <= h`` (bounds included as ``+-I`` rows; the first ``K`` are general rows):
+    ``G u <= h``, whose first ``K`` rows are general rows and the last ``2m`` the bounds
+    ``u <= ub``, ``-u <= -lb`` (``+I``, ``-I``: ``ub = h[K:K+m]``, ``lb = -h[K+m:]``):
     0 = ``u_ref`` meets every row; 1 = the closed-form point written to ``out`` -- the
     projection onto the one violated row, or with only bound rows violated the box
     clip ``min(max(u_ref, lb), ub)`` -- meets them to ``tol``; 2 = neither (call the
@@ -145,19 +193,11 @@ def prefilter(rp, ci, cv, h, K, u_ref, lb, ub, tol, out, s0):  # pragma: no cove
             out[j] = u_ref[j]
         return 0, 0.0
     if nv == 1:
-        gg = 0.0
-        for k in range(rp[imax], rp[imax + 1]):
-            gg += cv[k] * cv[k]
-        if not (gg > 1e-300 and math.isfinite(rmax)):
+        if not _one_row(rp, ci, cv, imax, rmax, u_ref, out):
             return 2, 0.0
-        f = rmax / gg
-        for j in range(m):
-            out[j] = u_ref[j]
-        for k in range(rp[imax], rp[imax + 1]):
-            out[ci[k]] = u_ref[ci[k]] - f * cv[k]
     elif kv == 0:
         for j in range(m):
-            out[j] = min(max(u_ref[j], lb[j]), ub[j])
+            out[j] = min(max(u_ref[j], -h[K + m + j]), h[K + j])
     else:
         return 2, 0.0
     res = residual(rp, ci, cv, h, out)

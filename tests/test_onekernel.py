@@ -68,7 +68,7 @@ def test_problem_solve_calls_the_compressed_kernel_on_a_view_of_its_matrix(monke
         assert h is prob.hx
         assert np.shares_memory(cv, prob.Gx) and cv.size == prob.Gx.size  # a view, no copy
         R, m = prob.Gx.shape
-        assert rp[-1] == R * m and np.array_equal(ci[:m], np.arange(m))
+        assert rp[-1] == R * m and ci.size == 0  # (empty ci: every entry, dense rows)
 
 
 # -- the kernels against the definitions --------------------------------------------------
@@ -120,7 +120,7 @@ def test_prefilter_is_the_closed_form_minimiser(shape):
     outs = []
     for rows in _both_forms(G):
         out, s0 = np.empty(m), np.empty(len(h))
-        path, res = J.prefilter(*rows, h, K, u, lb, ub, TOL, out, s0)
+        path, res = J.prefilter(*rows, h, K, u, TOL, out, s0)
         np.testing.assert_allclose(s0, s, rtol=1e-12, atol=1e-12)
         outs.append((path, res, out.copy()))
     (path, res, out), (path2, res2, out2) = outs
@@ -156,8 +156,8 @@ def test_prefilter_nan_row_counts_as_violated():
     G = np.vstack([np.array([[1.0, 0.0]]), np.eye(2), -np.eye(2)])
     h = np.array([np.nan, 1, 1, 1, 1])
     out, s0 = np.empty(2), np.empty(5)
-    path, _ = J.prefilter(*J.dense_pattern(5, 2), G.reshape(-1), h, 1, np.zeros(2),
-                          -np.ones(2), np.ones(2), TOL, out, s0)
+    path, _ = J.prefilter(*J.dense_pattern(5, 2), G.reshape(-1), h, 1, np.zeros(2), TOL,
+                          out, s0)
     assert path == 2
     assert np.isnan(J.residual(*J.dense_pattern(5, 2), G.reshape(-1), h, np.zeros(2)))
 

@@ -241,8 +241,7 @@ def test_pre_filter_cost_skips_only_rows_that_cannot_cross(scenario):
                 u = rng.normal(size=(m // 2, 2)) * scale
                 s0 = np.empty(R)
                 csr_prefilter(tb.rp[i], tb.ci[i], bt.cv[b], bt.hx[b, :R], int(tb.K[i]),
-                              u.ravel(), np.full(m, -1e9), np.full(m, 1e9), 1e-12,
-                              np.empty(m), s0)
+                              u.ravel(), 1e-12, np.empty(m), s0)
                 want = jit.crossed(C, bz, sidx, kc, ns, P[b], u, tb.dt, h0[:nq], tb.arena,
                                    Pz, hq[:nq], g[: nq * ns])
                 got = _crossed(C, bz, sidx, kc, ns, P[b], u, tb.dt, h0[:nq], tb.arena, Pz,
