@@ -15,8 +15,12 @@ those of a full scan, bit for bit.
 :func:`dual_qp` can also start from a guessed active set (``q0`` rows in ``act``, e.g.
 the previous step's): it rebuilds their QR, solves the equality-constrained problem on
 them and keeps the start only if every multiplier is positive (a dual-feasible start,
-from which the method is exact as from the empty set); otherwise it starts from
-``u = r``. The result is the same unique minimiser either way (to rounding).
+from which the method is exact as from the empty set). Otherwise it starts from the
+one-entry rows (the speed box, axis limits) that ``r`` violates, one per column
+(:func:`_axis_rows`: always dual feasible, and the answer for those coordinates unless
+a general row moves them: on swarm20 with random actions half of the final active
+rows, 6.5 iterations down to 3.7), and without any from ``u = r``. The result is the
+same unique minimiser either way (to rounding).
 
 All kernels are :func:`shields.jit.kernel`; :func:`solve_dense` runs :func:`dual_qp`
 on a dense ``G`` (the tests compare it with DAQP). The compressed-row helpers
@@ -232,6 +236,25 @@ def _add_row(rp, ci, cv, h, u, p, act, lam, Qt, Rm, z, w, gp, rw, q, it,
             return 2, q, it
 
 
+@kernel(inline="always")
+def _axis_rows(rp, ci, s0, act, z, m):  # pragma: no cover - compiled
+    """The rows of one entry (a bound, an axis limit) that ``r`` violates
+    (``s0 > 0``), the first per column, into ``act``; their count.
+
+    On distinct columns their equality-constrained minimiser is ``r`` moved onto each
+    row, with multipliers ``s0 / c^2 > 0``: always a dual-feasible start. ``z``: scratch.
+    """
+    for j in range(m):
+        z[j] = 0.0
+    q = 0
+    for i in range(s0.shape[0]):
+        if rp[i + 1] - rp[i] == 1 and s0[i] > 0.0 and z[ci[rp[i]]] == 0.0:
+            z[ci[rp[i]]] = 1.0
+            act[q] = i
+            q += 1
+    return q
+
+
 @kernel
 def dual_qp(rp, ci, cv, h, r, u, act, lam, Qt, Rm, z, w, gp, rw, s0, l1, cand, q0,
             max_iter):  # pragma: no cover - compiled
@@ -254,6 +277,9 @@ def dual_qp(rp, ci, cv, h, r, u, act, lam, Qt, Rm, z, w, gp, rw, s0, l1, cand, q
     """
     m = u.shape[0]
     q = _warm_start(rp, ci, cv, h, r, u, act, q0, lam, Qt, Rm, z, w, m)
+    if q == 0:  # else: the axis rows violated at r (always a dual-feasible start)
+        q = _warm_start(rp, ci, cv, h, r, u, act, _axis_rows(rp, ci, s0, act, z, m), lam,
+                        Qt, Rm, z, w, m)
     if q == 0:
         for j in range(m):
             u[j] = r[j]

@@ -132,6 +132,9 @@ def test_prefilter_is_the_closed_form_minimiser(shape):
         return
     if len(viol) == 1:
         g = G[viol[0]]
+        if not g @ g > 1e-300:  # a zero row violated: no projection
+            assert path == 2
+            return
         cand = u - s[viol[0]] / (g @ g) * g
     elif viol.min() >= K:  # only bound rows: the box clip
         cand = np.clip(u, lb, ub)

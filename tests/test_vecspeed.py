@@ -111,8 +111,12 @@ def test_warm_and_cold_batched_shields_agree_over_episodes():
         v.reset(seed=4)
     rng = np.random.default_rng(4)
     iters = [0, 0]
+    # actions that change little from step to step, as a policy's (with i.i.d. random
+    # actions the previous active set is no better a start than the box rows that the
+    # nominal velocity violates, which every cold solve now starts from: 687 vs 683)
+    A = rng.uniform(-1, 1, envs[0].action_space.shape).astype(np.float32)
     for _ in range(T):
-        A = rng.uniform(-1, 1, envs[0].action_space.shape).astype(np.float32)
+        A = np.clip(A + rng.normal(0, 0.1, A.shape), -1, 1).astype(np.float32)
         outs = [v.step(A) for v in envs]
         np.testing.assert_allclose(envs[0].unwrapped.points, envs[1].unwrapped.points,
                                    atol=1e-9, rtol=0)

@@ -1,0 +1,68 @@
+"""The batched shield's dual QP starts from the one-entry rows (speed box, axis limits)
+that the reference violates (``shields.batch_qp._axis_rows``): a dual-feasible start,
+so the same minimiser as DAQP, in fewer iterations.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+hypothesis = pytest.importorskip("hypothesis")
+daqp = pytest.importorskip("daqp")
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from shields.batch_qp import solve_dense  # noqa: E402
+
+
+def _daqp(G, h, r):
+    from ctypes import c_int
+
+    m = G.shape[1]
+    x, _, flag, _ = daqp.solve(2.0 * np.eye(m), -2.0 * r, np.ascontiguousarray(G), h,
+                               -1e30 * np.ones(len(h)), np.zeros(len(h), dtype=c_int))
+    return x, flag
+
+
+def test_a_box_violation_alone_is_solved_by_the_start():
+    m = 6
+    G = np.vstack([np.array([[1.0, 1.0, 0, 0, 0, 0]]), np.eye(m), -np.eye(m)])
+    h = np.concatenate([[10.0], np.full(m, 0.2), np.full(m, 0.2)])
+    r = np.array([0.5, -0.9, 0.1, 0.3, -0.1, 0.0])  # three coordinates past the box
+    u, status, it, act = solve_dense(G, h, r, full=True)
+    assert status == 0
+    np.testing.assert_allclose(u, np.clip(r, -0.2, 0.2), rtol=0, atol=1e-15)
+    assert sorted(act.tolist()) == [1 + 0, 1 + 3, 1 + m + 1]  # the violated box rows
+    assert it == 1  # (from u = r: one iteration per violated row, 3)
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**31 - 1), m=st.integers(1, 10), rscale=st.sampled_from(
+    [0.1, 1.0, 10.0]))
+def test_dual_qp_with_the_axis_start_is_daqps_minimiser(seed, m, rscale):
+    """General rows on <= 4 columns, axis rows of any scale (several on one column),
+    the box as +-I rows, a reference anywhere: DAQP's minimiser."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for _ in range(int(rng.integers(0, 3 * m + 1))):
+        g = np.zeros(m)
+        cols = rng.choice(m, size=min(m, int(rng.integers(1, 5))), replace=False)
+        g[cols] = rng.normal(size=len(cols))
+        rows.append(g)
+    for _ in range(int(rng.integers(0, m + 1))):  # axis limits
+        g = np.zeros(m)
+        g[rng.integers(m)] = rng.choice([-1, 1]) * rng.uniform(0.1, 10)
+        rows.append(g)
+    G = np.array(rows).reshape(-1, m)
+    x0 = rng.uniform(-0.5, 0.5, m)  # a feasible point
+    h = G @ x0 + rng.uniform(0, 1, len(G))
+    ub, lb = x0 + rng.uniform(0.01, 1, m), x0 - rng.uniform(0.01, 1, m)
+    G = np.vstack([G, np.eye(m), -np.eye(m)])
+    h = np.concatenate([h, ub, -lb])
+    r = rng.normal(size=m) * rscale
+    want, flag = _daqp(G, h, r)
+    assert flag == 1
+    u, status = solve_dense(G, h, r)
+    assert status == 0
+    np.testing.assert_allclose(u, want, atol=1e-8 * (1 + np.abs(want).max()))
