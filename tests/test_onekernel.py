@@ -166,6 +166,10 @@ def test_prefilter_nan_row_counts_as_violated():
 
 
 # -- threads by work (shields.threads.default_chunks(rows=...)) --------------------------
+compiled = pytest.mark.skipif(not J.ENABLED, reason="threads only with compiled kernels")
+
+
+@compiled
 def test_thread_threshold_counts_rows_not_envs(monkeypatch):
     from shields import threads
 
@@ -178,6 +182,7 @@ def test_thread_threshold_counts_rows_not_envs(monkeypatch):
     assert threads.default_chunks(1, rows=10**6) == 1
 
 
+@compiled
 def test_batched_swarm20_at_b64_may_split(monkeypatch):
     from cbf_envs.vector import LassoVectorEnv
     from shields import VectorShieldWrapper, threads
