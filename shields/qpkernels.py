@@ -1,8 +1,19 @@
-"""Compiled kernels of the QP's first tries (re-exported by :mod:`shields.jit`).
+"""Compiled kernels of the QP's first tries and its residual, on compressed rows (the
+one implementation, re-exported by :mod:`shields.jit` and :mod:`shields.batch_csr`).
+
+Rows ``G u <= h`` with ``G`` (R, m) as compressed rows ``rp`` (R + 1,), ``ci``, ``cv``
+(:func:`to_csr`). The single shield (:class:`shields.problem.Problem`) passes its dense
+matrix through :func:`dense_pattern` (``cv`` the matrix's own flat buffer, a view:
+nothing is copied; an empty ``ci`` marks dense rows, which the row helpers
+``_row_res`` / ``_row_sq`` / ``_row_step`` read with a plain loop, the arithmetic of a
+dense row); the batched shield (:mod:`shields.batch_kernel`) passes its fixed sparsity
+pattern (the zeros a dense row adds are exact, so the results are the same). The
+paths, tests and arithmetic of each kernel are written once.
 
 :func:`prefilter` / :func:`residual` -- :meth:`shields.problem.Problem.solve`'s first
-tries: ``u_ref`` itself, the projection onto the one violated row or onto the box, each
-checked against the stacked rows; :func:`all_finite`.
+tries: ``u_ref`` itself, the projection onto the one violated row or onto the box,
+each checked against the stacked rows (``max_i (G u - h)_i``); :func:`cand_residual`
+(the residual over a list of rows), :func:`row_l1`, :func:`all_finite`.
 """
 
 from __future__ import annotations
@@ -13,18 +24,118 @@ import numpy as np
 
 from shields.jit import kernel
 
-__all__ = ["residual", "prefilter", "all_finite"]
+__all__ = ["residual", "prefilter", "all_finite", "cand_residual", "to_csr", "row_l1",
+           "dense_pattern"]
+
+
+def dense_pattern(R: int, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(rp, ci)`` that make the kernels here read ``cv = G.reshape(-1)`` (a view of a
+    C-ordered ``(R, m)`` matrix, ``m = len(u)``) as the dense rows of ``G``: empty
+    ``ci`` (row ``i`` is ``cv[i m : (i + 1) m]``, every entry in column order, as a
+    compressed row holding all of them would be read; a dense loop is about twice as
+    fast on these short rows as an indexed one). ``rp = [0, m, 2m, ...]`` for callers
+    that read the pattern.
+    """
+    return np.arange(R + 1, dtype=np.intp) * m, np.zeros(0, dtype=np.intp)
 
 
 @kernel
-def residual(Gx, hx, u):  # pragma: no cover - compiled
-    """``max_i (Gx u - hx)_i`` (NaN if a row is NaN)."""
-    R, m = Gx.shape
-    res = -np.inf
+def to_csr(G, rp, ci, cv):  # pragma: no cover - compiled
+    """The nonzeros of the dense ``G`` (R, m) as compressed rows ``rp`` (R + 1,), ``ci``,
+    ``cv`` (room for R * m). The rows here touch at most two robots (4 of 2N columns).
+    """
+    R, m = G.shape
+    k = 0
     for i in range(R):
-        s = -hx[i]
+        rp[i] = k
         for j in range(m):
-            s += Gx[i, j] * u[j]
+            v = G[i, j]
+            if v != 0.0:
+                ci[k] = j
+                cv[k] = v
+                k += 1
+    rp[R] = k
+
+
+@kernel(inline="always")
+def _row_dot(rp, ci, cv, i, u):  # pragma: no cover - compiled
+    """``G[i] . u`` on compressed rows."""
+    s = 0.0
+    for k in range(rp[i], rp[i + 1]):
+        s += cv[k] * u[ci[k]]
+    return s
+
+
+@kernel(inline="always")
+def _row_res(rp, ci, cv, h, i, u):  # pragma: no cover - compiled
+    """``G[i] . u - h[i]``, summed from ``-h[i]`` in column order (the dense order);
+    empty ``ci``: dense rows (:func:`dense_pattern`).
+    """
+    s = -h[i]
+    if ci.shape[0] == 0:
+        m = u.shape[0]
+        for j in range(m):
+            s += cv[i * m + j] * u[j]
+    else:
+        for k in range(rp[i], rp[i + 1]):
+            s += cv[k] * u[ci[k]]
+    return s
+
+
+@kernel(inline="always")
+def _row_sq(rp, ci, cv, i, m):  # pragma: no cover - compiled
+    """``|G[i]|^2`` (``m`` columns; empty ``ci``: dense rows)."""
+    k0, k1 = (i * m, i * m + m) if ci.shape[0] == 0 else (rp[i], rp[i + 1])
+    gg = 0.0
+    for k in range(k0, k1):
+        gg += cv[k] * cv[k]
+    return gg
+
+
+@kernel(inline="always")
+def _row_step(rp, ci, cv, i, f, u, out):  # pragma: no cover - compiled
+    """``out = u - f G[i]`` (empty ``ci``: dense rows)."""
+    m = u.shape[0]
+    if ci.shape[0] == 0:
+        for j in range(m):
+            out[j] = u[j] - f * cv[i * m + j]
+        return
+    for j in range(m):
+        out[j] = u[j]
+    for k in range(rp[i], rp[i + 1]):
+        out[ci[k]] = u[ci[k]] - f * cv[k]
+
+
+@kernel  # (not inlined: inside prefilter this block slowed its row loop 4x, measured)
+def _one_row(rp, ci, cv, i, r, u, out):  # pragma: no cover - compiled
+    """The projection ``out = u - r G[i] / |G[i]|^2`` onto row ``i`` (residual ``r``
+    at ``u``); False where it does not exist (a zero or non-finite row).
+    """
+    gg = _row_sq(rp, ci, cv, i, u.shape[0])
+    if not (gg > 1e-300 and math.isfinite(r)):
+        return False
+    _row_step(rp, ci, cv, i, r / gg, u, out)
+    return True
+
+
+@kernel
+def row_l1(rp, cv, l1):  # pragma: no cover - compiled
+    """The 1-norm of every compressed row (for ``dual_qp``'s row skipping)."""
+    for i in range(l1.shape[0]):
+        a = 0.0
+        for k in range(rp[i], rp[i + 1]):
+            a += abs(cv[k])
+        l1[i] = a
+
+
+@kernel
+def cand_residual(rp, ci, cv, h, u, cand, nc):  # pragma: no cover - compiled
+    """:func:`residual` over the rows ``cand[:nc]`` (ascending); with ``dual_qp``'s
+    last list, ``max(res, 0)`` is the full residual's (the other rows are negative).
+    """
+    res = -np.inf
+    for c in range(nc):
+        s = _row_res(rp, ci, cv, h, cand[c], u)
         if s != s:
             return s
         if s > res:
@@ -33,21 +144,38 @@ def residual(Gx, hx, u):  # pragma: no cover - compiled
 
 
 @kernel
-def prefilter(Gx, hx, K, u_ref, lb, ub, tol, out):  # pragma: no cover - compiled
-    """``(path, residual)``: 0 = ``u_ref`` meets every row; 1 = the closed-form point
-    (half-space or box projection) written to ``out`` meets them to ``tol``; 2 = neither
-    (call the solver). Rows are ``Gx u <= hx`` (bounds included as ``+-I`` rows; the
-    first ``K`` are general rows). A NaN row counts as violated.
+def residual(rp, ci, cv, h, u):  # pragma: no cover - compiled
+    """``max_i (G u - h)_i`` over the ``len(h)`` rows (NaN if a row is NaN)."""
+    res = -np.inf
+    for i in range(h.shape[0]):
+        s = _row_res(rp, ci, cv, h, i, u)
+        if s != s:
+            return s
+        if s > res:
+            res = s
+    return res
+
+
+@kernel
+def prefilter(rp, ci, cv, h, K, u_ref, tol, out, s0):  # pragma: no cover - compiled
+    """``(path, residual)`` of the first tries for ``min ||u - u_ref||^2`` s.t.
+    ``G u <= h``, whose first ``K`` rows are general rows and the last ``2m`` the bounds
+    ``u <= ub``, ``-u <= -lb`` (``+I``, ``-I``: ``ub = h[K:K+m]``, ``lb = -h[K+m:]``):
+    0 = ``u_ref`` meets every row; 1 = the closed-form point written to ``out`` -- the
+    projection onto the one violated row, or with only bound rows violated the box
+    clip ``min(max(u_ref, lb), ub)`` -- meets them to ``tol``; 2 = neither (call the
+    solver). A NaN row counts as violated. Also each row's residual at ``u_ref``
+    (``s0``, for ``dual_qp``).
     """
-    R, m = Gx.shape
+    R = h.shape[0]
+    m = u_ref.shape[0]
     imax = 0
     rmax = -np.inf
     nv = 0
     kv = 0
     for i in range(R):
-        s = -hx[i]
-        for j in range(m):
-            s += Gx[i, j] * u_ref[j]
+        s = _row_res(rp, ci, cv, h, i, u_ref)
+        s0[i] = s
         if not (s <= 0.0):
             nv += 1
             if i < K:
@@ -65,20 +193,14 @@ def prefilter(Gx, hx, K, u_ref, lb, ub, tol, out):  # pragma: no cover - compile
             out[j] = u_ref[j]
         return 0, 0.0
     if nv == 1:
-        gg = 0.0
-        for j in range(m):
-            gg += Gx[imax, j] * Gx[imax, j]
-        if not (gg > 1e-300 and math.isfinite(rmax)):
+        if not _one_row(rp, ci, cv, imax, rmax, u_ref, out):
             return 2, 0.0
-        f = rmax / gg
-        for j in range(m):
-            out[j] = u_ref[j] - f * Gx[imax, j]
     elif kv == 0:
         for j in range(m):
-            out[j] = min(max(u_ref[j], lb[j]), ub[j])
+            out[j] = min(max(u_ref[j], -h[K + m + j]), h[K + j])
     else:
         return 2, 0.0
-    res = residual(Gx, hx, out)
+    res = residual(rp, ci, cv, h, out)
     if res <= tol:
         return 1, max(res, 0.0)
     return 2, 0.0
@@ -91,4 +213,3 @@ def all_finite(a):  # pragma: no cover - compiled
         if not math.isfinite(a[j]):
             return False
     return True
-

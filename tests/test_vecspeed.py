@@ -111,8 +111,12 @@ def test_warm_and_cold_batched_shields_agree_over_episodes():
         v.reset(seed=4)
     rng = np.random.default_rng(4)
     iters = [0, 0]
+    # actions that change little from step to step, as a policy's (with i.i.d. random
+    # actions the previous active set is no better a start than the box rows that the
+    # nominal velocity violates, which every cold solve now starts from: 687 vs 683)
+    A = rng.uniform(-1, 1, envs[0].action_space.shape).astype(np.float32)
     for _ in range(T):
-        A = rng.uniform(-1, 1, envs[0].action_space.shape).astype(np.float32)
+        A = np.clip(A + rng.normal(0, 0.1, A.shape), -1, 1).astype(np.float32)
         outs = [v.step(A) for v in envs]
         np.testing.assert_allclose(envs[0].unwrapped.points, envs[1].unwrapped.points,
                                    atol=1e-9, rtol=0)
@@ -241,8 +245,7 @@ def test_pre_filter_cost_skips_only_rows_that_cannot_cross(scenario):
                 u = rng.normal(size=(m // 2, 2)) * scale
                 s0 = np.empty(R)
                 csr_prefilter(tb.rp[i], tb.ci[i], bt.cv[b], bt.hx[b, :R], int(tb.K[i]),
-                              u.ravel(), np.full(m, -1e9), np.full(m, 1e9), 1e-12,
-                              np.empty(m), s0)
+                              u.ravel(), 1e-12, np.empty(m), s0)
                 want = jit.crossed(C, bz, sidx, kc, ns, P[b], u, tb.dt, h0[:nq], tb.arena,
                                    Pz, hq[:nq], g[: nq * ns])
                 got = _crossed(C, bz, sidx, kc, ns, P[b], u, tb.dt, h0[:nq], tb.arena, Pz,
