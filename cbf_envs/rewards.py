@@ -42,6 +42,8 @@ from typing import Any
 
 import numpy as np
 
+from cbf_envs import task_kernels
+
 __all__ = [
     "LassoReward",
     "ProgressReward",
@@ -110,6 +112,9 @@ class LassoReward:
       ``D = Task.lasso_bound`` its bound (``diag`` times the largest weight sum of an
       objective). ``gamma_s = discount`` (default 1).
 
+    The step's arithmetic is :func:`cbf_envs.task_kernels.lasso_reward` (the batched env's
+    kernel, called for a batch of one).
+
     The shaping term ``gamma_s Phi(s') - Phi(s)`` is exactly potential-based (Ng et al.
     1999) on the product of the state and the objective index (the env's Markov state),
     for the discount ``gamma_s`` (set it to the learner's gamma for exact invariance under
@@ -164,7 +169,8 @@ class LassoReward:
         task = env.sim.task
         task.next_weight = self.next_weight
         P = env.sim.points() if P is None else P
-        return self.shaping * (task.lasso_bound + task.lasso_potential(P, index))
+        return task_kernels.lasso_phi(self.shaping, task.lasso_bound,
+                                      task.lasso_potential(P, index))
 
     def agent_potentials(self, env, P: np.ndarray | None = None) -> np.ndarray:
         """Per robot ``j``: ``shaping * (D_j + phi_i^j(x))``, ``phi_i^j`` its part of the lasso
@@ -197,15 +203,11 @@ class LassoReward:
     def __call__(self, env, events, P: np.ndarray) -> float:
         task = env.sim.task  # (inlined potential and completion: this runs every step)
         task.next_weight = self.next_weight  # (a no-op unless it changed)
-        D = task.lasso_bound
-        phi1 = self.shaping * (D + task.lasso_potential(P))
-        r = self.discount * phi1 - self._phi - self.time_penalty
-        if events.switched:
-            r += self.bonus + self.shaping * D
-        if events.cost:
-            r -= self.cost_weight * float(events.cost)
-        self._phi = phi1
-        return float(r)
+        r, self._phi = task_kernels.lasso_reward(
+            self.bonus, self.shaping, self.discount, self.cost_weight, self.time_penalty,
+            task.lasso_bound, task.lasso_potential(P), self._phi, bool(events.switched),
+            float(events.cost))
+        return r
 
     def per_agent(self, env, events, P: np.ndarray) -> np.ndarray:
         """Robot ``j``: the shared terms in full (completion, time penalty, cost) plus the

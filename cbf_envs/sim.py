@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cbf_envs import kernels
+from cbf_envs import kernels, task_kernels
 from cbf_envs.scenario import Scenario
 from cbf_envs.task import StepEvents, Task
 from shields.shield import CBFQP, ShieldResult
@@ -59,6 +59,9 @@ class Simulation:
         a = scenario.arena
         self._lo, self._hi = np.array([a[0], a[2]]), np.array([a[1], a[3]])
         self._arena = np.array(a, dtype=float)  # (xmin, xmax, ymin, ymax)
+        dyn = self.dynamics  # the wall kernel's models (as the batched env's), else numpy
+        self._wall = (bool(dyn.has_heading), float(getattr(dyn, "projection_distance", 0.0))) \
+            if dyn.batched else None
         self.reset()
 
     @property
@@ -120,8 +123,12 @@ class Simulation:
         else:
             x, P = self.dynamics.advance(self._x, u, self.scenario.dt)
         if self.plant is None and self._outside(P):
-            P = np.clip(P, self._lo, self._hi)
-            x = self.dynamics.state_from_point(P, self.dynamics.heading(x))
+            if self._wall is not None:  # (the batched env's wall, for a batch of one)
+                x, P = np.array(x, dtype=float), np.array(P, dtype=float)
+                task_kernels.wall_stop(*self._wall, self._arena, x, P)
+            else:
+                P = np.clip(P, self._lo, self._hi)
+                x = self.dynamics.state_from_point(P, self.dynamics.heading(x))
         # Handed out by x / points(); Task.world and CBFQP.would_violate cache on them.
         x.flags.writeable = P.flags.writeable = False
         self._x, self._P = x, P

@@ -40,7 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cbf_envs import kernels
+from cbf_envs import kernels, task_kernels
 from cbf_envs.lasso import Lasso, Objective
 from cbf_envs.scenario import Scenario
 from cbf_envs.spec import Literal
@@ -148,11 +148,6 @@ class Task(LassoTerms):
                     np.array([1.0 if lit.positive else -1.0 for lit in lits]))
 
         self._sigma_sel = [select(o.sigma) for o in self.objectives]
-        n_rows = len(pbars) + (col.k if col is not None else 0)
-        pairs = np.arange(len(pbars), n_rows, dtype=np.intp)
-        # Sigma_i's literals and the pair rows: one check of everything that costs
-        self._safe_sel = [(np.concatenate([i, pairs]), np.concatenate([sg, np.ones(len(pairs))]))
-                          for i, sg in self._sigma_sel]
         self._gamma_sel = [select(o.gamma) for o in self.objectives]
         self._n_props = len(self.props)
         self._no_idx, self._no_sign = np.zeros(0, dtype=np.intp), np.zeros(0)
@@ -160,7 +155,7 @@ class Task(LassoTerms):
         xmin, xmax, ymin, ymax = scenario.arena
         self.diag = float(np.hypot(xmax - xmin, ymax - ymin))
         self._plan_lasso(pidx)
-        self.next_weight = 0.5
+        self.next_weight = 0.5  # (builds self.tables)
         self._problem_qp, self._problems = None, {}  # Task.problem
         self._world: World = _NO_WORLD  # the last points evaluated (Task.at)
         self.reset()
@@ -169,6 +164,31 @@ class Task(LassoTerms):
         d = dict(self.__dict__)
         d["_problem_qp"], d["_problems"] = None, {}
         return d
+
+    def _set_tables(self) -> None:
+        """:attr:`tables`: the :class:`cbf_envs.task_kernels.TaskTables` of every objective
+        (``Sigma_i``, ``Gamma_i`` and the lasso potential's literals under the current
+        ``next_weight``), which :meth:`update` and the batched env's kernel step on.
+        """
+        K = len(self.objectives)
+        rows = [(self._sigma_sel[i], self._gamma_sel[i], self._lasso_terms[i][:2])
+                for i in range(K)]
+        L = max([1] + [len(r[0]) for rr in rows for r in rr])
+        sel_idx, sel_sign = np.zeros((K, 3, L), np.intp), np.zeros((K, 3, L))
+        sel_n, lp_w = np.zeros((K, 3), np.int64), np.zeros((K, L))
+        for i, rr in enumerate(rows):
+            for k, (idx, sign) in enumerate(rr):
+                sel_idx[i, k, : len(idx)], sel_sign[i, k, : len(idx)] = idx, sign
+                sel_n[i, k] = len(idx)
+            lp_w[i, : sel_n[i, 2]] = self._lasso_weights(i)
+        nx = self.lasso.next_index
+        succ = np.array([[nx(i), i == K - 1 and o.in_suffix, i == self.lasso.p - 1]
+                         for i, o in enumerate(self.objectives)], dtype=np.int64).reshape(K, 3)
+        self.tables = t = task_kernels.TaskTables(
+            sel_idx, sel_sign, lp_w, sel_n, succ, int(self._stall_steps), float(self.diag),
+            float(VIOLATION_TOL), int(self._n_props))
+        self._step_args = t[:5] + (t.diag, t.tol, t.n_props)  # (task_step's first eight)
+        self._viol = np.zeros(L, bool)
 
     # -- state ------------------------------------------------------------------------
     def reset(self, P: np.ndarray | None = None) -> None:
@@ -285,66 +305,45 @@ class Task(LassoTerms):
         return self.world(P)[0][idx] * sign
 
     def potential(self, P: np.ndarray, index: int | None = None) -> float:
-        return float(sum(v for v in self.goal_distances(P, index).tolist() if v < 0.0))
+        """``Phi = sum_{goal literals of Gamma_i} min(d_lit, 0)`` (m) at the points ``P``."""
+        t = self.tables
+        i = self.index if index is None else index
+        return task_kernels.goal_potential(t.sel_idx, t.sel_sign, t.sel_n, i,
+                                           self.world(P)[0])[0]
 
     def cost(self, P: np.ndarray, index: int | None = None) -> tuple[float, tuple[str, ...]]:
+        """``(number, names)`` of the literals of ``Sigma_i`` violated (``h < -tol``) at ``P``."""
         i = self.index if index is None else index
-        idx, sign = self._sigma_sel[i]
-        if not len(idx):
-            return 0.0, ()
-        h = self.world(P)[1]
-        if kernels.signed_min(h, idx, sign, 0) >= -VIOLATION_TOL:
-            return 0.0, ()
-        v = h[idx] * sign
-        low = np.flatnonzero(v < -VIOLATION_TOL)
+        t, viol = self.tables, self._viol
+        n = task_kernels.literal_cost(t.sel_idx, t.sel_sign, t.sel_n, i, t.tol,
+                                      self.world(P)[1], viol)
+        return n, self._violated(i, n)
+
+    def _violated(self, i: int, n: float) -> tuple[str, ...]:
+        if not n:
+            return ()
         names = self._sigma_names[i]
-        bad = tuple(names[j] for j in low)
-        return float(len(bad)), bad
+        return tuple(names[j] for j in np.flatnonzero(self._viol[: len(names)]))
 
     def update(self, P: np.ndarray) -> StepEvents:
         """Account for the new points ``P``: cost under the objective in force, then the
         switch of Algorithm 2 if ``P`` is in ``Gamma_i`` (at most one switch per step).
+        The arithmetic is one call of :func:`cbf_envs.task_kernels.task_step` (the
+        batched env's, for a batch of one); the names and the switch list stay here.
         """
         self.steps += 1
         previous = self.index
-        n_col = 0.0
         w = self.at(P)  # the step's world: every proposition, evaluated once
-        if kernels.signed_min(w.h, *self._safe_sel[self.index], 0) >= -VIOLATION_TOL:
-            cost, bad = 0.0, ()  # every literal of Sigma_i and every pair distance holds
-        else:
-            cost, bad = self.cost(P)
-            if self._collision and self.collided(P):
-                n_col = float(np.count_nonzero(self.collision_values(P) < -1e-9))
-        o = self.objective
-        switched = cycle = prefix = False
-        reached = None
-        # goal distances: same sign as h (see shields.barriers: metric); a few numbers
-        idx, sign = self._gamma_sel[self.index]
-        phi, low = kernels.neg_sum_min(w.metric, idx, sign)
-        holds = len(idx) > 0 and low >= 0
-        if not holds:
-            self._armed = True
-        if holds and self._armed:
-            reached = self.index
-            self.switches.append((self.index, self.steps))
-            nxt = self.lasso.next_index(self.index)
-            if self.index == len(self.objectives) - 1 and o.in_suffix:
-                self.cycles += 1
-                cycle = True
-            if self.index == self.lasso.p - 1:
-                self.prefix_done = True
-                prefix = True
-            self._armed = nxt != self.index
-            self.index = nxt
-            switched = True
-            self._best = -np.inf
-            self._since_best = 0
-            phi = self.potential(P)
-        if phi > self._best + 1e-3:
-            self._best = phi
-            self._since_best = 0
-        else:
-            self._since_best += 1
+        (i, self._armed, self._best, self._since_best, phi, lp, cl, cc, switched, cycle,
+         prefix) = task_kernels.task_step(*self._step_args, w.h, w.metric, previous,
+                                          self._armed, self._best, self._since_best, False,
+                                          self._viol)
+        w.lasso[i] = lp  # (the lasso potential of the objective now in force)
         self.phi = phi
-        return StepEvents(cost + n_col, switched, reached, cycle, prefix, phi, bad,
-                          previous, cost, n_col)
+        if switched:
+            self.switches.append((previous, self.steps))
+            self.index = i
+            self.cycles += cycle
+            self.prefix_done = self.prefix_done or prefix
+        return StepEvents(cl + cc, switched, previous if switched else None, cycle, prefix,
+                          phi, self._violated(previous, cl), previous, cl, cc)

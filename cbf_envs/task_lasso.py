@@ -5,7 +5,9 @@ lasso potential -- the goal literals of ``Gamma_i`` plus, for every robot idle i
 current objective, ``next_weight`` times the literals about it in the next ``Gamma_j``
 that has one -- and every robot's current and next goal region; it evaluates the
 potential (:meth:`LassoTerms.lasso_potential`, memoised on the step's
-:class:`~cbf_envs.task.World`) and its per-robot parts. It reads the task's
+:class:`~cbf_envs.task.World`; its arithmetic is the kernel
+:func:`cbf_envs.task_kernels.lasso_potential`, on the task's tables) and its per-robot
+parts. It reads the task's
 ``objectives``, ``lasso``, ``scenario``, ``diag`` and :meth:`Task.at` / :meth:`Task.world`.
 """
 
@@ -13,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from cbf_envs import task_kernels
 from cbf_envs.spec import Literal
 
 
@@ -89,9 +92,8 @@ class LassoTerms:
             raise ValueError(f"next_weight must be finite and >= 0, got {w!r}")
         self._next_weight = w
         self._weights = [1.0 + (w - 1.0) * t[2] for t in self._lasso_terms]
-        self._plans_lp = [list(zip(t[0].tolist(), t[1].tolist(), wt.tolist(), strict=True))
-                          for t, wt in zip(self._lasso_terms, self._weights, strict=True)]
         self._bound = max((self.diag * float(wt.sum()) for wt in self._weights), default=0.0)
+        self._set_tables()  # (the kernels' weights)
         if hasattr(self, "_world"):
             self._world.lasso.clear()  # (memoised under the old weight)
 
@@ -126,13 +128,9 @@ class LassoTerms:
         out = world.lasso.get(i)
         if out is not None:
             return out
-        m = world.metric
-        lo = -self.diag
-        out = 0.0
-        for k, sg, w in self._plans_lp[i]:
-            v = float(m[k]) * sg
-            if v < 0.0:
-                out += w * (v if v > lo else lo)
+        t = self.tables
+        out = task_kernels.lasso_potential(t.sel_idx, t.sel_sign, t.lp_w, t.sel_n, i, t.diag,
+                                           world.metric)
         world.lasso[i] = out
         return out
 

@@ -13,6 +13,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from cbf_envs.env import LassoEnv
+from cbf_envs.task_kernels import GAM
 from cbf_envs.vector_kernels import BatchState, default_chunks, step_batch
 from cbf_envs.vector_tables import compile_tables
 
@@ -87,7 +88,7 @@ class LassoVectorEnv(VectorEnv):
             np.zeros(B, np.int64), np.zeros((B, wr.n_props)), np.zeros((B, wr.k)),
             np.zeros((B, ot.tmpl.shape[1]), np.float32), np.zeros(B), np.zeros(B, bool),
             np.zeros(B, bool), np.zeros(B), np.zeros(B), np.zeros(B, bool),
-            np.zeros((B, tt.sig_idx.shape[1]), bool), np.zeros(B, bool), np.zeros((B, n, 2)),
+            np.zeros((B, tt.sel_idx.shape[2]), bool), np.zeros(B, bool), np.zeros((B, n, 2)),
         )
         task = t.sim.task
         # (fixed-width str: a take is a copy of bytes, not B references)
@@ -95,7 +96,7 @@ class LassoVectorEnv(VectorEnv):
         self._ones = np.ones(B, bool)
         self._ones.flags.writeable = False  # every "_key" mask of a step (all envs)
         self._sigma_names = task._sigma_names
-        self._has_goal = tt.gam_n > 0
+        self._has_goal = tt.sel_n[:, GAM] > 0
         self._stall = tt.stall_steps
         self._rngs: list[np.random.Generator | None] = [None] * B
         self._autoreset = np.zeros(B, bool)

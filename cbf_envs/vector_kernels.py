@@ -29,7 +29,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from cbf_envs import kernels
+from cbf_envs import kernels, task_kernels
+from cbf_envs.task_kernels import TaskTables
 from shields import jit
 from shields.jit import kernel
 from shields.threads import default_chunks, run_ranges
@@ -68,30 +69,6 @@ class DynParams(NamedTuple):
     dt: float
     scale: float  # max_speed: velocity = scale * clip(a, -1, 1)
     arena: np.ndarray  # (xmin, xmax, ymin, ymax): the physical wall
-
-
-class TaskTables(NamedTuple):
-    """Per objective ``i`` (rows, padded): ``Sigma_i`` literals (``sig_*``), goal literals
-    (``gam_*``), lasso-potential literals (``lp_*``), the successor ``nxt``, whether
-    reaching ``i`` completes a cycle / the prefix, whether ``Gamma_i`` is empty.
-    """
-
-    sig_idx: np.ndarray
-    sig_sign: np.ndarray
-    sig_n: np.ndarray
-    gam_idx: np.ndarray
-    gam_sign: np.ndarray
-    gam_n: np.ndarray
-    lp_idx: np.ndarray
-    lp_sign: np.ndarray
-    lp_w: np.ndarray
-    lp_n: np.ndarray
-    nxt: np.ndarray
-    cycle_at: np.ndarray
-    prefix_at: np.ndarray
-    stall_steps: int
-    diag: float
-    tol: float
 
 
 class RewardParams(NamedTuple):
@@ -164,27 +141,13 @@ def world_eval(C, bz, sidx, kc, ns, midx, inv, sc, conn, P, Pz, g, h, met):  # p
 
 
 @kernel(inline="always")
-def _lasso_pot(idx, sign, w, n, diag, met):  # pragma: no cover - compiled
-    """:meth:`cbf_envs.task.Task.lasso_potential` of one objective's literals."""
-    lo = -diag
-    out = 0.0
-    for j in range(n):
-        v = met[idx[j]] * sign[j]
-        if v < 0.0:
-            out += w[j] * (v if v > lo else lo)
-    return out
-
-
-@kernel(inline="always")
 def _points(uni, x, l, P):  # pragma: no cover - compiled
     """The labelled points of the state ``x`` (``Dynamics.point``)."""
-    for a in range(x.shape[0]):
-        if uni:
-            P[a, 0] = x[a, 0] + l * math.cos(x[a, 2])
-            P[a, 1] = x[a, 1] + l * math.sin(x[a, 2])
-        else:
-            P[a, 0] = x[a, 0]
-            P[a, 1] = x[a, 1]
+    if uni:
+        jit.nid_points(x, l, P)
+    else:
+        for a in range(x.shape[0]):
+            P[a, 0], P[a, 1] = x[a, 0], x[a, 1]
 
 
 @kernel(inline="always")
@@ -202,75 +165,7 @@ def _advance(uni, x, u, dt, l, arena, x1, P1, P):  # pragma: no cover - compiled
             x[a, 1] = x[a, 1] + u[a, 1] * dt
             P[a, 0], P[a, 1] = x[a, 0], x[a, 1]
     if kernels.outside(P, arena):  # the wall stops the labelled point
-        for a in range(n):
-            P[a, 0] = min(max(P[a, 0], arena[0]), arena[1])
-            P[a, 1] = min(max(P[a, 1], arena[2]), arena[3])
-            if uni:
-                x[a, 0] = P[a, 0] - l * math.cos(x[a, 2])
-                x[a, 1] = P[a, 1] - l * math.sin(x[a, 2])
-            else:
-                x[a, 0], x[a, 1] = P[a, 0], P[a, 1]
-
-
-@kernel(inline="always")
-def _costs(h, sig_idx, sig_sign, n_sig, tol, n_props, viol):  # pragma: no cover - compiled
-    """``(literal cost, collision cost)`` of ``Task.update`` (``viol[j]``: literal j of
-    ``Sigma_i`` violated).
-    """
-    cl = 0.0
-    for j in range(n_sig):
-        bad = h[sig_idx[j]] * sig_sign[j] < -tol
-        viol[j] = bad
-        if bad:
-            cl += 1.0
-    cc = 0.0
-    for r in range(n_props, h.shape[0]):
-        if h[r] < -1e-9:
-            cc += 1.0
-    return cl, cc
-
-
-@kernel(inline="always")
-def _switch(gam_idx, gam_sign, gam_n, nxt, cycle_at, prefix_at, i, met, b, armed, cycles,
-            prefix, index, best, since):  # pragma: no cover - compiled
-    """``Task.update``'s objective switch and stall counter for env ``b`` at objective
-    ``i``: ``(objective now, its goal potential, switched)``.
-    """
-    ng = gam_n[i]
-    phi, low = kernels.neg_sum_min(met, gam_idx[i, :ng], gam_sign[i, :ng])
-    holds = ng > 0 and low >= 0
-    if not holds:
-        armed[b] = True
-    switched = False
-    if holds and armed[b]:
-        nx = nxt[i]
-        if cycle_at[i]:
-            cycles[b] += 1
-        if prefix_at[i]:
-            prefix[b] = True
-        armed[b] = nx != i
-        index[b] = i = nx
-        switched = True
-        best[b], since[b] = -np.inf, 0
-        ng = gam_n[i]
-        phi = kernels.neg_sum_min(met, gam_idx[i, :ng], gam_sign[i, :ng])[0]
-    if phi > best[b] + 1e-3:
-        best[b], since[b] = phi, 0
-    else:
-        since[b] += 1
-    return i, phi, switched
-
-
-@kernel(inline="always")
-def _reward(bonus, shaping, discount, cost_weight, time_penalty, D, phi1, rphi, switched,
-            cost):  # pragma: no cover - compiled
-    """:class:`cbf_envs.rewards.LassoReward` of one step (``phi1``: the new potential)."""
-    r = discount * phi1 - rphi - time_penalty
-    if switched:
-        r += bonus + shaping * D
-    if cost:
-        r -= cost_weight * cost
-    return r
+        task_kernels.wall_stop(uni, l, arena, x, P)
 
 
 @kernel(inline="always")
@@ -323,33 +218,26 @@ def step_range(wr, dp, tt, rp, ot, st, A, reset, b0, b1):  # pragma: no cover - 
             _advance(dp.uni, x, u, dp.dt, dp.l, dp.arena, x1, P1, P)
         world_eval(wr.C, wr.bz, wr.sidx, wr.kc, wr.ns, wr.midx, wr.inv, wr.sc, wr.conn, P, Pz,
                    g, h, met)
-        i = st.index[b]  # -- Task.update
-        cl, cc = _costs(h, tt.sig_idx[i], tt.sig_sign[i], tt.sig_n[i], tt.tol, wr.n_props,
-                        st.viol[b])
+        i0 = st.index[b]  # -- Task.update, LassoReward (task_kernels: the single env's)
+        (i, st.armed[b], st.best[b], st.since[b], phi, lp, cl, cc, switched, cycle,
+         prefix) = task_kernels.task_step(tt.sel_idx, tt.sel_sign, tt.lp_w, tt.sel_n, tt.succ,
+                                          tt.diag, tt.tol, tt.n_props, h, met, i0,
+                                          st.armed[b], st.best[b], st.since[b], reset[b],
+                                          st.viol[b])
+        st.index[b], st.phi[b], st.reached[b] = i, phi, switched
+        st.cycles[b] += cycle
+        st.prefix[b] = st.prefix[b] or prefix
         st.cost_lit[b], st.cost_col[b] = (0.0 if reset[b] else cl), cc
-        cost = cl + cc
         if reset[b]:
-            ng = tt.gam_n[i]
-            phi = kernels.neg_sum_min(met, tt.gam_idx[i, :ng], tt.gam_sign[i, :ng])[0]
-            st.best[b], st.since[b], st.elapsed[b] = -np.inf, 0, 0
-            switched = False
+            st.reward[b], st.elapsed[b] = 0.0, 0
+            st.rphi[b] = task_kernels.lasso_phi(rp.shaping, rp.D, lp)
         else:
-            i, phi, switched = _switch(tt.gam_idx, tt.gam_sign, tt.gam_n, tt.nxt, tt.cycle_at,
-                                       tt.prefix_at, i, met, b, st.armed, st.cycles,
-                                       st.prefix, st.index, st.best, st.since)
-        st.phi[b] = phi
-        st.reached[b] = switched
-        lp = _lasso_pot(tt.lp_idx[i], tt.lp_sign[i], tt.lp_w[i], tt.lp_n[i], tt.diag, met)
-        phi1 = rp.shaping * (rp.D + lp)
-        if reset[b]:
-            st.reward[b] = 0.0
-        else:
-            st.reward[b] = _reward(rp.bonus, rp.shaping, rp.discount, rp.cost_weight,
-                                   rp.time_penalty, rp.D, phi1, st.rphi[b], switched, cost)
-            st.term[b] = rp.terminate_on_violation and cost > 0
+            st.reward[b], st.rphi[b] = task_kernels.lasso_reward(
+                rp.bonus, rp.shaping, rp.discount, rp.cost_weight, rp.time_penalty, rp.D, lp,
+                st.rphi[b], switched, cl + cc)
+            st.term[b] = rp.terminate_on_violation and cl + cc > 0
             st.elapsed[b] += 1
             st.trunc[b] = rp.max_steps > 0 and st.elapsed[b] >= rp.max_steps
-        st.rphi[b] = phi1
         _observe(ot.tmpl, ot.aff_col, ot.aff_val, ot.aff_c, ot.aff_idx, ot.aff_n, ot.met_idx,
                  ot.cs_idx, ot.lo, ot.hi, i, P, met, x, dp.uni, prog, st.prefix[b], lp, rp.D,
                  phi, st.obs[b])
@@ -358,9 +246,8 @@ def step_range(wr, dp, tt, rp, ot, st, A, reset, b0, b1):  # pragma: no cover - 
 @kernel
 def step_range_flat(  # pragma: no cover - compiled
         wr_C, wr_bz, wr_sidx, wr_kc, wr_ns, wr_midx, wr_inv, wr_sc, wr_conn, wr_n_props, wr_k,
-        dp_uni, dp_inv_a, dp_prm, dp_hinv, dp_l, dp_dt, dp_scale, dp_arena, tt_sig_idx,
-        tt_sig_sign, tt_sig_n, tt_gam_idx, tt_gam_sign, tt_gam_n, tt_lp_idx, tt_lp_sign,
-        tt_lp_w, tt_lp_n, tt_nxt, tt_cycle_at, tt_prefix_at, tt_stall_steps, tt_diag, tt_tol,
+        dp_uni, dp_inv_a, dp_prm, dp_hinv, dp_l, dp_dt, dp_scale, dp_arena, tt_sel_idx,
+        tt_sel_sign, tt_lp_w, tt_sel_n, tt_succ, tt_stall_steps, tt_diag, tt_tol, tt_n_props,
         rp_bonus, rp_shaping, rp_discount, rp_cost_weight, rp_time_penalty, rp_D,
         rp_terminate_on_violation, rp_max_steps, ot_tmpl, ot_aff_col, ot_aff_val, ot_aff_c,
         ot_aff_idx, ot_aff_n, ot_met_idx, ot_cs_idx, ot_lo, ot_hi, st_x, st_P, st_index,
@@ -373,9 +260,8 @@ def step_range_flat(  # pragma: no cover - compiled
     """
     return step_range(WorldRows(wr_C, wr_bz, wr_sidx, wr_kc, wr_ns, wr_midx, wr_inv, wr_sc,
         wr_conn, wr_n_props, wr_k), DynParams(dp_uni, dp_inv_a, dp_prm, dp_hinv, dp_l, dp_dt,
-        dp_scale, dp_arena), TaskTables(tt_sig_idx, tt_sig_sign, tt_sig_n, tt_gam_idx,
-        tt_gam_sign, tt_gam_n, tt_lp_idx, tt_lp_sign, tt_lp_w, tt_lp_n, tt_nxt, tt_cycle_at,
-        tt_prefix_at, tt_stall_steps, tt_diag, tt_tol), RewardParams(rp_bonus, rp_shaping,
+        dp_scale, dp_arena), TaskTables(tt_sel_idx, tt_sel_sign, tt_lp_w, tt_sel_n, tt_succ,
+        tt_stall_steps, tt_diag, tt_tol, tt_n_props), RewardParams(rp_bonus, rp_shaping,
         rp_discount, rp_cost_weight, rp_time_penalty, rp_D, rp_terminate_on_violation,
         rp_max_steps), ObsTables(ot_tmpl, ot_aff_col, ot_aff_val, ot_aff_c, ot_aff_idx,
         ot_aff_n, ot_met_idx, ot_cs_idx, ot_lo, ot_hi), BatchState(st_x, st_P, st_index,

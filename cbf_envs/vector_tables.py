@@ -2,9 +2,9 @@
 
 :func:`compile_tables` reads a :class:`cbf_envs.env.LassoEnv`'s world rows, dynamics,
 task, reward and observation into the named bundles of
-:mod:`cbf_envs.vector_kernels` (:class:`WorldRows`, :class:`DynParams`,
-:class:`TaskTables`, :class:`RewardParams`, :class:`ObsTables`) that
-:func:`cbf_envs.vector_kernels.step_batch` takes, or returns None when the env's step
+:mod:`cbf_envs.vector_kernels` (:class:`WorldRows`, :class:`DynParams`, the task's own
+:class:`~cbf_envs.task_kernels.TaskTables`, :class:`RewardParams`, :class:`ObsTables`)
+that :func:`cbf_envs.vector_kernels.step_batch` takes, or returns None when the env's step
 is not on the compiled form (see :mod:`cbf_envs.vector`).
 """
 
@@ -14,12 +14,10 @@ import numpy as np
 
 from cbf_envs.env import LassoEnv
 from cbf_envs.rewards import LassoReward
-from cbf_envs.task import VIOLATION_TOL
 from cbf_envs.vector_kernels import (
     DynParams,
     ObsTables,
     RewardParams,
-    TaskTables,
     WorldRows,
 )
 from shields import jit
@@ -70,22 +68,7 @@ def compile_tables(env: LassoEnv, max_steps: int) -> tuple | None:
                    float(dyn.projection_distance) if uni else 0.0, float(env.scenario.dt),
                    float(env.scenario.max_speed), np.array(env.scenario.arena, dtype=float))
     task.next_weight = env.reward_fn.next_weight
-    K = len(task.objectives)
-    si, ss = _pad([s[0] for s in task._sigma_sel], np.intp)[0], None
-    ss, sn = _pad([s[1] for s in task._sigma_sel], float)
-    gi = _pad([s[0] for s in task._gamma_sel], np.intp)[0]
-    gs, gn = _pad([s[1] for s in task._gamma_sel], float)
-    li = _pad([[p[0] for p in pl] for pl in task._plans_lp], np.intp)[0]
-    ls = _pad([[p[1] for p in pl] for pl in task._plans_lp], float)[0]
-    lw, ln = _pad([[p[2] for p in pl] for pl in task._plans_lp], float)
-    lasso = task.lasso
-    tt = TaskTables(
-        si, ss, sn, gi, gs, gn, li, ls, lw, ln,
-        np.array([lasso.next_index(i) for i in range(K)], dtype=np.int64),
-        np.array([i == K - 1 and task.objectives[i].in_suffix for i in range(K)]),
-        np.array([i == lasso.p - 1 for i in range(K)]),
-        int(task._stall_steps), float(task.diag), float(VIOLATION_TOL),
-    )
+    tt = task.tables  # (the single env steps on them too: cbf_envs.task_kernels)
     rf = env.reward_fn
     rp = RewardParams(rf.bonus, rf.shaping, rf.discount, rf.cost_weight, rf.time_penalty,
                       float(task.lasso_bound), bool(env.terminate_on_violation), int(max_steps))
