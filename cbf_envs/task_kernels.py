@@ -128,9 +128,9 @@ def task_step(sel_idx, sel_sign, lp_w, sel_n, succ, diag, tol, n_props, h, met, 
         if not holds:
             armed = True
         if holds and armed:
-            nx = succ[i, 0]
-            cycle, prefix = succ[i, 1] != 0, succ[i, 2] != 0
-            armed = nx != i
+            nx = int(succ[i, 0])
+            cycle, prefix = bool(succ[i, 1] != 0), bool(succ[i, 2] != 0)
+            armed = bool(nx != i)
             i = nx
             switched = True
             best, since = -np.inf, 0

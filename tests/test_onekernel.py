@@ -19,6 +19,7 @@ import cbf_envs  # noqa: F401  (registers the ids)
 from cbf_envs import task_kernels, vector_kernels
 from cbf_envs.task_kernels import GAM, LP, SIG
 from cbf_envs.vector import LassoVectorEnv
+from shields import jit
 from shields.unicycle import Unicycle
 
 finite = st.floats(-5.0, 5.0, allow_nan=False, allow_infinity=False)
@@ -70,6 +71,7 @@ def test_the_single_env_steps_through_the_task_kernels(spies):
     assert env.sim.points()[0, 0] >= xmin
 
 
+@pytest.mark.skipif(not jit.ENABLED, reason="the batched mode needs the compiled kernels")
 def test_the_batched_env_steps_through_the_same_kernels(monkeypatch):
     B = 3
     vec = LassoVectorEnv(B, "surveillance")
