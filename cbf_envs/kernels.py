@@ -84,7 +84,8 @@ def outside(P, arena):  # pragma: no cover - compiled
 
 class ObsPlan(NamedTuple):
     """What :func:`encode_plan` needs of one objective's observation
-    (``ObservationBuilder._compile``): the template (float32, static entries), the affine
+    (``ObservationBuilder._compile``): the template (float32, static entries, inside the
+    bounds), the affine
     entries ``aff_val * P.flat[aff_col] + aff_c`` at ``aff_idx``, the slots of the
     metrics (``met_idx``) and, for a model with a heading (``uni``), of its cos, sin
     (``cs_idx``), and the bounds ``lo``/``hi``.
@@ -102,33 +103,39 @@ class ObsPlan(NamedTuple):
     hi: np.ndarray
 
 
+@kernel(inline="always")
+def _put(out, j, v, lo, hi):  # pragma: no cover - compiled
+    """``out[j] = v`` (float32) clipped to ``[lo[j], hi[j]]`` (NaN stays)."""
+    out[j] = v
+    if out[j] > hi[j]:
+        out[j] = hi[j]
+    if out[j] < lo[j]:
+        out[j] = lo[j]
+
+
 @kernel
 def encode_plan(p, P, met, x, prog, out):  # pragma: no cover - compiled
     """:meth:`cbf_envs.observation.ObservationBuilder.encode` into ``out`` (float32) by the
-    :class:`ObsPlan` ``p``: the template; the affine entries; the metrics ``met``; the
-    headings' cos, sin; the three progress entries ``prog`` last; clipped to
-    ``[lo, hi]``.
+    :class:`ObsPlan` ``p``: the template (static entries, within ``[lo, hi]``); the
+    affine entries; the metrics ``met``; the headings' cos, sin; the three progress
+    entries ``prog`` last; each written entry clipped to ``[lo, hi]`` as it is written
+    (the template's entries are already inside: every entry is written once).
     """
     k = out.shape[0]
+    lo, hi = p.lo, p.hi
     for j in range(k):
         out[j] = p.tmpl[j]
     for r in range(p.aff_idx.shape[0]):
         c = p.aff_col[r]
-        out[p.aff_idx[r]] = p.aff_val[r] * P[c // 2, c % 2] + p.aff_c[r]
+        _put(out, p.aff_idx[r], p.aff_val[r] * P[c >> 1, c & 1] + p.aff_c[r], lo, hi)
     for r in range(p.met_idx.shape[0]):
-        out[p.met_idx[r]] = met[r]
+        _put(out, p.met_idx[r], met[r], lo, hi)
     if p.uni:
         for i in range(x.shape[0]):
-            out[p.cs_idx[2 * i]] = math.cos(x[i, 2])
-            out[p.cs_idx[2 * i + 1]] = math.sin(x[i, 2])
+            _put(out, p.cs_idx[2 * i], math.cos(x[i, 2]), lo, hi)
+            _put(out, p.cs_idx[2 * i + 1], math.sin(x[i, 2]), lo, hi)
     for j in range(3):
-        out[k - 3 + j] = prog[j]
-    lo, hi = p.lo, p.hi
-    for j in range(k):
-        if out[j] > hi[j]:
-            out[j] = hi[j]
-        if out[j] < lo[j]:
-            out[j] = lo[j]
+        _put(out, k - 3 + j, prog[j], lo, hi)
 
 
 @kernel

@@ -23,6 +23,21 @@ _INFO_KEYS = ("cost", "cost_literals", "cost_collision", "stage", "objective", "
               "cycles", "reached", "violated", "stalled", "collision")
 
 
+def _violation_table(sigma_names: list, width: int) -> tuple:
+    """``(table, bits)``: ``table[(i << L) | mask]`` the names of the literals of ``Sigma_i``
+    set in the bit mask ``mask`` (``mask = viol @ bits``, ``L`` bits), for
+    :meth:`LassoVectorEnv._infos`; ``(None, None)`` when ``Sigma_i`` is too long for it.
+    """
+    L = max((len(nm) for nm in sigma_names), default=0)
+    if L > 10 or L > width:
+        return None, None
+    table = np.empty(len(sigma_names) << L, dtype=object)
+    for i, names in enumerate(sigma_names):
+        for m in range(1 << L):
+            table[(i << L) | m] = tuple(nm for j, nm in enumerate(names) if m >> j & 1)
+    return table, (1 << np.arange(L)).astype(np.int64)
+
+
 class LassoVectorEnv(VectorEnv):
     """``B`` :class:`LassoEnv` stepped together (see :mod:`cbf_envs.vector`).
 
@@ -103,6 +118,7 @@ class LassoVectorEnv(VectorEnv):
         self._empty_viol = np.empty(B, dtype=object)
         for b in range(B):
             self._empty_viol[b] = ()
+        self._viol_names = _violation_table(self._sigma_names, tt.sel_idx.shape[2])
         self._zero_actions = np.zeros((B, 2 * n))
         self._history: list[np.ndarray] = []
         self._renderer = None
@@ -303,11 +319,16 @@ class LassoVectorEnv(VectorEnv):
         anyr = reset.any()
         if anyr:
             cost = np.where(reset, 0.0, cost)
-        for b in np.flatnonzero(st.cost_lit > 0):
-            if anyr and reset[b]:
-                continue
-            names = self._sigma_names[self._last_index[b]]  # Sigma in force during the step
-            viol[b] = tuple(nm for nm, v in zip(names, st.viol[b], strict=False) if v)
+        rows = np.flatnonzero((st.cost_lit > 0) & ~reset if anyr else st.cost_lit > 0)
+        if rows.size:  # the names of the literals of the Sigma in force during the step
+            table, bits = self._viol_names
+            if table is None:
+                for b in rows:
+                    names = self._sigma_names[self._last_index[b]]
+                    viol[b] = tuple(nm for nm, v in zip(names, st.viol[b], strict=False) if v)
+            else:
+                L = bits.shape[0]
+                viol[rows] = table[(self._last_index[rows] << L) | (st.viol[rows, :L] @ bits)]
         index = st.index.copy()
         col = st.cost_col > 0
         info = {
