@@ -8,9 +8,13 @@
 * :func:`encode` -- the joint observation (``ObservationBuilder.encode``; its inputs an
   :class:`ObsPlan` bundle, read by :func:`encode_plan`).
 
-Each is the one implementation of its step (no numpy twin at the call site; run them
-as Python with ``NUMBA_DISABLE_JIT=1``, see :mod:`shields.jit`); ``tests/test_kernels.py``
-checks them against plain statements of what they compute.
+``neg_sum_min``, ``outside`` and ``encode`` are ``inline="always"``: the batched env's
+step (:mod:`cbf_envs.vector_kernels`) gets them inlined (a numba call of a kernel with
+array arguments costs ~0.1 us: references counted, arguments passed), the single env
+calls the same dispatchers from Python. Each is the one implementation of its step (no
+numpy twin at the call site; run them as Python with ``NUMBA_DISABLE_JIT=1``, see
+:mod:`shields.jit`); ``tests/test_kernels.py`` checks them against plain statements of
+what they compute.
 """
 
 from __future__ import annotations
@@ -48,7 +52,7 @@ def signed_min(v, idx, sign, k0):  # pragma: no cover - compiled
     return out
 
 
-@kernel
+@kernel(inline="always")
 def neg_sum_min(v, idx, sign):  # pragma: no cover - compiled
     """``(sum of the negative entries, min)`` of ``v[idx] * sign`` (``min = inf`` if
     ``idx`` is empty): Algorithm 2's progress potential and goal test.
@@ -72,7 +76,7 @@ def to_action(u, inv_scale, out):  # pragma: no cover - compiled
             out[2 * i + c] = min(max(u[i, c] * inv_scale, -1.0), 1.0)
 
 
-@kernel
+@kernel(inline="always")
 def outside(P, arena):  # pragma: no cover - compiled
     """Whether a point of ``P`` (N, 2) is outside ``arena = (xmin, xmax, ymin, ymax)``."""
     for a in range(P.shape[0]):
@@ -84,8 +88,7 @@ def outside(P, arena):  # pragma: no cover - compiled
 
 class ObsPlan(NamedTuple):
     """What :func:`encode_plan` needs of one objective's observation
-    (``ObservationBuilder._compile``): the template (float32, static entries, inside the
-    bounds), the affine
+    (``ObservationBuilder._compile``): the template (float32, static entries), the affine
     entries ``aff_val * P.flat[aff_col] + aff_c`` at ``aff_idx``, the slots of the
     metrics (``met_idx``) and, for a model with a heading (``uni``), of its cos, sin
     (``cs_idx``), and the bounds ``lo``/``hi``.
@@ -104,41 +107,35 @@ class ObsPlan(NamedTuple):
 
 
 @kernel(inline="always")
-def _put(out, j, v, lo, hi):  # pragma: no cover - compiled
-    """``out[j] = v`` (float32) clipped to ``[lo[j], hi[j]]`` (NaN stays)."""
-    out[j] = v
-    if out[j] > hi[j]:
-        out[j] = hi[j]
-    if out[j] < lo[j]:
-        out[j] = lo[j]
-
-
-@kernel
 def encode_plan(p, P, met, x, prog, out):  # pragma: no cover - compiled
     """:meth:`cbf_envs.observation.ObservationBuilder.encode` into ``out`` (float32) by the
-    :class:`ObsPlan` ``p``: the template (static entries, within ``[lo, hi]``); the
-    affine entries; the metrics ``met``; the headings' cos, sin; the three progress
-    entries ``prog`` last; each written entry clipped to ``[lo, hi]`` as it is written
-    (the template's entries are already inside: every entry is written once).
+    :class:`ObsPlan` ``p``: the template; the affine entries; the metrics ``met``; the
+    headings' cos, sin; the three progress entries ``prog`` last; clipped to
+    ``[lo, hi]``.
     """
     k = out.shape[0]
-    lo, hi = p.lo, p.hi
     for j in range(k):
         out[j] = p.tmpl[j]
     for r in range(p.aff_idx.shape[0]):
         c = p.aff_col[r]
-        _put(out, p.aff_idx[r], p.aff_val[r] * P[c >> 1, c & 1] + p.aff_c[r], lo, hi)
+        out[p.aff_idx[r]] = p.aff_val[r] * P[c // 2, c % 2] + p.aff_c[r]
     for r in range(p.met_idx.shape[0]):
-        _put(out, p.met_idx[r], met[r], lo, hi)
+        out[p.met_idx[r]] = met[r]
     if p.uni:
         for i in range(x.shape[0]):
-            _put(out, p.cs_idx[2 * i], math.cos(x[i, 2]), lo, hi)
-            _put(out, p.cs_idx[2 * i + 1], math.sin(x[i, 2]), lo, hi)
+            out[p.cs_idx[2 * i]] = math.cos(x[i, 2])
+            out[p.cs_idx[2 * i + 1]] = math.sin(x[i, 2])
     for j in range(3):
-        _put(out, k - 3 + j, prog[j], lo, hi)
+        out[k - 3 + j] = prog[j]
+    lo, hi = p.lo, p.hi
+    for j in range(k):
+        if out[j] > hi[j]:
+            out[j] = hi[j]
+        if out[j] < lo[j]:
+            out[j] = lo[j]
 
 
-@kernel
+@kernel(inline="always")
 def encode(tmpl, aff_col, aff_val, aff_c, aff_idx, met_idx, uni, cs_idx, lo, hi, P, met, x,
            prog, out):  # pragma: no cover - compiled
     """:func:`encode_plan` with its :class:`ObsPlan` passed as fields (the call boundary:

@@ -138,7 +138,7 @@ class ObservationBuilder:
             for r in range(n):
                 o[lay["targets"].start + 6 * r] = float(cur[r] is not None)
                 o[lay["targets"].start + 6 * r + 3] = float(nxt[r] is not None)
-            self._templates.append(np.clip(o, self._lo, self._hi))  # (encode clips the rest)
+            self._templates.append(o)
         # the kernel's inputs per objective (cbf_envs.kernels.ObsPlan)
         self._obs_plans = [kernels.ObsPlan(tm, *pl, self._met_idx, bool(self.unicycle),
                                            self._cs_idx, self._lo, self._hi)

@@ -10,9 +10,11 @@ A single :class:`cbf_envs.env.LassoEnv` is the batch of one of these kernels: it
 So a batch of B envs follows B single envs to the last bit by construction
 (``tests/test_vector.py``), and each formula exists once (``tests/test_onekernel.py``
 checks both envs go through these functions, and each against its readable
-definition). They are plain :func:`shields.jit.kernel` functions taking arrays and
-scalars (a numba call is typed per argument: ~0.06 us per array, so the tables are a
-few stacked arrays); ``NUMBA_DISABLE_JIT=1`` runs them as Python.
+definition). They are :func:`shields.jit.kernel` functions taking arrays and scalars, compiled
+``inline="always"`` (inlined into the batched step: a compiled call with array arguments
+costs ~0.1 us per env; from Python the same dispatchers are called, typed per argument
+at ~0.06 us per array, so the tables are a few stacked arrays); ``NUMBA_DISABLE_JIT=1``
+runs them as Python.
 
 :class:`TaskTables` (per objective ``i``, padded to the longest row ``L``):
 
@@ -56,7 +58,7 @@ class TaskTables(NamedTuple):
     n_props: int
 
 
-@kernel
+@kernel(inline="always")
 def literal_cost(sel_idx, sel_sign, sel_n, i, tol, h, viol):  # pragma: no cover - compiled
     """Number of literals of ``Sigma_i`` with ``h < -tol`` (``viol[j]``: literal ``j`` is)."""
     cl = 0.0
@@ -68,7 +70,7 @@ def literal_cost(sel_idx, sel_sign, sel_n, i, tol, h, viol):  # pragma: no cover
     return cl
 
 
-@kernel
+@kernel(inline="always")
 def collision_cost(h, n_props):  # pragma: no cover - compiled
     """Number of robot pairs closer than the collision distance (pair rows of ``h`` below
     ``-1e-9``).
@@ -80,7 +82,7 @@ def collision_cost(h, n_props):  # pragma: no cover - compiled
     return cc
 
 
-@kernel
+@kernel(inline="always")
 def lasso_potential(sel_idx, sel_sign, lp_w, sel_n, i, diag, met):  # pragma: no cover
     """``phi_i = sum_lit w_lit * clip(d_lit, -diag, 0)`` over the lasso potential's
     literals of objective ``i`` (:meth:`cbf_envs.task.Task.lasso_potential`).
@@ -94,7 +96,7 @@ def lasso_potential(sel_idx, sel_sign, lp_w, sel_n, i, diag, met):  # pragma: no
     return out
 
 
-@kernel
+@kernel(inline="always")
 def goal_potential(sel_idx, sel_sign, sel_n, i, met):  # pragma: no cover - compiled
     """``(Phi, min)`` of objective ``i``'s goal literals: ``Phi = sum min(d_lit, 0)`` and the
     smallest ``d_lit`` (``inf`` without goal literals) -- :meth:`Task.potential`.
@@ -103,7 +105,7 @@ def goal_potential(sel_idx, sel_sign, sel_n, i, met):  # pragma: no cover - comp
     return kernels.neg_sum_min(met, sel_idx[i, GAM, :ng], sel_sign[i, GAM, :ng])
 
 
-@kernel
+@kernel(inline="always")
 def task_step(sel_idx, sel_sign, lp_w, sel_n, succ, diag, tol, n_props, h, met, i, armed,
               best, since, reset, viol):  # pragma: no cover - compiled
     """:meth:`cbf_envs.task.Task.update` at the new world ``(h, met)`` for a task at
@@ -143,13 +145,13 @@ def task_step(sel_idx, sel_sign, lp_w, sel_n, succ, diag, tol, n_props, h, met, 
     return i, armed, best, since, phi, lp, cl, cc, switched, cycle, prefix
 
 
-@kernel
+@kernel(inline="always")
 def lasso_phi(shaping, D, lp):  # pragma: no cover - compiled
     """``Phi(x, i) = shaping * (D + phi_i(x))``: :class:`LassoReward`'s potential."""
     return shaping * (D + lp)
 
 
-@kernel
+@kernel(inline="always")
 def lasso_reward(bonus, shaping, discount, cost_weight, time_penalty, D, lp, phi0, switched,
                  cost):  # pragma: no cover - compiled
     """:class:`cbf_envs.rewards.LassoReward` of one step: ``(r, Phi(s'))`` with
@@ -165,7 +167,7 @@ def lasso_reward(bonus, shaping, discount, cost_weight, time_penalty, D, lp, phi
     return r, phi1
 
 
-@kernel
+@kernel(inline="always")
 def wall_stop(uni, l, arena, x, P):  # pragma: no cover - compiled
     """The arena wall of ``Simulation.step``, in place: every labelled point of ``P``
     (N, 2) clipped into ``arena = (xmin, xmax, ymin, ymax)`` and the state ``x`` moved

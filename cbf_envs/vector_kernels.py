@@ -127,12 +127,27 @@ class BatchState(NamedTuple):
     u: np.ndarray       # (B, N, 2) applied velocities
 
 
+def _inlined(f):
+    """The kernel ``f`` (of :mod:`shields.jit`) compiled again from its own source,
+    ``inline="always"``, for step_range: the same function and arithmetic (bit for bit:
+    no fast-math), without the ~0.1 us per env of a compiled call with array arguments
+    (references counted, arguments passed).
+    """
+    return kernel(inline="always")(getattr(f, "py_func", f))
+
+
+_clip_saturate = _inlined(jit.clip_saturate)
+_unicycle_advance = _inlined(jit.unicycle_advance)
+_rows_values_metric = _inlined(jit.rows_values_metric)
+_nid_points = _inlined(jit.nid_points)
+
+
 # -- the steps of step_range (inlined; they take arrays, not the bundles: an inlined
 # call that receives a bundle of arrays still costs ~0.05 us per array in numba) -------------
 @kernel(inline="always")
 def world_eval(C, bz, sidx, kc, ns, midx, inv, sc, conn, P, Pz, g, h, met):  # pragma: no cover
     """``h`` and the metric of every proposition at ``P`` (N, 2): ``Task.world``."""
-    jit.rows_values_metric(C, bz, sidx, kc, ns, P, Pz, g, h, midx, inv, sc, met)
+    _rows_values_metric(C, bz, sidx, kc, ns, P, Pz, g, h, midx, inv, sc, met)
     for r in range(conn.shape[0]):  # Connectivity.metric_value
         row, i, j = int(conn[r, 0]), int(conn[r, 1]), int(conn[r, 2])
         xi, yi, xj, yj = P[i, 0], P[i, 1], P[j, 0], P[j, 1]
@@ -144,7 +159,7 @@ def world_eval(C, bz, sidx, kc, ns, midx, inv, sc, conn, P, Pz, g, h, met):  # p
 def _points(uni, x, l, P):  # pragma: no cover - compiled
     """The labelled points of the state ``x`` (``Dynamics.point``)."""
     if uni:
-        jit.nid_points(x, l, P)
+        _nid_points(x, l, P)
     else:
         for a in range(x.shape[0]):
             P[a, 0], P[a, 1] = x[a, 0], x[a, 1]
@@ -155,7 +170,7 @@ def _advance(uni, x, u, dt, l, arena, x1, P1, P):  # pragma: no cover - compiled
     """``Simulation.step``'s dynamics and wall, in place on ``x``, ``P``."""
     n = x.shape[0]
     if uni:
-        jit.unicycle_advance(x, u, dt, l, x1, P1)
+        _unicycle_advance(x, u, dt, l, x1, P1)
         for a in range(n):
             x[a, 0], x[a, 1], x[a, 2] = x1[a, 0], x1[a, 1], x1[a, 2]
             P[a, 0], P[a, 1] = P1[a, 0], P1[a, 1]
@@ -210,7 +225,7 @@ def step_range(wr, dp, tt, rp, ot, st, A, reset, b0, b1):  # pragma: no cover - 
         st.reached[b], st.term[b], st.trunc[b], st.bad[b] = False, False, False, False
         if reset[b]:
             _points(dp.uni, x, dp.l, P)
-        elif jit.clip_saturate(A[b], 1.0, dp.scale, x, dp.uni, dp.inv_a, dp.prm, dp.hinv,
+        elif _clip_saturate(A[b], 1.0, dp.scale, x, dp.uni, dp.inv_a, dp.prm, dp.hinv,
                                u) < 0:
             st.bad[b] = True
             continue
