@@ -462,8 +462,10 @@ def env_maker(name, shielded, **kw):
 @pytest.mark.parametrize("name", SCENARIOS)
 def test_random_rollout_matches_numpy(name, shielded, calls):
     uni = cbf_envs.load_scenario(name).dynamics_kind == "unicycle"
-    used = ["clip_saturate", "outside", "encode", "table_values_metric", "signed_min",
-            "neg_sum_min"] + (["unicycle_advance"] if uni else [])
+    # (the task's signed_min / neg_sum_min run inside cbf_envs.task_kernels.task_step now:
+    # tests/test_onekernel.py spies it)
+    used = ["clip_saturate", "outside", "encode", "table_values_metric"] + (
+        ["unicycle_advance"] if uni else [])
     if shielded:
         used += ["shield_fill_table", "prefilter"]
     A = compare_rollouts(calls, env_maker(name, shielded), 300, SCENARIOS.index(name),
