@@ -226,7 +226,7 @@ def step_range(wr, dp, tt, rp, ot, st, A, reset, b0, b1):  # pragma: no cover - 
         if reset[b]:
             _points(dp.uni, x, dp.l, P)
         elif _clip_saturate(A[b], 1.0, dp.scale, x, dp.uni, dp.inv_a, dp.prm, dp.hinv,
-                               u) < 0:
+                            u) < 0:
             st.bad[b] = True
             continue
         else:
