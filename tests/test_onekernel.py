@@ -15,7 +15,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import cbf_envs  # noqa: F401  (registers the ids)
+import cbf_envs
 from cbf_envs import task_kernels, vector_kernels
 from cbf_envs.task_kernels import GAM, LP, SIG
 from cbf_envs.vector import LassoVectorEnv
@@ -219,3 +219,38 @@ def test_wall_stop_is_clip_and_state_from_point(seed, uni):
     task_kernels.wall_stop(uni, l, arena, x, P)
     np.testing.assert_allclose(P, Pw, rtol=0, atol=1e-15)
     np.testing.assert_allclose(x, xw, rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("scenario", ["surveillance", "swarm10"])
+def test_batch_equals_single_envs_at_the_wall_and_in_violation(scenario):
+    """Driven into the walls and through the obstacles: the batch's states, rewards and
+    violated names equal single envs' bit for bit (the wall and the task are one kernel)."""
+    B, T = 3, 400
+    vec = LassoVectorEnv(B, scenario, max_episode_steps=1000)
+    vec.reset(seed=2)
+    envs = [gym.make(cbf_envs.env_id(scenario), max_episode_steps=1000) for _ in range(B)]
+    for k, e in enumerate(envs):
+        e.reset(seed=2 + k)
+    rng = np.random.default_rng(3)
+    arena = np.array(envs[0].unwrapped.scenario.arena)
+    centre = np.array([(arena[0] + arena[1]) / 2 + 0.1, (arena[2] + arena[3]) / 2])
+    walls = named = 0
+    for t in range(T):
+        if t < 150:  # into the lower-left walls
+            d = -np.ones((B, vec._zero_actions.shape[1]))
+        else:  # then every robot through the centre of the arena (obstacles, connectivity)
+            d = (centre - vec.points).reshape(B, -1) * 20.0
+        A = (d + rng.normal(scale=0.3, size=d.shape)).astype(np.float32)
+        _, rew, term, trunc, info = vec.step(A)
+        for k, e in enumerate(envs):
+            _, rk, tk, uk, ik = e.step(A[k])
+            np.testing.assert_array_equal(vec.states[k], e.unwrapped.sim.x)
+            assert rew[k] == rk and term[k] == tk and trunc[k] == uk
+            assert info["violated"][k] == ik["violated"]
+            assert info["cost"][k] == ik["cost"]
+            named += bool(ik["violated"])
+        P = vec.points
+        walls += int(sum(np.isclose(P[..., c // 2], arena[c]).sum() for c in range(4)))
+        if (term | trunc).any():
+            break
+    assert walls > 0 and named > 0, (walls, named, t)
