@@ -9,14 +9,18 @@ form of :class:`cbf_envs.task.Task`), the task's cost, switching, stall counter 
 potential (:meth:`cbf_envs.task.Task.update`), the default ``"lasso"`` reward
 (:class:`cbf_envs.rewards.LassoReward`) and the observation
 (:func:`cbf_envs.kernels.encode`), plus the resets of the envs flagged for one. Every
-formula is the single env's, in the same order of operations, so a batch of B envs
-follows B single envs to the last bit (``tests/test_vector.py``). A single env is the
-batch ``B = 1`` of the same kernel.
+formula is the single env's own kernel: the task, reward and wall are
+:mod:`cbf_envs.task_kernels` (which ``Task.update``, ``LassoReward`` and
+``Simulation.step`` call for a batch of one), the rest the :mod:`shields.jit` /
+:mod:`cbf_envs.kernels` kernels the single env calls, compiled inline here (same
+source, same arithmetic), so a batch of B envs follows B single envs to the last bit
+(``tests/test_vector.py``, ``tests/test_onekernel.py``).
 
 Inputs are grouped in named bundles (``NamedTuple`` of arrays, which numba takes as
 typed tuples): :class:`WorldRows` (the propositions' rows), :class:`DynParams`,
-:class:`TaskTables` (per objective: the selections of ``Sigma_i`` and ``Gamma_i``,
-the lasso potential's literals, the successor), :class:`RewardParams`,
+:class:`~cbf_envs.task_kernels.TaskTables` (the task's own: per objective the
+selections of ``Sigma_i``, ``Gamma_i`` and the lasso potential's literals, the
+successor), :class:`RewardParams`,
 :class:`ObsTables` (per objective: the template and the affine entries) and
 :class:`BatchState` (the per-env arrays the kernel reads and writes). Per-objective
 tables of different lengths are padded to the longest, with a count per objective.
