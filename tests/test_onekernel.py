@@ -221,6 +221,7 @@ def test_wall_stop_is_clip_and_state_from_point(seed, uni):
     np.testing.assert_allclose(x, xw, rtol=0, atol=1e-15)
 
 
+@pytest.mark.skipif(not jit.ENABLED, reason="the batched mode needs the compiled kernels")
 @pytest.mark.parametrize("scenario", ["surveillance", "swarm10"])
 def test_batch_equals_single_envs_at_the_wall_and_in_violation(scenario):
     """Driven into the walls and through the obstacles: the batch's states, rewards and
@@ -237,7 +238,7 @@ def test_batch_equals_single_envs_at_the_wall_and_in_violation(scenario):
     walls = named = 0
     for t in range(T):
         if t < 150:  # into the lower-left walls
-            d = -np.ones((B, vec._zero_actions.shape[1]))
+            d = -np.ones((B, vec.single_action_space.shape[0]))
         else:  # then every robot through the centre of the arena (obstacles, connectivity)
             d = (centre - vec.points).reshape(B, -1) * 20.0
         A = (d + rng.normal(scale=0.3, size=d.shape)).astype(np.float32)
