@@ -8,7 +8,7 @@ A single :class:`cbf_envs.env.LassoEnv` is the batch of one of these kernels: it
 :func:`wall_stop`; the batched env's compiled step
 (:func:`cbf_envs.vector_kernels.step_range`) calls the same functions once per env.
 So a batch of B envs follows B single envs to the last bit by construction
-(``tests/test_vector.py``), and each formula exists once (``tests/test_onekernel.py``
+(``tests/test_vector.py``), and each formula exists once (``tests/test_task_kernels.py``
 checks both envs go through these functions, and each against its readable
 definition). They are :func:`shields.jit.kernel` functions taking arrays and scalars, compiled
 ``inline="always"`` (inlined into the batched step: a compiled call with array arguments

@@ -14,7 +14,7 @@ formula is the single env's own kernel: the task, reward and wall are
 ``Simulation.step`` call for a batch of one), the rest the :mod:`shields.jit` /
 :mod:`cbf_envs.kernels` kernels the single env calls, compiled inline here (same
 source, same arithmetic), so a batch of B envs follows B single envs to the last bit
-(``tests/test_vector.py``, ``tests/test_onekernel.py``).
+(``tests/test_vector.py``, ``tests/test_task_kernels.py``).
 
 Inputs are grouped in named bundles (``NamedTuple`` of arrays, which numba takes as
 typed tuples): :class:`WorldRows` (the propositions' rows), :class:`DynParams`,

@@ -463,7 +463,7 @@ def env_maker(name, shielded, **kw):
 def test_random_rollout_matches_numpy(name, shielded, calls):
     uni = cbf_envs.load_scenario(name).dynamics_kind == "unicycle"
     # (the task's signed_min / neg_sum_min run inside cbf_envs.task_kernels.task_step now:
-    # tests/test_onekernel.py spies it)
+    # tests/test_task_kernels.py spies it)
     used = ["clip_saturate", "outside", "encode", "table_values_metric"] + (
         ["unicycle_advance"] if uni else [])
     if shielded:
