@@ -8,9 +8,13 @@
 * :func:`encode` -- the joint observation (``ObservationBuilder.encode``; its inputs an
   :class:`ObsPlan` bundle, read by :func:`encode_plan`).
 
-Each is the one implementation of its step (no numpy twin at the call site; run them
-as Python with ``NUMBA_DISABLE_JIT=1``, see :mod:`shields.jit`); ``tests/test_kernels.py``
-checks them against plain statements of what they compute.
+``neg_sum_min``, ``outside`` and ``encode`` are ``inline="always"``: the batched env's
+step (:mod:`cbf_envs.vector_kernels`) gets them inlined (a numba call of a kernel with
+array arguments costs ~0.1 us: references counted, arguments passed), the single env
+calls the same dispatchers from Python. Each is the one implementation of its step (no
+numpy twin at the call site; run them as Python with ``NUMBA_DISABLE_JIT=1``, see
+:mod:`shields.jit`); ``tests/test_kernels.py`` checks them against plain statements of
+what they compute.
 """
 
 from __future__ import annotations
@@ -48,7 +52,7 @@ def signed_min(v, idx, sign, k0):  # pragma: no cover - compiled
     return out
 
 
-@kernel
+@kernel(inline="always")
 def neg_sum_min(v, idx, sign):  # pragma: no cover - compiled
     """``(sum of the negative entries, min)`` of ``v[idx] * sign`` (``min = inf`` if
     ``idx`` is empty): Algorithm 2's progress potential and goal test.
@@ -72,7 +76,7 @@ def to_action(u, inv_scale, out):  # pragma: no cover - compiled
             out[2 * i + c] = min(max(u[i, c] * inv_scale, -1.0), 1.0)
 
 
-@kernel
+@kernel(inline="always")
 def outside(P, arena):  # pragma: no cover - compiled
     """Whether a point of ``P`` (N, 2) is outside ``arena = (xmin, xmax, ymin, ymax)``."""
     for a in range(P.shape[0]):
@@ -102,7 +106,7 @@ class ObsPlan(NamedTuple):
     hi: np.ndarray
 
 
-@kernel
+@kernel(inline="always")
 def encode_plan(p, P, met, x, prog, out):  # pragma: no cover - compiled
     """:meth:`cbf_envs.observation.ObservationBuilder.encode` into ``out`` (float32) by the
     :class:`ObsPlan` ``p``: the template; the affine entries; the metrics ``met``; the
@@ -131,7 +135,7 @@ def encode_plan(p, P, met, x, prog, out):  # pragma: no cover - compiled
             out[j] = lo[j]
 
 
-@kernel
+@kernel(inline="always")
 def encode(tmpl, aff_col, aff_val, aff_c, aff_idx, met_idx, uni, cs_idx, lo, hi, P, met, x,
            prog, out):  # pragma: no cover - compiled
     """:func:`encode_plan` with its :class:`ObsPlan` passed as fields (the call boundary:

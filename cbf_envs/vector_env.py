@@ -13,6 +13,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from cbf_envs.env import LassoEnv
+from cbf_envs.task_kernels import GAM
 from cbf_envs.vector_kernels import BatchState, default_chunks, step_batch
 from cbf_envs.vector_tables import compile_tables
 
@@ -20,6 +21,21 @@ __all__ = ["LassoVectorEnv"]
 
 _INFO_KEYS = ("cost", "cost_literals", "cost_collision", "stage", "objective", "prefix_done",
               "cycles", "reached", "violated", "stalled", "collision")
+
+
+def _violation_table(sigma_names: list, width: int) -> tuple:
+    """``(table, bits)``: ``table[(i << L) | mask]`` the names of the literals of ``Sigma_i``
+    set in the bit mask ``mask`` (``mask = viol @ bits``, ``L`` bits), for
+    :meth:`LassoVectorEnv._infos`; ``(None, None)`` when ``Sigma_i`` is too long for it.
+    """
+    L = max((len(nm) for nm in sigma_names), default=0)
+    if L > 10 or L > width:
+        return None, None
+    table = np.empty(len(sigma_names) << L, dtype=object)
+    for i, names in enumerate(sigma_names):
+        for m in range(1 << L):
+            table[(i << L) | m] = tuple(nm for j, nm in enumerate(names) if m >> j & 1)
+    return table, (1 << np.arange(L)).astype(np.int64)
 
 
 class LassoVectorEnv(VectorEnv):
@@ -87,7 +103,7 @@ class LassoVectorEnv(VectorEnv):
             np.zeros(B, np.int64), np.zeros((B, wr.n_props)), np.zeros((B, wr.k)),
             np.zeros((B, ot.tmpl.shape[1]), np.float32), np.zeros(B), np.zeros(B, bool),
             np.zeros(B, bool), np.zeros(B), np.zeros(B), np.zeros(B, bool),
-            np.zeros((B, tt.sig_idx.shape[1]), bool), np.zeros(B, bool), np.zeros((B, n, 2)),
+            np.zeros((B, tt.sel_idx.shape[2]), bool), np.zeros(B, bool), np.zeros((B, n, 2)),
         )
         task = t.sim.task
         # (fixed-width str: a take is a copy of bytes, not B references)
@@ -95,13 +111,14 @@ class LassoVectorEnv(VectorEnv):
         self._ones = np.ones(B, bool)
         self._ones.flags.writeable = False  # every "_key" mask of a step (all envs)
         self._sigma_names = task._sigma_names
-        self._has_goal = tt.gam_n > 0
+        self._has_goal = tt.sel_n[:, GAM] > 0
         self._stall = tt.stall_steps
         self._rngs: list[np.random.Generator | None] = [None] * B
         self._autoreset = np.zeros(B, bool)
         self._empty_viol = np.empty(B, dtype=object)
         for b in range(B):
             self._empty_viol[b] = ()
+        self._viol_names = _violation_table(self._sigma_names, tt.sel_idx.shape[2])
         self._zero_actions = np.zeros((B, 2 * n))
         self._history: list[np.ndarray] = []
         self._renderer = None
@@ -302,11 +319,16 @@ class LassoVectorEnv(VectorEnv):
         anyr = reset.any()
         if anyr:
             cost = np.where(reset, 0.0, cost)
-        for b in np.flatnonzero(st.cost_lit > 0):
-            if anyr and reset[b]:
-                continue
-            names = self._sigma_names[self._last_index[b]]  # Sigma in force during the step
-            viol[b] = tuple(nm for nm, v in zip(names, st.viol[b], strict=False) if v)
+        rows = np.flatnonzero((st.cost_lit > 0) & ~reset if anyr else st.cost_lit > 0)
+        if rows.size:  # the names of the literals of the Sigma in force during the step
+            table, bits = self._viol_names
+            if table is None:
+                for b in rows:
+                    names = self._sigma_names[self._last_index[b]]
+                    viol[b] = tuple(nm for nm, v in zip(names, st.viol[b], strict=False) if v)
+            else:
+                L = bits.shape[0]
+                viol[rows] = table[(self._last_index[rows] << L) | (st.viol[rows, :L] @ bits)]
         index = st.index.copy()
         col = st.cost_col > 0
         info = {
