@@ -28,14 +28,13 @@ tables of different lengths are padded to the longest, with a count per objectiv
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import numpy as np
 
 from cbf_envs import kernels, task_kernels
 from cbf_envs.task_kernels import TaskTables
-from shields import jit
+from shields import jit, rowkernels
 from shields.jit import kernel
 from shields.threads import default_chunks, run_ranges
 
@@ -144,6 +143,7 @@ _clip_saturate = _inlined(jit.clip_saturate)
 _unicycle_advance = _inlined(jit.unicycle_advance)
 _rows_values_metric = _inlined(jit.rows_values_metric)
 _nid_points = _inlined(jit.nid_points)
+_connectivity_metric = _inlined(rowkernels.connectivity_metric)
 
 
 # -- the steps of step_range (inlined; they take arrays, not the bundles: an inlined
@@ -152,11 +152,7 @@ _nid_points = _inlined(jit.nid_points)
 def world_eval(C, bz, sidx, kc, ns, midx, inv, sc, conn, P, Pz, g, h, met):  # pragma: no cover
     """``h`` and the metric of every proposition at ``P`` (N, 2): ``Task.world``."""
     _rows_values_metric(C, bz, sidx, kc, ns, P, Pz, g, h, midx, inv, sc, met)
-    for r in range(conn.shape[0]):  # Connectivity.metric_value
-        row, i, j = int(conn[r, 0]), int(conn[r, 1]), int(conn[r, 2])
-        xi, yi, xj, yj = P[i, 0], P[i, 1], P[j, 0], P[j, 1]
-        xs = xj + conn[r, 3]
-        met[row] = math.sqrt(xs * xs + conn[r, 4]) - math.hypot(xj - xi, yj - yi)
+    _connectivity_metric(conn, P, met)
 
 
 @kernel(inline="always")

@@ -21,7 +21,6 @@ from cbf_envs.vector_kernels import (
     WorldRows,
 )
 from shields import jit
-from shields.barriers import Connectivity
 
 __all__ = ["compile_tables"]
 
@@ -53,15 +52,13 @@ def compile_tables(env: LassoEnv, max_steps: int) -> tuple | None:
     dense = w._dense_form(2 * n + 2)
     if dense is None:
         return None
-    midx, inv, sc, gen, _ = w._metric_plan(task._n_props)
-    conn = []
-    for b, r0, kk in gen:
-        if type(b) is not Connectivity or kk != 1:
-            return None
-        conn.append((r0, b.i, b.j, b.delta1, b.delta2))
+    midx, inv, sc, _, _ = w._metric_plan(task._n_props)
+    conn, rest = w.metric_terms(task._n_props)  # the single env's connectivity table
+    if rest:
+        return None
     C, bz, sidx, kc, _, ns = dense
     wr = WorldRows(C, bz, sidx, kc, int(ns), midx, inv, sc,
-                   np.array(conn, dtype=float).reshape(-1, 5), int(task._n_props), int(w.k))
+                   conn, int(task._n_props), int(w.k))
     uni = dyn.has_heading  # the unicycle's exact step (else p' = p + u dt)
     dp = DynParams(uni, float(dyn._inv_a), np.asarray(dyn._head_prm, dtype=float),
                    np.asarray(dyn._head_inv, dtype=float),

@@ -35,6 +35,7 @@ import numpy as np
 from shields import jit
 from shields import rowkernels as _rk
 from shields.barriers import Barrier
+from shields.pairbarriers import Connectivity
 from shields.quadform import check_robots, compact_form
 
 __all__ = ["RowSet", "DENSE_MAX"]
@@ -116,6 +117,7 @@ class RowSet:
         self.generic = parts.generic
         self._derive = parts.derive
         self._mplan: dict[int, tuple] = {}
+        self._mterms: dict[int, tuple] = {}
         self._quad_setup(parts)
         self._point_setup(parts.point)
         #: every row in the row table (quadratic form or a point kernel): one call
@@ -305,9 +307,29 @@ class RowSet:
         self._k.table_values_metric(*self.table(P.size + 2), P, Pz, g, h, midx, inv, sc, met)
         for bar, r0, kk in self.generic:
             h[r0 : r0 + kk] = bar.value(P)
-        for b, r0, kk in gen:
+        conn, rest = self.metric_terms(k)
+        if conn.shape[0]:
+            _rk.connectivity_metric(conn, P, met)
+        for b, r0, kk in rest:
             met[r0 : r0 + kk] = b.metric_value(P)[:kk]
         return met, h
+
+    def metric_terms(self, k: int) -> tuple[np.ndarray, list]:
+        """The terms of rows ``:k`` whose metric does not follow from ``h``: the
+        connectivity rows as a table ``(row, i, j, delta1, delta2)`` for
+        :func:`shields.rowkernels.connectivity_metric`, and the others ``(term, row,
+        rows)``, evaluated by their own :meth:`Barrier.metric_value` (built once per ``k``).
+        """
+        out = self._mterms.get(k)
+        if out is None:
+            conn, rest = [], []
+            for b, r0, kk in self._metric_plan(k)[3]:
+                if type(b) is Connectivity and kk == 1:
+                    conn.append((r0, b.i, b.j, b.delta1, b.delta2))
+                else:
+                    rest.append((b, r0, kk))
+            out = self._mterms[k] = (np.array(conn, dtype=float).reshape(-1, 5), rest)
+        return out
 
     def metric_from(self, P: np.ndarray, h: np.ndarray, k: int | None = None) -> np.ndarray:
         """The metric (:meth:`Barrier.metric` values) of rows ``:k`` (default all) of a

@@ -303,3 +303,18 @@ def rows_values_metric(C, bz, sidx, kc, ns, P, Pz, g, h, midx, inv, sc, met):  #
 def crossed(C, bz, sidx, kc, ns, P0, u, dt, h0, arena, Pz, hq, g):  # pragma: no cover
     """:func:`table_crossed` of the compact form alone."""
     return _crossed(C, bz, sidx, kc, ns, _NO_RI, _NO_PF, P0, u, dt, h0, arena, Pz, hq, g)
+
+
+@kernel
+def connectivity_metric(conn, P, met):  # pragma: no cover - compiled
+    """:meth:`shields.pairbarriers.Connectivity.metric_value` of every row of ``conn``
+    (rows ``(row, i, j, delta1, delta2)``) into ``met[row]``: ``sqrt((x_j + delta1)^2 +
+    delta2) - |p_j - p_i|`` (m). The metric is not a function of ``h`` for this row, so
+    the world evaluation of the single env (:meth:`shields.fast.RowSet.values_metric`)
+    and of the batched env (:func:`cbf_envs.vector_kernels.world_eval`) add it here.
+    """
+    for r in range(conn.shape[0]):
+        row, i, j = int(conn[r, 0]), int(conn[r, 1]), int(conn[r, 2])
+        xi, yi, xj, yj = P[i, 0], P[i, 1], P[j, 0], P[j, 1]
+        xs = xj + conn[r, 3]
+        met[row] = math.sqrt(xs * xs + conn[r, 4]) - math.hypot(xj - xi, yj - yi)
