@@ -12,17 +12,11 @@ hypothesis = pytest.importorskip("hypothesis")
 daqp = pytest.importorskip("daqp")
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
+from qp_reference import daqp_minimiser  # noqa: E402
 
 from shields.batch_qp import solve_dense  # noqa: E402
 
-
-def _daqp(G, h, r):
-    from ctypes import c_int
-
-    m = G.shape[1]
-    x, _, flag, _ = daqp.solve(2.0 * np.eye(m), -2.0 * r, np.ascontiguousarray(G), h,
-                               -1e30 * np.ones(len(h)), np.zeros(len(h), dtype=c_int))
-    return x, flag
+_daqp = daqp_minimiser
 
 
 def test_a_box_violation_alone_is_solved_by_the_start():

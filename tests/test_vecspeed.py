@@ -13,15 +13,9 @@ from shields import batch as sb
 
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
 daqp = pytest.importorskip("daqp")
+from qp_reference import daqp_minimiser  # noqa: E402
 
-
-def _daqp(G, h, r):
-    from ctypes import c_int
-
-    m = G.shape[1]
-    x, _, flag, _ = daqp.solve(2.0 * np.eye(m), -2.0 * r, np.ascontiguousarray(G), h,
-                               -1e30 * np.ones(len(h)), np.zeros(len(h), dtype=c_int))
-    return x, flag
+_daqp = daqp_minimiser
 
 
 def _recorded(scenario, B=16, steps=12, seed=0):
