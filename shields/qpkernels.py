@@ -24,6 +24,9 @@ import numpy as np
 
 from shields.jit import kernel
 
+#: (``residual`` scans rows 0..R-1 directly: no candidate list)
+_NO_CAND = np.zeros(0, dtype=np.intp)
+
 __all__ = ["residual", "prefilter", "all_finite", "cand_residual", "to_csr", "row_l1",
            "dense_pattern"]
 
@@ -128,32 +131,33 @@ def row_l1(rp, cv, l1):  # pragma: no cover - compiled
         l1[i] = a
 
 
+@kernel(inline="always")
+def _max_res(rp, ci, cv, h, u, cand, nc, direct):  # pragma: no cover - compiled
+    """``max (G u - h)`` over rows ``0..nc-1`` (``direct``) or ``cand[:nc]``; NaN if a
+    row is NaN.
+    """
+    res = -np.inf
+    for c in range(nc):
+        s = _row_res(rp, ci, cv, h, c if direct else cand[c], u)
+        if s != s:
+            return s
+        if s > res:
+            res = s
+    return res
+
+
 @kernel
 def cand_residual(rp, ci, cv, h, u, cand, nc):  # pragma: no cover - compiled
     """:func:`residual` over the rows ``cand[:nc]`` (ascending); with ``dual_qp``'s
     last list, ``max(res, 0)`` is the full residual's (the other rows are negative).
     """
-    res = -np.inf
-    for c in range(nc):
-        s = _row_res(rp, ci, cv, h, cand[c], u)
-        if s != s:
-            return s
-        if s > res:
-            res = s
-    return res
+    return _max_res(rp, ci, cv, h, u, cand, nc, False)
 
 
 @kernel
 def residual(rp, ci, cv, h, u):  # pragma: no cover - compiled
     """``max_i (G u - h)_i`` over the ``len(h)`` rows (NaN if a row is NaN)."""
-    res = -np.inf
-    for i in range(h.shape[0]):
-        s = _row_res(rp, ci, cv, h, i, u)
-        if s != s:
-            return s
-        if s > res:
-            res = s
-    return res
+    return _max_res(rp, ci, cv, h, u, _NO_CAND, h.shape[0], True)
 
 
 @kernel
