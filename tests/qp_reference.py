@@ -1,4 +1,5 @@
-"""DAQP as the reference minimiser of the shield's QPs in the tests (not a test module)."""
+"""Shared references of the shield tests: DAQP as the reference minimiser, a warm and a
+cold batched shield (not a test module)."""
 
 from ctypes import c_int
 
@@ -13,3 +14,17 @@ def daqp_minimiser(G, h, r):
     x, _, flag, _ = daqp.solve(2.0 * np.eye(m), -2.0 * r, np.ascontiguousarray(G), h,
                                -1e30 * np.ones(len(h)), np.zeros(len(h), dtype=c_int))
     return x, flag
+
+
+def warm_and_cold(B, scenario, max_episode_steps, seed):
+    """Two batched shields on ``B`` envs of ``scenario``, reset with ``seed``: the first
+    warm-starts its dual QP from the last active set, the second solves cold."""
+    from cbf_envs.vector import LassoVectorEnv
+    from shields import VectorShieldWrapper
+
+    envs = [VectorShieldWrapper(LassoVectorEnv(B, scenario, max_episode_steps=max_episode_steps))
+            for _ in range(2)]
+    envs[1]._tables = envs[1]._tables._replace(warm=False)
+    for v in envs:
+        v.reset(seed=seed)
+    return envs

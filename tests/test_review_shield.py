@@ -16,7 +16,7 @@ from shields import VectorShieldWrapper, batch_qp
 from shields import batch as sb
 
 daqp = pytest.importorskip("daqp")
-from qp_reference import daqp_minimiser  # noqa: E402
+from qp_reference import daqp_minimiser, warm_and_cold  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
 
@@ -370,11 +370,7 @@ def test_warm_start_survives_partial_resets_and_objective_changes():
     """Partial resets (``reset_mask``: the kept active sets are of the last episode) and
     objective switches: the warm-started batched shield moves every env as the cold one."""
     B = 8
-    envs = [VectorShieldWrapper(LassoVectorEnv(B, "swarm10", max_episode_steps=40))
-            for _ in range(2)]
-    envs[1]._tables = envs[1]._tables._replace(warm=False)
-    for v in envs:
-        v.reset(seed=6)
+    envs = warm_and_cold(B, "swarm10", 40, 6)
     rng = np.random.default_rng(6)
     warm_used = 0
     for t in range(90):

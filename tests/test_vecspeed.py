@@ -13,7 +13,7 @@ from shields import batch as sb
 
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
 daqp = pytest.importorskip("daqp")
-from qp_reference import daqp_minimiser  # noqa: E402
+from qp_reference import daqp_minimiser, warm_and_cold  # noqa: E402
 
 _daqp = daqp_minimiser
 
@@ -98,11 +98,7 @@ def test_row_skipping_is_a_full_scan(scenario):
 
 def test_warm_and_cold_batched_shields_agree_over_episodes():
     B, T = 8, 60
-    envs = [VectorShieldWrapper(LassoVectorEnv(B, "swarm10", max_episode_steps=25))
-            for _ in range(2)]
-    envs[1]._tables = envs[1]._tables._replace(warm=False)
-    for v in envs:
-        v.reset(seed=4)
+    envs = warm_and_cold(B, "swarm10", 25, 4)
     rng = np.random.default_rng(4)
     iters = [0, 0]
     # actions that change little from step to step, as a policy's (with i.i.d. random

@@ -1,5 +1,6 @@
-"""The split of the long ``shields`` modules (issue 16 point 5): files end where a concept
-ends, every name stays where callers import it from, old pickles still load.
+"""The split of the long modules (issue 16 point 5) of ``shields`` and of the batched env
+and shield: files end where a concept ends, every name stays where callers import it
+from, old pickles still load, ``shields`` imports neither ``cbf_envs`` nor ``agents``.
 """
 
 import importlib
@@ -32,6 +33,12 @@ MOVED = {
     "shields.shieldtypes": ("shields.shield", [
         "TIMING_KEYS", "_ATOMIC", "InfoDict", "SafetyTerm", "GoalSpec", "StepContext",
         "_new_context", "ShieldResult", "alpha_dt_error"]),
+    "cbf_envs.vector_env": ("cbf_envs.vector", ["LassoVectorEnv"]),
+    "cbf_envs.vector_tables": ("cbf_envs.vector", ["compile_tables"]),
+    "shields.batch_csr": ("shields.batch_qp", [
+        "to_csr", "_row_dot", "row_l1", "cand_residual", "csr_residual", "csr_prefilter"]),
+    "shields.batch_tables": ("shields.batch_kernel", [
+        "ShieldTables", "ShieldBatch", "compile_shield", "new_batch", "dense_rows"]),
 }
 
 
@@ -44,11 +51,27 @@ def test_moved_names_are_the_same_objects_at_the_old_path(new):
 
 
 @pytest.mark.parametrize("mod", ["shields.jit", "shields.barriers", "shields.problem",
-                                 "shields.solvers", "shields.shield", *sorted(MOVED)])
+                                 "shields.solvers", "shields.shield", "cbf_envs.vector",
+                                 "shields.batch", "shields.batch_qp", "shields.batch_kernel",
+                                 *sorted(MOVED)])
 def test_every_public_name_is_importable(mod):
     m = importlib.import_module(mod)
     missing = [n for n in m.__all__ if not hasattr(m, n)]
     assert not missing
+
+
+def test_old_public_names_are_still_listed():
+    """The ``__all__`` of the split modules as before the split."""
+    expect = {
+        "cbf_envs.vector": {"LassoVectorEnv", "make_vector", "looped", "to_sb3",
+                            "compile_tables"},
+        "shields.batch_qp": {"to_csr", "dual_qp", "csr_residual", "cand_residual",
+                             "csr_prefilter", "row_l1", "solve_dense", "QPScratch"},
+        "shields.batch_kernel": {"ShieldTables", "ShieldBatch", "compile_shield", "new_batch",
+                                 "shield_range", "run_shield", "dense_rows"},
+    }
+    for mod, names in expect.items():
+        assert set(importlib.import_module(mod).__all__) == names, mod
 
 
 def test_problem_setup_is_a_base_of_problem():
@@ -90,7 +113,8 @@ def test_pickles_of_the_old_module_paths_still_load():
 
 
 def test_shields_still_imports_neither_cbf_envs_nor_agents():
-    mods = ", ".join(["shields", "shields.shield", *sorted(MOVED)])
+    mods = ", ".join(["shields", "shields.shield", "shields.batch", "shields.batch_qp",
+                      "shields.batch_kernel", *sorted(m for m in MOVED if m.startswith("shields"))])
     code = (f"import sys, importlib\nfor m in '{mods}'.split(', '): importlib.import_module(m)\n"
             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('cbf_envs', 'agents')))")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
