@@ -20,13 +20,37 @@ __all__ = ["head_write", "head_gauge", "gauges", "clip_saturate", "nid_points",
 
 
 @kernel(inline="always")
+def _cos_sin_delta(prm):  # pragma: no cover - compiled
+    """``(cos delta, sin delta)`` of the heading-limit parameters (``prm[4:6]``, or from
+    ``prm[2]`` for a 4-entry ``prm`` of an older pickle).
+    """
+    if prm.shape[0] >= 6:
+        return prm[4], prm[5]
+    return math.cos(prm[2]), math.sin(prm[2])
+
+
+@kernel(inline="always")
+def _head_at(sn, cs, cd, sd, nh, hd):  # pragma: no cover - compiled
+    """``(sin ph, cos ph)`` of the wheel head ``hd``: ``ph = theta`` for one head, else
+    ``theta -+ delta`` (angle addition on ``sin theta = sn``, ``cos theta = cs``).
+    """
+    if nh == 1:
+        return sn, cs
+    if hd == 0:
+        return sn * cd - cs * sd, cs * cd + sn * sd
+    return sn * cd + cs * sd, cs * cd - sn * sd
+
+
+@kernel(inline="always")
 def head_write(th, prm, buf, idx, o):  # pragma: no cover - compiled
     """Write the heading-dependent limit rows of a unicycle (``Unicycle.limit_rows``
     rows ``8:``) at heading ``th`` into ``buf[idx[o + 2k]], buf[idx[o + 2k + 1]]``;
-    ``prm = (wmax dt, L / 2l, delta, heads)``. Returns the number of rows.
+    ``prm = (wmax dt, L / 2l, delta, heads, cos delta, sin delta)`` (the last two
+    computed here when absent: a 4-entry ``prm``). Returns the number of rows.
     """
-    om_c, wk, dl, nh = prm[0], prm[1], prm[2], int(prm[3])
+    om_c, wk, nh = prm[0], prm[1], int(prm[3])
     sn, cs = math.sin(th), math.cos(th)
+    cd, sd = _cos_sin_delta(prm)
     buf[idx[o]] = -sn
     buf[idx[o + 1]] = cs
     buf[idx[o + 2]] = sn
@@ -39,8 +63,7 @@ def head_write(th, prm, buf, idx, o):  # pragma: no cover - compiled
         buf[idx[o + 7]] = -cs - om_c * sn
         k = 4
     for hd in range(nh):
-        ph = th if nh == 1 else (th - dl if hd == 0 else th + dl)
-        sp, cp = math.sin(ph), math.cos(ph)
+        sp, cp = _head_at(sn, cs, cd, sd, nh, hd)
         a1x, a1y = cp - wk * sp, sp + wk * cp  # e + wk n
         a2x, a2y = cp + wk * sp, sp - wk * cp  # e - wk n
         j = o + 2 * k
@@ -63,8 +86,9 @@ def head_gauge(th, ux, uy, prm, hinv):  # pragma: no cover - compiled
     """
     if hinv.shape[0] == 0:
         return 0.0
-    om_c, wk, dl, nh = prm[0], prm[1], prm[2], int(prm[3])
+    om_c, wk, nh = prm[0], prm[1], int(prm[3])
     sn, cs = math.sin(th), math.cos(th)
+    cd, sd = _cos_sin_delta(prm)
     q = cs * uy - sn * ux  # n . u
     v = cs * ux + sn * uy  # e . u
     g = abs(q) * hinv[0]
@@ -73,8 +97,7 @@ def head_gauge(th, ux, uy, prm, hinv):  # pragma: no cover - compiled
         g = max(g, (abs(q) - om_c * v) * hinv[2])
         k = 4
     for hd in range(nh):
-        ph = th if nh == 1 else (th - dl if hd == 0 else th + dl)
-        sp, cp = math.sin(ph), math.cos(ph)
+        sp, cp = _head_at(sn, cs, cd, sd, nh, hd)
         v2 = cp * ux + sp * uy
         q2 = cp * uy - sp * ux
         g = max(g, max(abs(v2 + wk * q2), abs(v2 - wk * q2)) * hinv[k])
@@ -149,31 +172,56 @@ def nid_points(x, l, out):  # pragma: no cover - compiled
 
 @kernel
 def unicycle_advance(x, u, dt, l, x1, P1):  # pragma: no cover - compiled
-    """Exact unicycle step (see ``Unicycle.step``): state ``x1`` (N, 3), points ``P1``."""
+    """Exact unicycle step (see ``Unicycle.step``): state ``x1`` (N, 3), points ``P1``.
+
+    The closed form ``tan(psi'/2) = tan(psi/2) exp(-|u| dt / l)`` (``psi`` the heading
+    relative to ``u``) in half-angle algebra on ``(cos, sin)``: ``tan(psi/2) =
+    sin psi / (1 + cos psi)`` for ``|psi| <= pi/2``, else ``cot(psi/2) = sin psi /
+    (1 - cos psi)`` (no cancellation either way; ``psi = +-pi``, backwards, stays), so a
+    robot costs one ``sin``/``cos`` of its heading, one ``exp`` and one ``atan2`` for the
+    new heading (the angle form took eleven such calls; both agree to 1e-15).
+    """
     k = -dt / l
     pi = math.pi
     two_pi = 2.0 * math.pi
     for i in range(x.shape[0]):
         bx, by, th = x[i, 0], x[i, 1], x[i, 2]
+        sn, cs = math.sin(th), math.cos(th)
         ux, uy = u[i, 0], u[i, 1]
-        px = bx + l * math.cos(th) + ux * dt
-        py = by + l * math.sin(th) + uy * dt
+        px = bx + l * cs + ux * dt
+        py = by + l * sn + uy * dt
         speed = math.hypot(ux, uy)
-        if speed == 0.0:
-            theta = th
+        if speed == 0.0:  # the heading stays
+            c1, s1 = cs, sn
+            theta = (th + pi) % two_pi - pi
         else:
-            phi = math.atan2(uy, ux)
-            psi = (th - phi + pi) % two_pi - pi
-            if abs(abs(psi) - pi) >= 1e-12:  # psi = +-pi (backwards) stays
-                psi = 2.0 * math.atan(math.tan(0.5 * psi) * math.exp(speed * k))
-            theta = phi + psi
-        theta = (theta + pi) % two_pi - pi
-        x1[i, 0] = px - l * math.cos(theta)
-        x1[i, 1] = py - l * math.sin(theta)
+            cp, sp = ux / speed, uy / speed  # the direction phi of u
+            cq = cs * cp + sn * sp  # cos psi, psi = theta - phi
+            sq = sn * cp - cs * sp  # sin psi
+            e = math.exp(speed * k)
+            if cq >= 0.0:
+                t = sq / (1.0 + cq) * e  # tan(psi'/2), |t| <= 1
+                t2 = t * t
+                d = 1.0 / (1.0 + t2)
+                cn, sw = (1.0 - t2) * d, 2.0 * t * d
+            else:
+                w = sq / (1.0 - cq) / e  # cot(psi'/2)
+                if abs(w) < 1e150:
+                    w2 = w * w
+                    d = 1.0 / (1.0 + w2)
+                    cn, sw = (w2 - 1.0) * d, 2.0 * w * d
+                else:  # (exp underflow: aligned with u)
+                    cn, sw = 1.0, 0.0
+            c1 = cp * cn - sp * sw  # theta' = phi + psi'
+            s1 = sp * cn + cp * sw
+            theta = math.atan2(s1, c1)
+            if theta >= pi:  # [-pi, pi), as the wrap
+                theta -= two_pi
+        x1[i, 0] = px - l * c1
+        x1[i, 1] = py - l * s1
         x1[i, 2] = theta
         P1[i, 0] = px
         P1[i, 1] = py
-
 
 
 @kernel

@@ -143,7 +143,8 @@ class Unicycle(Dynamics):
         nom = 4 if self._om_c > 0 else 2
         self._head_b = np.array([l * wm] * nom + [wheel_b] * (4 * self._nhead))
         self._head_inv_ = 1.0 / self._head_b
-        self._head_prm_ = np.array([self._om_c, self._wk, self._delta, float(self._nhead)])
+        self._head_prm_ = np.array([self._om_c, self._wk, self._delta, float(self._nhead),
+                                    math.cos(self._delta), math.sin(self._delta)])
         self._bind_limits()
 
     STATE_DIM: ClassVar[int] = 3
