@@ -14,13 +14,10 @@ from gymnasium.vector.utils import batch_space
 
 from cbf_envs.env import LassoEnv
 from cbf_envs.task_kernels import GAM
-from cbf_envs.vector_kernels import BatchState, default_chunks, step_batch
+from cbf_envs.vector_kernels import BatchState, default_chunks, info_arrays, step_batch
 from cbf_envs.vector_tables import compile_tables
 
 __all__ = ["LassoVectorEnv"]
-
-_INFO_KEYS = ("cost", "cost_literals", "cost_collision", "stage", "objective", "prefix_done",
-              "cycles", "reached", "violated", "stalled", "collision")
 
 
 def _violation_table(sigma_names: list, width: int) -> tuple:
@@ -310,41 +307,32 @@ class LassoVectorEnv(VectorEnv):
 
     def _infos(self, reset: np.ndarray, present: np.ndarray | None = None) -> dict:
         """The vector info of the last kernel call (Gymnasium's ``_key`` masks: the envs
-        ``present``, default all).
+        ``present``, default all). The arrays are fresh every call
+        (:func:`~cbf_envs.vector_kernels.info_arrays`, one compiled pass).
         """
         st = self._st
         ones = self._ones if present is None else present
-        cost = st.cost_lit + st.cost_col
+        table, bits = self._viol_names
+        L = 0 if table is None else bits.shape[0]
+        f, i, m, rows, codes = info_arrays(st.cost_lit, st.cost_col, reset, st.index, st.since,
+                                           self._stall, self._has_goal, st.prefix, st.cycles,
+                                           st.reached, st.viol, self._last_index, L)
         viol = self._empty_viol.copy()
-        anyr = reset.any()
-        if anyr:
-            cost = np.where(reset, 0.0, cost)
-        rows = np.flatnonzero((st.cost_lit > 0) & ~reset if anyr else st.cost_lit > 0)
         if rows.size:  # the names of the literals of the Sigma in force during the step
-            table, bits = self._viol_names
             if table is None:
                 for b in rows:
                     names = self._sigma_names[self._last_index[b]]
                     viol[b] = tuple(nm for nm, v in zip(names, st.viol[b], strict=False) if v)
             else:
-                L = bits.shape[0]
-                viol[rows] = table[(self._last_index[rows] << L) | (st.viol[rows, :L] @ bits)]
-        index = st.index.copy()
-        col = st.cost_col > 0
-        info = {
-            "cost": cost, "cost_literals": np.where(reset, 0.0, st.cost_lit) if anyr
-            else st.cost_lit.copy(),
-            "cost_collision": np.where(reset, 0.0, st.cost_col) if anyr else st.cost_col.copy(),
-            "stage": index, "objective": self._obj_names[index],
-            "prefix_done": st.prefix.copy(), "cycles": st.cycles.copy(),
-            "reached": st.reached.copy(), "violated": viol,
-            "stalled": (st.since >= self._stall) & self._has_goal[index], "collision": col,
+                viol[rows] = table[codes]
+        return {
+            "cost": f[0], "_cost": ones, "cost_literals": f[1], "_cost_literals": ones,
+            "cost_collision": f[2], "_cost_collision": ones, "stage": i[0], "_stage": ones,
+            "objective": self._obj_names[i[0]], "_objective": ones,
+            "prefix_done": m[0], "_prefix_done": ones, "cycles": i[1], "_cycles": ones,
+            "reached": m[1], "_reached": ones, "violated": viol, "_violated": ones,
+            "stalled": m[2], "_stalled": ones, "collision": m[3], "_collision": ones,
         }
-        out: dict[str, Any] = {}
-        for k in _INFO_KEYS:
-            out[k] = info[k]
-            out["_" + k] = ones
-        return out
 
     def render(self):
         if self.mode == "loop":

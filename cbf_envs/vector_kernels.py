@@ -38,7 +38,7 @@ from shields import jit, rowkernels
 from shields.jit import kernel
 from shields.threads import default_chunks, run_ranges
 
-__all__ = ["WorldRows", "DynParams", "TaskTables", "RewardParams", "ObsTables",
+__all__ = ["info_arrays", "WorldRows", "DynParams", "TaskTables", "RewardParams", "ObsTables",
            "BatchState", "step_batch", "step_range", "default_chunks"]
 
 
@@ -283,3 +283,42 @@ def step_range_flat(  # pragma: no cover - compiled
         st_cycles, st_prefix, st_armed, st_best, st_since, st_phi, st_rphi, st_elapsed, st_met,
         st_h, st_obs, st_reward, st_term, st_trunc, st_cost_lit, st_cost_col, st_reached,
         st_viol, st_bad, st_u), A, reset, b0, b1)
+
+
+@kernel
+def info_arrays(cost_lit, cost_col, reset, index, since, stall, has_goal, prefix, cycles,
+                reached, viol, last_index, L):  # pragma: no cover - compiled
+    """The arrays of the vector ``info`` of the last kernel call, fresh, in one pass:
+    ``f`` (3, B) = cost, cost_literals, cost_collision (0 where ``reset``); ``i`` (2, B)
+    = stage, cycles; ``m`` (4, B) = prefix_done, reached, stalled (``since >= stall``
+    with a goal in the objective), collision (``cost_col > 0``); and, for the envs with
+    a literal cost, ``rows`` and ``codes = (last_index << L) | mask`` (``mask`` bit ``j``:
+    literal ``j < L`` of ``Sigma_{last_index}`` violated; ``L`` = 0: no codes).
+    """
+    B = cost_lit.shape[0]
+    f = np.empty((3, B))
+    i = np.empty((2, B), np.int64)
+    m = np.empty((4, B), np.bool_)
+    rows = np.empty(B, np.int64)
+    codes = np.empty(B, np.int64)
+    nr = 0
+    for b in range(B):
+        cl, cc = cost_lit[b], cost_col[b]
+        if reset[b]:
+            cl, cc = 0.0, 0.0
+        f[0, b], f[1, b], f[2, b] = cl + cc, cl, cc
+        k = index[b]
+        i[0, b], i[1, b] = k, cycles[b]
+        m[0, b], m[1, b] = prefix[b], reached[b]
+        m[2, b] = since[b] >= stall and has_goal[k]
+        m[3, b] = cost_col[b] > 0
+        if cl > 0:
+            c = 0
+            for j in range(L):
+                if viol[b, j]:
+                    c |= 1 << j
+            rows[nr] = b
+            codes[nr] = (last_index[b] << L) | c
+            nr += 1
+    return f, i, m, rows[:nr], codes[:nr]
+
