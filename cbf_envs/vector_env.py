@@ -103,8 +103,9 @@ class LassoVectorEnv(VectorEnv):
             np.zeros((B, tt.sel_idx.shape[2]), bool), np.zeros(B, bool), np.zeros((B, n, 2)),
         )
         task = t.sim.task
-        # (fixed-width str: a take is a copy of bytes, not B references)
-        self._obj_names = np.array([str(o) for o in task.objectives])
+        # (object, as Gymnasium's vector info of str values: a take copies B references,
+        # 6 us at B = 1024 with its free, against 12-18 us for a fixed-width str array)
+        self._obj_names = np.array([str(o) for o in task.objectives], dtype=object)
         self._ones = np.ones(B, bool)
         self._ones.flags.writeable = False  # every "_key" mask of a step (all envs)
         self._sigma_names = task._sigma_names

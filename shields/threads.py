@@ -101,10 +101,13 @@ class _Job:
             raise self.err
 
 
-def run_ranges(fn, B: int, chunks: int, pieces_per_thread: int = 4) -> None:
+def run_ranges(fn, B: int, chunks: int, pieces_per_thread: int = 2) -> None:
     """``fn(b0, b1)`` over contiguous ranges of ``range(B)`` on ``chunks`` threads (the
     caller and ``chunks - 1`` pool threads), ``pieces_per_thread`` ranges each, taken
-    dynamically (a thread slowed by other processes takes fewer).
+    dynamically (a thread slowed by other processes takes fewer). Each piece is one
+    call of a kernel with about 70 array arguments, ~5.5 us of dispatch under the GIL:
+    2 pieces per thread stepped surveillance at B = 1024 in 840-874 us, 4 in 904-914
+    (idle machine, 2 threads).
     """
     chunks = max(1, min(int(chunks), B))
     if chunks == 1:

@@ -122,6 +122,56 @@ def test_unicycle_step_matches_the_reference(n, dt):
             rtol=0, atol=1e-15)
 
 
+@pytest.mark.parametrize("dt", [DT, 0.5])
+def test_unicycle_step_at_extreme_speeds_matches_the_reference(dt):
+    """The half-angle form at its ends: ``exp(-|u| dt / l)`` underflowing to 0 (the
+    heading turns onto ``u``), tiny and subnormal inputs, headings near ``+-pi`` and
+    inputs almost straight behind the heading (``cos psi`` near -1, ``cot(psi/2)``
+    near 0)."""
+    dyn = Unicycle(max_speed=0.2, projection_distance=0.05)
+    rng = np.random.default_rng(77)
+    for scale in (1e-300, 1e-9, 0.15, 40.0, 1e4):
+        for _ in range(50):
+            x = random_state(rng, dyn, 4)
+            x[0, 2] = np.pi - 1e-14  # near the wrap
+            u = rng.normal(scale=scale, size=(4, 2))
+            if scale <= 0.15:  # almost straight behind (at higher speeds the result
+                # depends on pi - psi times exp(|u| dt / l): ill-conditioned in any form)
+                th = x[1, 2] + np.pi + 1e-9 * rng.normal()
+                u[1] = scale * np.array([math.cos(th), math.sin(th)])
+            x_ref, p_ref = reference_unicycle_step(x, u, dt, dyn.projection_distance)
+            x1, P1 = dyn.advance(x, u, dt)
+            assert np.all(np.isfinite(x1))
+            assert np.all((-np.pi <= x1[:, 2]) & (x1[:, 2] < np.pi))
+            np.testing.assert_allclose(x1[:, :2], x_ref[:, :2], rtol=0, atol=1e-12)
+            np.testing.assert_allclose(wrap(x1[:, 2] - x_ref[:, 2]), 0.0, atol=1e-12)
+            np.testing.assert_allclose(P1, p_ref, rtol=1e-15, atol=1e-15)
+    x = np.array([[0.0, 0.0, 0.3]])
+    x1, _ = dyn.advance(x, np.array([[0.0, 1e4]]), 0.5)  # exp(-1e5): aligned with u
+    assert x1[0, 2] == pytest.approx(np.pi / 2, abs=1e-15)
+
+
+def test_heading_limits_of_an_older_pickle_are_the_same():
+    """A unicycle pickled before ``cos delta, sin delta`` joined its heading parameters
+    (4 entries) gauges and saturates as a new one (the kernels compute them)."""
+    dyn = make_dyn("rob")
+    assert dyn._head_prm.shape == (6,)
+    old = make_dyn("rob")
+    old._head_prm = old._head_prm[:4].copy()
+    rng = np.random.default_rng(5)
+    for _ in range(30):
+        x = random_state(rng, dyn, 3)
+        for u in limit_inputs(rng, dyn, x):
+            np.testing.assert_allclose(old.gauge(x, u), dyn.gauge(x, u), rtol=1e-14,
+                                       atol=1e-15)
+            np.testing.assert_allclose(old.gauge(x, u), reference_gauge(dyn, x, u),
+                                       rtol=1e-12, atol=1e-14)
+            a = u.reshape(-1) / dyn.max_speed
+            np.testing.assert_allclose(old.clip_saturate(x, a, dyn.max_speed),
+                                       dyn.clip_saturate(x, a, dyn.max_speed), rtol=1e-14,
+                                       atol=1e-15)
+
+
 def test_unicycle_backwards_equilibrium_is_kept():
     dyn = Unicycle()
     x = np.array([[0.0, 0.0, 0.7]])
