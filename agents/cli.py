@@ -77,7 +77,7 @@ def _key(k: str) -> str:
 
 
 def cmd_show(args) -> int:
-    sc = _scenario(args.scenario)
+    sc = _scenario(args.scenario, args.seed, _map_kwargs(args))
     print("\n".join(_toml(sc.to_dict())))
     print()
     print("# " + sc.lasso().describe().replace("\n", "\n# "))
@@ -88,7 +88,7 @@ def cmd_show(args) -> int:
 
 
 def cmd_check(args) -> int:
-    sc = _scenario(args.scenario)
+    sc = _scenario(args.scenario, args.seed, _map_kwargs(args))
     lasso = sc.lasso()
     print(f"ok: {sc.name}: {sc.n} robots ({sc.dynamics_kind}), {len(sc.regions)} regions, "
           f"spec parses, starts are safe")
@@ -104,7 +104,8 @@ def cmd_check(args) -> int:
 
 def cmd_run(args) -> int:
     res = run_scenario(args.scenario, args.policy, args.shield, args.steps, args.seed,
-                       args.formulation, args.solver, plant=args.plant)
+                       args.formulation, args.solver, plant=args.plant,
+                       map_kwargs=_map_kwargs(args))
     print("\n".join(_summary(res)))
     if args.save:
         np.savez(args.save, **res["traj"])

@@ -34,7 +34,25 @@ _steps = _int_at_least(1, "--steps")
 _seed = _int_at_least(0, "--seed")
 
 
-def _scenario(s: str):
+#: The map families ``show``/``check``/``run`` take by name: map ``--seed`` of their env.
+MAP_FAMILIES = {"random": ("cbf_envs.random_maps", "RandomLassoEnv"),
+                "trap": ("cbf_envs.trap_maps", "TrapLassoEnv")}
+
+
+def _scenario(s: str, seed: int = 0, map_kwargs: dict | None = None):
+    """The scenario named ``s`` (built-in or TOML path), or for ``random``/``trap`` map
+    ``seed`` of ``cbf_envs/RandomLasso-v0`` / ``TrapLasso-v0`` (what ``reset(seed=seed)``
+    draws there, with the env options ``map_kwargs``: ``check``, ``difficulty``, ...).
+    """
+    if s in MAP_FAMILIES:
+        import importlib
+
+        mod, cls = MAP_FAMILIES[s]
+        env = getattr(importlib.import_module(mod), cls)(**(map_kwargs or {}))
+        env.reset(seed=int(seed))
+        sc = env.scenario
+        env.close()
+        return sc
     from cbf_envs.scenario import load_scenario
 
     return load_scenario(s)

@@ -30,10 +30,19 @@ def _add_inspect(sub) -> None:
     sub.add_parser("list", help="built-in scenarios and their Gymnasium ids")
     s = sub.add_parser("show", help="print a scenario with every default and its lasso")
     s.add_argument("scenario")
+    _map_seed(s)
     s = sub.add_parser("check", help="validate a scenario (and optionally run the baseline)")
     s.add_argument("scenario")
     s.add_argument("--baseline", action="store_true", help="also run Algorithm 2 on it")
     s.add_argument("--steps", type=_steps, default=None)
+    _map_seed(s)
+
+
+def _map_seed(s) -> None:
+    """``--seed`` (the map of ``random``/``trap``) and the map flags, for show/check."""
+    s.add_argument("--seed", type=_seed, default=0,
+                   help="random/trap: the map (what reset(seed=SEED) draws; default 0)")
+    _map_flags(s)
 
 
 def _add_run(sub) -> None:
@@ -53,6 +62,7 @@ def _add_run(sub) -> None:
     s.add_argument("--plant", choices=["exact", "robotarium"], default=None,
                    help="exact: the model's own step; robotarium: rps steps the robots and "
                         "counts its errors (default: the scenario's plant)")
+    _map_flags(s)
 
 
 def _add_train(sub) -> None:
@@ -153,7 +163,9 @@ def _add_bench(sub) -> None:
 
 
 def _map_flags(s) -> None:
-    """The map flags of ``train`` and ``evaluate`` (see :func:`_map_kwargs`)."""
+    """The map flags of ``train``, ``evaluate``, ``run``, ``show`` and ``check`` (see
+    :func:`agents.cli._map_kwargs`).
+    """
     g = s.add_mutually_exclusive_group()
     g.add_argument("--raw-maps", action="store_true",
                    help="random/trap: unchecked maps (check=False; the default for trap)")

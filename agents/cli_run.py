@@ -31,14 +31,19 @@ def run_scenario(
     formulation: str | None = None,
     solver: str | None = None,
     plant: str | None = None,
+    map_kwargs: dict | None = None,
 ) -> dict:
-    """Run one episode; return the trajectory, the monitor report and run statistics."""
+    """Run one episode; return the trajectory, the monitor report and run statistics.
+
+    ``scenario`` ``"random"`` / ``"trap"`` runs map ``seed`` of that family (its env
+    options ``map_kwargs``: ``check``, ``difficulty``, ``shapes``).
+    """
     from cbf_envs.env import LassoEnv
     from cbf_envs.monitor import monitor
     from shields.wrappers import ShieldWrapper
 
     _check_run_args(steps, seed)
-    sc = _scenario(scenario)
+    sc = _scenario(scenario, seed, map_kwargs)
     if solver:
         sc = sc.with_cbf(solver=solver)
     base = _make_env(LassoEnv, sc, formulation, plant)

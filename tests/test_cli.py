@@ -239,3 +239,45 @@ def test_cli_parser_description_is_the_module_docstring_line():
     from agents import cli
 
     assert cli.build_parser().description == cli.__doc__.split("\n\n")[0]
+
+
+def test_cli_show_check_run_take_the_map_families(tmp_path, capsys):
+    """``cbf-envs list`` names ``random`` and ``trap``; ``show``/``check``/``run`` take them
+    too: map ``--seed`` of the env (what ``reset(seed=SEED)`` draws), with the map flags."""
+    import gymnasium as gym
+
+    import cbf_envs  # noqa: F401  (registers the ids)
+
+    assert main(["show", "random", "--seed", "3", "--raw-maps"]) == 0
+    a = capsys.readouterr().out
+    assert main(["show", "random", "--seed", "3", "--raw-maps"]) == 0
+    assert capsys.readouterr().out == a
+    assert main(["show", "random", "--seed", "4", "--raw-maps"]) == 0
+    assert capsys.readouterr().out != a
+    env = gym.make("cbf_envs/RandomLasso-v0", check=False).unwrapped
+    env.reset(seed=3)
+    assert f'spec = "{env.scenario.spec_text}"' in a
+    env.close()
+    # a hard trap map: Algorithm 2 stalls there (exit 1), the planner-proven map is valid
+    assert main(["check", "trap", "--seed", "2", "--baseline", "--steps", "400"]) == 1
+    assert "baseline (Algorithm 2): FAILS" in capsys.readouterr().out
+    path = tmp_path / "t.json"
+    assert main(["run", "trap", "--seed", "2", "--difficulty", "easy", "--policy", "greedy",
+                 "--shield", "--steps", "300", "--json", str(path)]) == 0
+    d = json.loads(path.read_text())
+    assert d["cost"] == 0
+    env = gym.make("cbf_envs/TrapLasso-v0", difficulty="easy").unwrapped
+    env.reset(seed=2)
+    out = capsys.readouterr().out
+    assert env.scenario.name in out
+    env.close()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["run", "surveillance", "--raw-maps"], "are for 'random' and 'trap' only"),
+    (["show", "random", "--difficulty", "easy"], "--difficulty is for the 'trap' scenario"),
+    (["check", "trap", "--shapes", "mixed"], "--shapes is for the 'random' scenario"),
+])
+def test_cli_map_flags_elsewhere_exit_2(argv, message):
+    p = subprocess.run(CLI + argv, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and message in p.stderr and "Traceback" not in p.stderr
