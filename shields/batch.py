@@ -195,6 +195,7 @@ class VectorShieldWrapper(gym.vector.VectorWrapper):
             if auto[b]:
                 continue
             safe[b], sinfos[b] = core.filter(A[b])
+            sinfos[b]["path"] = "single"  # (every env here takes the single shield)
         obs, rew, term, trunc, info = env.step(safe)
         vec: dict = {}
         for b, s in sinfos.items():

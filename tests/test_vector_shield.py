@@ -152,3 +152,9 @@ def test_loop_mode_vector_env_is_shielded_env_by_env():
     vec.reset(seed=0)
     _, _, _, _, info = vec.step(np.ones(vec.action_space.shape, np.float32))
     assert info["_shield"].all() and "rung" in info["shield"]
+    # the batched mode's keys, "path" included (every env takes the single shield here)
+    bat = VectorShieldWrapper(LassoVectorEnv(2, "corridor"))
+    bat.reset(seed=0)
+    _, _, _, _, binfo = bat.step(np.ones(bat.action_space.shape, np.float32))
+    assert set(info["shield"]) == set(binfo["shield"])
+    assert list(info["shield"]["path"]) == ["single", "single"]
