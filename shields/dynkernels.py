@@ -205,13 +205,17 @@ def unicycle_advance(x, u, dt, l, x1, P1):  # pragma: no cover - compiled
                 d = 1.0 / (1.0 + t2)
                 cn, sw = (1.0 - t2) * d, 2.0 * t * d
             else:
-                w = sq / (1.0 - cq) / e  # cot(psi'/2)
-                if abs(w) < 1e150:
-                    w2 = w * w
-                    d = 1.0 / (1.0 + w2)
-                    cn, sw = (w2 - 1.0) * d, 2.0 * w * d
-                else:  # (exp underflow: aligned with u)
-                    cn, sw = 1.0, 0.0
+                w = sq / (1.0 - cq)  # cot(psi/2)
+                if w == 0.0:  # psi = +-pi: straight backwards, an equilibrium
+                    cn, sw = -1.0, 0.0
+                else:
+                    w = w / e  # cot(psi'/2)
+                    if not (abs(w) >= 1e150):  # (NaN too: it propagates)
+                        w2 = w * w
+                        d = 1.0 / (1.0 + w2)
+                        cn, sw = (w2 - 1.0) * d, 2.0 * w * d
+                    else:  # (exp underflow: aligned with u)
+                        cn, sw = 1.0, 0.0
             c1 = cp * cn - sp * sw  # theta' = phi + psi'
             s1 = sp * cn + cp * sw
             theta = math.atan2(s1, c1)

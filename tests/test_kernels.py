@@ -149,6 +149,10 @@ def test_unicycle_step_at_extreme_speeds_matches_the_reference(dt):
     x = np.array([[0.0, 0.0, 0.3]])
     x1, _ = dyn.advance(x, np.array([[0.0, 1e4]]), 0.5)  # exp(-1e5): aligned with u
     assert x1[0, 2] == pytest.approx(np.pi / 2, abs=1e-15)
+    x = np.array([[0.0, 0.0, 0.0], [0.1, 0.2, np.nan]])
+    x1, _ = dyn.advance(x, np.array([[-1e4, 0.0], [0.1, 0.0]]), 0.5)
+    assert x1[0, 2] == 0.0  # straight backwards stays, whatever the speed
+    assert np.isnan(x1[1]).all()  # a NaN heading is not turned into a finite one
 
 
 def test_heading_limits_of_an_older_pickle_are_the_same():
