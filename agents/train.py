@@ -58,13 +58,19 @@ __all__ = [
     "DEFAULT_TRAIN_EPISODE_STEPS",
 ]
 
-#: Hyperparameters used unless ``algo_kwargs`` overrides them (see docs/results.md).
+#: Hyperparameters used unless ``algo_kwargs`` overrides them (see docs/results.md). PPO:
+#: ``n_steps=1024`` per env and ``learning_rate=3e-4`` (SB3's usual learning rate, 4096
+#: samples per update with 4 envs). Shielded PPO from scratch on surveillance, fixed
+#: start, 1 M steps: 4 of 5 seeds finished the prefix with them (0 of 5 and 0 of 1 with
+#: the earlier ``n_steps=256``, ``learning_rate=1e-3``); residual PPO on
+#: greedy-preposition did 8 suffix cycles where the earlier ones did 7 (docs/results.md,
+#: "Standard PPO settings").
 DEFAULT_ALGO_KWARGS: dict[str, dict[str, Any]] = {
     "ppo": {
-        "n_steps": 256,
+        "n_steps": 1024,
         "batch_size": 256,
         "n_epochs": 10,
-        "learning_rate": 1e-3,
+        "learning_rate": 3e-4,
         "gamma": 0.997,  # agents.curriculum.DEFAULT_GAMMA: one objective's horizon
         "gae_lambda": 0.95,
         "clip_range": 0.2,
@@ -182,7 +188,7 @@ def train(
     reward : {"env", "progress"}
         Training reward: the env's own (default: ``cbf_envs.rewards.LassoReward``, a
         completion reward per objective, potential-based shaping over the whole lasso
-        with ``discount`` = the learner's ``gamma``, a time penalty and the cost), or
+        with the env's own shaping ``discount`` 1, a time penalty and the cost), or
         the env's ``reward="progress"`` (what the old training wrapper computed before the
         env's reward was fixed).
     residual : str, optional
@@ -203,8 +209,13 @@ def train(
         Discount; ``"auto"``: :func:`agents.curriculum.horizon_gamma` (``1 - 1/L``, ``L``
         the mean steps per objective of greedy + shield). Default
         ``DEFAULT_ALGO_KWARGS[algo]["gamma"]`` (0.997) unless ``algo_kwargs`` sets it.
-        With ``reward="env"`` the env's shaping ``discount`` is set to the same value
-        (unless ``env_kwargs`` sets it), as potential-based shaping requires.
+        With ``reward="env"`` the env's shaping ``discount`` stays the env's own 1
+        (recorded in ``config.json``; ``env_kwargs={"discount": g}`` sets it): the
+        undiscounted shaping telescopes over an episode, so for the discounted learner
+        it adds ``(1 - gamma) Phi`` per step, ``Phi`` counting the objectives done,
+        which favours being further along the lasso. Setting it to ``gamma`` (exact
+        shaping for the learner) instead charges ``(1 - gamma) Phi`` for not moving;
+        measured worse from scratch (docs/results.md, "Standard PPO settings").
     """
     algo = algo.lower()
     if vec == "auto":  # batched where it supports the options, else dummy (agents/batched.py)
@@ -221,7 +232,7 @@ def train(
     hyper, gamma_info = _hyperparameters(algo, algo_kwargs, gamma, scenario, residual)
     env_kwargs = dict(env_kwargs or {})
     if reward == "env":
-        env_kwargs.setdefault("discount", float(hyper["gamma"]))
+        env_kwargs.setdefault("discount", 1.0)  # (the env's own: see the docstring)
     if random_stage:
         env_kwargs.setdefault("start_stage", "random")
     if policy_kwargs is None:

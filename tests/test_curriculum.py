@@ -75,7 +75,8 @@ def test_train_records_gamma_stagger_and_env_discount(tmp_path):
                 checkpoint_freq=0, reward="env", gamma=0.995, max_episode_steps=64,
                 algo_kwargs={"n_steps": 32, "batch_size": 32, "n_epochs": 1})
     cfg = json.loads((out / "config.json").read_text())
-    assert cfg["algo_kwargs"]["gamma"] == 0.995 and cfg["env_kwargs"]["discount"] == 0.995
+    # the env's own shaping discount 1, whatever the learner's gamma (train's docstring)
+    assert cfg["algo_kwargs"]["gamma"] == 0.995 and cfg["env_kwargs"]["discount"] == 1.0
     assert cfg["stagger"] is True and cfg["random_stage"] is False
     with pytest.raises(ValueError, match="gamma must be in"):
         train("surveillance", gamma=1.5, out=tmp_path / "bad")
@@ -100,7 +101,8 @@ def test_random_stage_starts_vector_envs_across_the_lasso(tmp_path):
                 algo_kwargs={"n_steps": 32, "batch_size": 32, "n_epochs": 1})
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["random_stage"] is True and cfg["env_kwargs"]["start_stage"] == "random"
-    assert cfg["reward"] == "env" and cfg["env_kwargs"]["discount"] == DEFAULT_GAMMA
+    assert cfg["reward"] == "env" and cfg["env_kwargs"]["discount"] == 1.0
+    assert cfg["algo_kwargs"]["gamma"] == DEFAULT_GAMMA
 
 
 def test_stagger_uses_a_toml_scenarios_max_steps(tmp_path):
