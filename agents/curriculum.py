@@ -22,8 +22,11 @@ against them:
   is discounted by ``gamma^L ~ e^-1`` instead of ``0.99^L``. On surveillance
   greedy + shield switches objective every 338 steps on average (17 switches in 6000
   steps with the Robotarium limits; 293 before them): ``horizon_gamma("surveillance")``
-  = 0.9970, so ``DEFAULT_GAMMA = 0.997``; 0.99 (horizon 100 steps) discounts one
-  objective's bonus by 0.99^338 = 0.03.
+  = 0.9970, so ``DEFAULT_GAMMA = 0.997`` (SAC's default; ``--gamma auto``); 0.99
+  (horizon 100 steps) discounts one objective's bonus by 0.99^338 = 0.03. PPO's default
+  is 0.99 all the same: with its other defaults it learned the prefix from scratch in 4
+  of 5 seeds (docs/results.md, "Standard PPO settings"; the shaping's potential counts
+  completed objectives, so the discounted learner is pulled along the lasso anyway).
 """
 
 from __future__ import annotations

@@ -59,19 +59,20 @@ __all__ = [
 ]
 
 #: Hyperparameters used unless ``algo_kwargs`` overrides them (see docs/results.md). PPO:
-#: ``n_steps=1024`` per env and ``learning_rate=3e-4`` (SB3's usual learning rate, 4096
-#: samples per update with 4 envs). Shielded PPO from scratch on surveillance, fixed
-#: start, 1 M steps: 4 of 5 seeds finished the prefix with them (0 of 5 and 0 of 1 with
-#: the earlier ``n_steps=256``, ``learning_rate=1e-3``); residual PPO on
-#: greedy-preposition did 8 suffix cycles where the earlier ones did 7 (docs/results.md,
-#: "Standard PPO settings").
+#: ``n_steps=1024`` per env, ``learning_rate=3e-4`` (SB3's usual rate; 4096 samples per
+#: update with 4 envs) and ``gamma=0.99``, with the env's shaping discount 1. Shielded
+#: PPO from scratch on surveillance, fixed start, 1 M steps: 4 of 5 seeds finished the
+#: prefix with them (0 of 5 with the earlier ``n_steps=256``, ``learning_rate=1e-3``,
+#: ``gamma=0.997``, random-stage starts; 0 of 1 with those two at gamma 0.99 from the
+#: fixed start); residual PPO on greedy-preposition did 8 suffix cycles in each of 5
+#: seeds where the earlier settings did 7 (docs/results.md, "Standard PPO settings").
 DEFAULT_ALGO_KWARGS: dict[str, dict[str, Any]] = {
     "ppo": {
         "n_steps": 1024,
         "batch_size": 256,
         "n_epochs": 10,
         "learning_rate": 3e-4,
-        "gamma": 0.997,  # agents.curriculum.DEFAULT_GAMMA: one objective's horizon
+        "gamma": 0.99,  # (the 5-seed runs above; --gamma auto: one objective's horizon)
         "gae_lambda": 0.95,
         "clip_range": 0.2,
         "ent_coef": 0.0,
@@ -208,7 +209,8 @@ def train(
     gamma : float or "auto", optional
         Discount; ``"auto"``: :func:`agents.curriculum.horizon_gamma` (``1 - 1/L``, ``L``
         the mean steps per objective of greedy + shield). Default
-        ``DEFAULT_ALGO_KWARGS[algo]["gamma"]`` (0.997) unless ``algo_kwargs`` sets it.
+        ``DEFAULT_ALGO_KWARGS[algo]["gamma"]`` (PPO 0.99, SAC 0.997) unless
+        ``algo_kwargs`` sets it.
         With ``reward="env"`` the env's shaping ``discount`` stays the env's own 1
         (recorded in ``config.json``; ``env_kwargs={"discount": g}`` sets it): the
         undiscounted shaping telescopes over an episode, so for the discounted learner

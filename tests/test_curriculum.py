@@ -66,7 +66,7 @@ def test_horizon_gamma_is_one_objective_of_greedy():
     assert g["switches"] == len(rows) >= 3
     assert g["steps_per_objective"] == pytest.approx(rows[-1] / len(rows))
     assert g["gamma"] == pytest.approx(1 - len(rows) / rows[-1])
-    assert DEFAULT_ALGO_KWARGS["ppo"]["gamma"] == DEFAULT_GAMMA
+    assert DEFAULT_ALGO_KWARGS["sac"]["gamma"] == DEFAULT_GAMMA  # (PPO: 0.99, measured)
     assert abs(DEFAULT_GAMMA - horizon_gamma("surveillance")["gamma"]) < 1e-3
 
 
@@ -102,7 +102,7 @@ def test_random_stage_starts_vector_envs_across_the_lasso(tmp_path):
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["random_stage"] is True and cfg["env_kwargs"]["start_stage"] == "random"
     assert cfg["reward"] == "env" and cfg["env_kwargs"]["discount"] == 1.0
-    assert cfg["algo_kwargs"]["gamma"] == DEFAULT_GAMMA
+    assert cfg["algo_kwargs"]["gamma"] == DEFAULT_ALGO_KWARGS["ppo"]["gamma"] == 0.99
 
 
 def test_stagger_uses_a_toml_scenarios_max_steps(tmp_path):
