@@ -76,8 +76,18 @@ def _key(k: str) -> str:
     return k if k.replace("_", "").isalnum() else json.dumps(k)
 
 
+def _map_scenario(args):
+    """``show``/``check``'s scenario: ``--seed`` picks the map of ``random``/``trap``."""
+    from agents.cli_common import MAP_FAMILIES
+
+    if args.seed is not None and args.scenario not in MAP_FAMILIES:
+        raise UsageError(f"cbf-envs {args.command}: --seed is for 'random' and 'trap' only "
+                         f"(a {args.scenario!r} scenario has one map)")
+    return _scenario(args.scenario, args.seed or 0, _map_kwargs(args))
+
+
 def cmd_show(args) -> int:
-    sc = _scenario(args.scenario, args.seed, _map_kwargs(args))
+    sc = _map_scenario(args)
     print("\n".join(_toml(sc.to_dict())))
     print()
     print("# " + sc.lasso().describe().replace("\n", "\n# "))
@@ -88,7 +98,7 @@ def cmd_show(args) -> int:
 
 
 def cmd_check(args) -> int:
-    sc = _scenario(args.scenario, args.seed, _map_kwargs(args))
+    sc = _map_scenario(args)
     lasso = sc.lasso()
     print(f"ok: {sc.name}: {sc.n} robots ({sc.dynamics_kind}), {len(sc.regions)} regions, "
           f"spec parses, starts are safe")

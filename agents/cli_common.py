@@ -53,6 +53,9 @@ def _scenario(s: str, seed: int = 0, map_kwargs: dict | None = None):
         sc = env.scenario
         env.close()
         return sc
+    if map_kwargs:
+        raise ValueError(f"map options {sorted(map_kwargs)} are for the map families "
+                         f"{sorted(MAP_FAMILIES)}, not scenario {s!r}")
     from cbf_envs.scenario import load_scenario
 
     return load_scenario(s)

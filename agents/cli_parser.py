@@ -40,8 +40,8 @@ def _add_inspect(sub) -> None:
 
 def _map_seed(s) -> None:
     """``--seed`` (the map of ``random``/``trap``) and the map flags, for show/check."""
-    s.add_argument("--seed", type=_seed, default=0,
-                   help="random/trap: the map (what reset(seed=SEED) draws; default 0)")
+    s.add_argument("--seed", type=_seed, default=None,
+                   help="random/trap only: the map (what reset(seed=SEED) draws; default 0)")
     _map_flags(s)
 
 

@@ -21,18 +21,19 @@ __all__ = ["LassoVectorEnv"]
 
 
 def _violation_table(sigma_names: list, width: int) -> tuple:
-    """``(table, bits)``: ``table[(i << L) | mask]`` the names of the literals of ``Sigma_i``
-    set in the bit mask ``mask`` (``mask = viol @ bits``, ``L`` bits), for
-    :meth:`LassoVectorEnv._infos`; ``(None, None)`` when ``Sigma_i`` is too long for it.
+    """``(table, L)``: ``table[(i << L) | mask]`` the names of the literals of ``Sigma_i``
+    set in the ``L``-bit mask ``mask`` (bit ``j``: literal ``j``; the codes of
+    :func:`~cbf_envs.vector_kernels.info_arrays`), for :meth:`LassoVectorEnv._infos`;
+    ``(None, 0)`` when ``Sigma_i`` is too long for it.
     """
     L = max((len(nm) for nm in sigma_names), default=0)
     if L > 10 or L > width:
-        return None, None
+        return None, 0
     table = np.empty(len(sigma_names) << L, dtype=object)
     for i, names in enumerate(sigma_names):
         for m in range(1 << L):
             table[(i << L) | m] = tuple(nm for j, nm in enumerate(names) if m >> j & 1)
-    return table, (1 << np.arange(L)).astype(np.int64)
+    return table, L
 
 
 class LassoVectorEnv(VectorEnv):
@@ -313,8 +314,7 @@ class LassoVectorEnv(VectorEnv):
         """
         st = self._st
         ones = self._ones if present is None else present
-        table, bits = self._viol_names
-        L = 0 if table is None else bits.shape[0]
+        table, L = self._viol_names
         f, i, m, rows, codes = info_arrays(st.cost_lit, st.cost_col, reset, st.index, st.since,
                                            self._stall, self._has_goal, st.prefix, st.cycles,
                                            st.reached, st.viol, self._last_index, L)

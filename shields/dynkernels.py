@@ -20,16 +20,6 @@ __all__ = ["head_write", "head_gauge", "gauges", "clip_saturate", "nid_points",
 
 
 @kernel(inline="always")
-def _cos_sin_delta(prm):  # pragma: no cover - compiled
-    """``(cos delta, sin delta)`` of the heading-limit parameters (``prm[4:6]``, or from
-    ``prm[2]`` for a 4-entry ``prm`` of an older pickle).
-    """
-    if prm.shape[0] >= 6:
-        return prm[4], prm[5]
-    return math.cos(prm[2]), math.sin(prm[2])
-
-
-@kernel(inline="always")
 def _head_at(sn, cs, cd, sd, nh, hd):  # pragma: no cover - compiled
     """``(sin ph, cos ph)`` of the wheel head ``hd``: ``ph = theta`` for one head, else
     ``theta -+ delta`` (angle addition on ``sin theta = sn``, ``cos theta = cs``).
@@ -45,12 +35,12 @@ def _head_at(sn, cs, cd, sd, nh, hd):  # pragma: no cover - compiled
 def head_write(th, prm, buf, idx, o):  # pragma: no cover - compiled
     """Write the heading-dependent limit rows of a unicycle (``Unicycle.limit_rows``
     rows ``8:``) at heading ``th`` into ``buf[idx[o + 2k]], buf[idx[o + 2k + 1]]``;
-    ``prm = (wmax dt, L / 2l, delta, heads, cos delta, sin delta)`` (the last two
-    computed here when absent: a 4-entry ``prm``). Returns the number of rows.
+    ``prm = (wmax dt, L / 2l, delta, heads, cos delta, sin delta)``. Returns the number
+    of rows.
     """
     om_c, wk, nh = prm[0], prm[1], int(prm[3])
     sn, cs = math.sin(th), math.cos(th)
-    cd, sd = _cos_sin_delta(prm)
+    cd, sd = prm[4], prm[5]
     buf[idx[o]] = -sn
     buf[idx[o + 1]] = cs
     buf[idx[o + 2]] = sn
@@ -88,7 +78,7 @@ def head_gauge(th, ux, uy, prm, hinv):  # pragma: no cover - compiled
         return 0.0
     om_c, wk, nh = prm[0], prm[1], int(prm[3])
     sn, cs = math.sin(th), math.cos(th)
-    cd, sd = _cos_sin_delta(prm)
+    cd, sd = prm[4], prm[5]
     q = cs * uy - sn * ux  # n . u
     v = cs * ux + sn * uy  # e . u
     g = abs(q) * hinv[0]

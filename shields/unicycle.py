@@ -147,6 +147,13 @@ class Unicycle(Dynamics):
                                     math.cos(self._delta), math.sin(self._delta)])
         self._bind_limits()
 
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        prm = state.get("_head_prm_")
+        if prm is not None and len(prm) == 4:  # (pickled before cos, sin delta joined it)
+            self._head_prm_ = np.append(prm, [math.cos(prm[2]), math.sin(prm[2])])
+            self._bind_limits()
+
     STATE_DIM: ClassVar[int] = 3
     point_exact: ClassVar[bool] = True  # the look-ahead point moves as p + u dt
     has_heading: ClassVar[bool] = True

@@ -277,7 +277,16 @@ def test_cli_show_check_run_take_the_map_families(tmp_path, capsys):
     (["run", "surveillance", "--raw-maps"], "are for 'random' and 'trap' only"),
     (["show", "random", "--difficulty", "easy"], "--difficulty is for the 'trap' scenario"),
     (["check", "trap", "--shapes", "mixed"], "--shapes is for the 'random' scenario"),
+    (["show", "surveillance", "--seed", "3"], "--seed is for 'random' and 'trap' only"),
 ])
 def test_cli_map_flags_elsewhere_exit_2(argv, message):
     p = subprocess.run(CLI + argv, capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and message in p.stderr and "Traceback" not in p.stderr
+
+
+def test_run_scenario_refuses_map_options_for_a_single_map():
+    from agents.cli import run_scenario
+
+    with pytest.raises(ValueError, match="map options \\['check'\\] are for the map families"):
+        run_scenario("surveillance", steps=5, map_kwargs={"check": False})
+

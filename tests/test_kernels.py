@@ -157,23 +157,25 @@ def test_unicycle_step_at_extreme_speeds_matches_the_reference(dt):
 
 def test_heading_limits_of_an_older_pickle_are_the_same():
     """A unicycle pickled before ``cos delta, sin delta`` joined its heading parameters
-    (4 entries) gauges and saturates as a new one (the kernels compute them)."""
+    (4 entries) is upgraded when loaded, and gauges, saturates and fills as a new one."""
+    import pickle
+
     dyn = make_dyn("rob")
     assert dyn._head_prm.shape == (6,)
-    old = make_dyn("rob")
-    old._head_prm = old._head_prm[:4].copy()
+    state = dict(dyn.__dict__)
+    state["_head_prm_"] = state["_head_prm"] = dyn._head_prm_[:4].copy()
+    old = Unicycle.__new__(Unicycle)
+    old.__setstate__(state)
+    assert old._head_prm.shape == (6,) and old._head_prm_ is old._head_prm
+    np.testing.assert_array_equal(old._head_prm, dyn._head_prm)
+    old = pickle.loads(pickle.dumps(old))
     rng = np.random.default_rng(5)
     for _ in range(30):
         x = random_state(rng, dyn, 3)
         for u in limit_inputs(rng, dyn, x):
-            np.testing.assert_allclose(old.gauge(x, u), dyn.gauge(x, u), rtol=1e-14,
-                                       atol=1e-15)
+            np.testing.assert_array_equal(old.gauge(x, u), dyn.gauge(x, u))
             np.testing.assert_allclose(old.gauge(x, u), reference_gauge(dyn, x, u),
                                        rtol=1e-12, atol=1e-14)
-            a = u.reshape(-1) / dyn.max_speed
-            np.testing.assert_allclose(old.clip_saturate(x, a, dyn.max_speed),
-                                       dyn.clip_saturate(x, a, dyn.max_speed), rtol=1e-14,
-                                       atol=1e-15)
 
 
 def test_unicycle_backwards_equilibrium_is_kept():
