@@ -76,22 +76,21 @@ def _check_run_args(steps, seed) -> None:
 
 
 def _policy(policy: str, env, base, sc, seed: int):
-    """The policy named by ``policy``: a MODEL.zip (residual or not), an RLlib run
+    """The policy named by ``policy``: a MODEL.zip (residual, shared-mode or plain), an RLlib run
     directory, or a built-in controller (:func:`agents.policies.make_policy`).
     """
     if policy.endswith(".zip"):
         if not Path(policy).exists():
             raise UsageError(f"no model file {policy!r}")
-        model = _load_model(policy)
-        if model.observation_space.shape != base.observation_space.shape:
-            raise UsageError(
-                f"model {policy} expects observations of shape {model.observation_space.shape}, "
-                f"scenario {sc.name} gives {base.observation_space.shape}"
-            )
-        from agents.residual import ResidualPolicy, residual_of
-
-        nominal = residual_of(model, policy)  # a residual model adds its nominal's action
-        return model if nominal is None else ResidualPolicy(model, nominal, env)
+        try:
+            from agents.evaluate import load_policy
+        except ImportError as e:  # pragma: no cover - stable-baselines3 is in the train extra
+            raise UsageError("a MODEL.zip policy needs the train extra: pip install -e "
+                             "'.[train]'") from e
+        try:  # residual and shared-mode models are wrapped (evaluate's one definition)
+            return load_policy(policy, env)
+        except ValueError as e:
+            raise UsageError(f"{e} (scenario {sc.name})") from e
     if Path(policy).is_dir():  # an RLlib run directory or checkpoint
         from agents.rllib import load_policy
 

@@ -110,12 +110,18 @@ def load_model(path: str | Path, device: str = "cpu"):
 def load_policy(path: str | Path, env: gym.Env, device: str = "cpu"):
     """A saved model as a policy on ``env``: the SB3 model itself, or, for a residual
     model (:func:`agents.residual.residual_of`), a :class:`~agents.residual.ResidualPolicy`
-    that adds the same nominal controller it was trained on. Raises ``ValueError`` when
-    the model's observation shape is not the env's.
+    that adds the same nominal controller it was trained on, or, for a parameter-sharing
+    model (``--mode shared``, :func:`agents.shared.mode_of`), a
+    :class:`~agents.shared.SharedPolicy` that runs it on every robot's view. Raises
+    ``ValueError`` when the model's observation shape is not the env's (one robot's
+    view's, for a shared model).
     """
     from agents.residual import ResidualPolicy, residual_of
+    from agents.shared import SharedPolicy, mode_of
 
     model = load_model(path, device=device)
+    if mode_of(model, path) == "shared":  # one robot's view: run per robot
+        return SharedPolicy(model, env)
     want, got = model.observation_space.shape, env.observation_space.shape
     if want != got:
         raise ValueError(

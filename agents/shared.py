@@ -4,14 +4,26 @@
 through ``shields.ParallelShieldWrapper``, which still projects the *joint* action with
 one QP), turned into an SB3 vector env with SuperSuit's ``pettingzoo_env_to_vec_env_v1``
 and ``concat_vec_envs_v1``: each robot is one slot of the vector env, acts on its own
-observation and receives the team reward.
+observation and receives the team reward (or, with the env's ``agent_rewards="own"``,
+its own part of the shaping).
+
+A model trained this way acts on one robot's view. :class:`SharedPolicy` runs it on the
+joint Gymnasium env (``cbf-envs evaluate``/``run --policy model.zip``): each robot's
+view of the env's current state (:meth:`cbf_envs.env.LassoEnv.agent_observations`,
+exactly the PettingZoo env's), one batched ``predict``, the actions concatenated in robot
+order. The model carries its mode (``model.cbf_mode``, :func:`mark_mode`; older runs:
+the ``mode`` of their ``config.json``).
 """
 
 from __future__ import annotations
 
+import json
 import warnings
+from pathlib import Path
 
-__all__ = ["make_shared_vec"]
+import numpy as np
+
+__all__ = ["make_shared_vec", "SharedPolicy", "mark_mode", "mode_of"]
 
 
 def make_shared_vec(scenario, shield, n_envs, vec, seed, max_episode_steps, env_kwargs,
@@ -85,3 +97,62 @@ def _seeded_supersuit(venv, seed: int):
     return SeededVecEnv(venv)
 
 
+
+
+def mark_mode(model, mode: str) -> None:
+    """Store the training mode (``"joint"`` or ``"shared"``) on ``model`` (saved with it)."""
+    if mode not in ("joint", "shared"):
+        raise ValueError(f"mode must be 'joint' or 'shared', got {mode!r}")
+    model.cbf_mode = mode
+
+
+def mode_of(model, path: str | Path | None = None) -> str:
+    """How ``model`` was trained: the mode saved in the model, else the ``mode`` of the
+    run's ``config.json`` (beside ``path`` or one level up, for checkpoints), else
+    ``"joint"``.
+    """
+    mode = getattr(model, "cbf_mode", None)
+    if mode is None and path is not None:
+        p = Path(path)
+        for cfg in (p.parent / "config.json", p.parent.parent / "config.json"):
+            if cfg.exists():
+                try:
+                    mode = json.loads(cfg.read_text()).get("mode")
+                except (OSError, json.JSONDecodeError):
+                    mode = None
+                break
+    return mode if mode in ("joint", "shared") else "joint"
+
+
+class SharedPolicy:
+    """A parameter-sharing model acting on the joint env ``env`` (module docstring).
+
+    ``predict(obs)`` ignores the joint ``obs`` except as the state's joint encoding: the
+    robots' views are computed from ``env.unwrapped``'s current state, so ``predict``
+    must be called on the observation of that state (as ``evaluate`` and ``run`` do).
+    """
+
+    def __init__(self, model, env):
+        base = env.unwrapped
+        if not hasattr(base, "agent_observations"):
+            raise ValueError(
+                f"a shared-mode model acts on a cbf_envs LassoEnv (agent_observations); "
+                f"{type(base).__name__} has none"
+            )
+        views = base.agent_observations()
+        want = model.observation_space.shape
+        if views.shape[1:] != tuple(want):
+            raise ValueError(
+                f"shared-mode model expects one robot's observation of shape {want}, this "
+                f"env's robots see {views.shape[1:]} (trained on another scenario?)"
+            )
+        self.model, self.env = model, env
+        self.observation_space, self.action_space = env.observation_space, env.action_space
+
+    def predict(self, obs, state=None, episode_start=None, deterministic: bool = False):
+        base = self.env.unwrapped
+        full = np.asarray(obs, dtype=np.float32).reshape(-1)
+        views = base.agent_observations(full if full.shape == base.observation_space.shape
+                                        else None)
+        acts, _ = self.model.predict(views, deterministic=deterministic)
+        return np.asarray(acts, dtype=np.float32).reshape(self.action_space.shape), state

@@ -266,6 +266,7 @@ def train(
         "MlpPolicy", venv, seed=int(seed), device=device, verbose=0,
         tensorboard_log=str(out / "tb"), policy_kwargs=policy_kwargs, **hyper,
     )
+    __import__("agents.shared").shared.mark_mode(model, mode)  # (evaluate reads it)
     if residual is not None:
         from agents.residual import mark_residual, zero_action_head
 

@@ -307,6 +307,27 @@ class LassoEnv(gym.Env):
     def _obs(self, P: np.ndarray | None = None) -> np.ndarray:
         return self.obs_builder.encode(self.sim.x, self.sim.points() if P is None else P)
 
+    def agent_observations(self, full: np.ndarray | None = None) -> np.ndarray:
+        """Every robot's own view of the current state, ``(N, D)`` float32, in robot
+        order: exactly the PettingZoo env's per-agent observations
+        (:meth:`cbf_envs.observation.ObservationBuilder.encode_agent`, clipped to its
+        ``agent_bounds``). ``full``: this state's joint observation, if at hand. A policy
+        trained with parameter sharing (``cbf-envs train --mode shared``) acts on the
+        joint env through it (:class:`agents.shared.SharedPolicy`).
+        """
+        b, x = self.obs_builder, self.sim.x
+        P = self.sim.points()
+        if full is None:
+            full = self._obs(P)
+        lo, hi = self._agent_bounds()
+        return np.stack([np.clip(b.encode_agent(i, x, P, full), lo, hi)
+                         for i in range(self.scenario.n)])
+
+    def _agent_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        if getattr(self, "_agent_lohi", None) is None:
+            self._agent_lohi = self.obs_builder.agent_bounds()
+        return self._agent_lohi
+
     def _info(self, cost: float, violated, reached: bool, P=None, ev=None) -> dict[str, Any]:
         t = self.sim.task
         obj = self._objective_str.get(t.index)

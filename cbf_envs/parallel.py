@@ -325,15 +325,8 @@ class LassoParallelEnv(ParallelEnv):
     def _observations(
         self, agents: list[str] | None = None, full: np.ndarray | None = None
     ) -> dict[str, np.ndarray]:
-        b, x = self._env.obs_builder, self._env.sim.x
-        P = self._env.sim.points()
-        if full is None:
-            full = self._env._obs(P)
-        return {
-            a: np.clip(b.encode_agent(self._index[a], x, P, full), self._agent_lo,
-                       self._agent_hi)
-            for a in (self.agents if agents is None else agents)
-        }
+        views = self._env.agent_observations(full)  # (the joint env's, one definition)
+        return {a: views[self._index[a]] for a in (self.agents if agents is None else agents)}
 
     def _infos(self, info: dict[str, Any], agents: list[str] | None = None) -> dict[str, dict]:
         return {a: InfoDict(info) for a in (self.agents if agents is None else agents)}

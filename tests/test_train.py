@@ -1,6 +1,7 @@
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 pytest.importorskip("stable_baselines3")
@@ -125,3 +126,60 @@ def test_train_shared_mode_parameter_sharing(tmp_path):
     assert m["total_cost"] == 0.0
     # 3 agent slots per env: env steps counted once, so 768 slot-steps = 256 env steps
     assert m["steps"] == 256 and m["episodes"] == 2
+
+
+def test_shared_model_acts_on_the_joint_env_per_robot(tmp_path):
+    """A --mode shared model evaluates on the joint env (evaluate / run --policy): each
+    robot's action is the model's on that robot's PettingZoo view of the same state."""
+    pytest.importorskip("supersuit")
+    import gymnasium as gym
+
+    import cbf_envs
+    from agents.evaluate import load_policy
+    from agents.shared import SharedPolicy, mode_of
+
+    out = train("surveillance", mode="shared", shield=True, timesteps=384, n_envs=1,
+                out=tmp_path / "shared", progress=False, checkpoint_freq=0,
+                max_episode_steps=128, algo_kwargs={"n_steps": 128, "batch_size": 128,
+                                                    "n_epochs": 1}, log_every=128)
+    env = gym.make("cbf_envs/Surveillance-v0")
+    pol = load_policy(out / "model.zip", env)
+    assert isinstance(pol, SharedPolicy) and mode_of(pol.model) == "shared"
+    par = cbf_envs.parallel_env("surveillance")
+    obs, _ = env.reset(seed=3)
+    pobs, _ = par.reset(seed=3)
+    for _ in range(20):
+        a, _ = pol.predict(obs, deterministic=True)
+        assert a.shape == env.action_space.shape and a.dtype == np.float32
+        want = {ag: pol.model.predict(pobs[ag], deterministic=True)[0] for ag in par.agents}
+        # (one batched forward pass against one per robot: float32 rounding only)
+        np.testing.assert_allclose(a, np.concatenate([want[ag] for ag in par.agents]),
+                                   rtol=1e-5, atol=1e-7)
+        views = env.unwrapped.agent_observations()
+        for i, ag in enumerate(par.agents):
+            np.testing.assert_array_equal(views[i], pobs[ag])
+        obs, *_ = env.step(a)
+        pobs, *_ = par.step({ag: a[2 * i: 2 * i + 2] for i, ag in enumerate(par.agents)})
+    # evaluate() and the CLI's run take it as any model
+    row = evaluate("surveillance", str(out / "model.zip"), True, episodes=1, max_steps=30)
+    assert row["episodes"][0]["steps"] == 30
+    # a joint model is not taken for a shared one, and a wrong scenario is named
+    with pytest.raises(ValueError, match="one robot's observation"):
+        SharedPolicy(pol.model, gym.make("cbf_envs/Swarm20-v0"))
+
+
+def test_mode_of_reads_the_model_then_the_run_config(tmp_path):
+    from agents.shared import mark_mode, mode_of
+
+    class M:  # (a stand-in: mode_of reads an attribute or the run's config.json)
+        pass
+
+    m = M()
+    assert mode_of(m) == "joint"
+    (tmp_path / "checkpoints").mkdir()
+    (tmp_path / "config.json").write_text(json.dumps({"mode": "shared"}))
+    assert mode_of(m, tmp_path / "checkpoints" / "model_1_steps.zip") == "shared"
+    mark_mode(m, "joint")
+    assert mode_of(m, tmp_path / "model.zip") == "joint"
+    with pytest.raises(ValueError, match="'joint' or 'shared'"):
+        mark_mode(m, "independent")
