@@ -141,6 +141,9 @@ def cmd_train_rllib(args) -> int:
                          "(use --engine sb3)")
     if args.algo != "ppo":
         raise UsageError(f"cbf-envs train: --engine rllib trains PPO only, not {args.algo!r}")
+    if getattr(args, "agent_rewards", None) is not None:
+        raise UsageError("cbf-envs train: --agent-rewards is for the SB3 engine's --mode "
+                         "shared (use --engine sb3)")
     mode = args.mode or "shared"
     if mode not in ("shared", "independent"):
         raise UsageError(f"cbf-envs train: --mode {mode} is the SB3 engine's; with --engine "
@@ -202,8 +205,14 @@ def _train_extra(args) -> dict:
         kw["reward"] = args.reward
     if getattr(args, "max_episode_steps", None) is not None:
         kw["max_episode_steps"] = args.max_episode_steps
-    if _map_kwargs(args):
-        kw["env_kwargs"] = _map_kwargs(args)
+    env_kwargs = dict(_map_kwargs(args) or {})
+    if getattr(args, "agent_rewards", None) is not None:
+        if args.mode != "shared":
+            raise UsageError("cbf-envs train: --agent-rewards is for --mode shared (the "
+                             "PettingZoo env's per-robot rewards)")
+        env_kwargs["agent_rewards"] = args.agent_rewards
+    if env_kwargs:
+        kw["env_kwargs"] = env_kwargs
     return kw
 
 

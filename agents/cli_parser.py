@@ -84,6 +84,10 @@ def _add_train(sub) -> None:
                    help="joint: one policy for the joint action; shared: parameter sharing; "
                         "independent: one policy per robot (rllib). Default: joint (sb3), "
                         "shared (rllib)")
+    s.add_argument("--agent-rewards", choices=["team", "own"], default=None,
+                   help="--mode shared: every robot gets the team reward (team, the "
+                        "PettingZoo env's default) or the team terms plus the shaping of its "
+                        "own part of the potential (own)")
     s.add_argument("--no-progress", action="store_true")
     s.add_argument("--residual", choices=["greedy", "greedy-preposition", "baseline"],
                    default=None, help="residual RL: add the learned action to this "

@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 from importlib import resources
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -290,3 +291,27 @@ def test_run_scenario_refuses_map_options_for_a_single_map():
     with pytest.raises(ValueError, match="map options \\['check'\\] are for the map families"):
         run_scenario("surveillance", steps=5, map_kwargs={"check": False})
 
+
+
+@pytest.mark.parametrize("argv, want, err", [
+    (["--mode", "shared", "--agent-rewards", "own"], {"agent_rewards": "own"}, None),
+    (["--mode", "shared", "--agent-rewards", "team"], {"agent_rewards": "team"}, None),
+    (["--mode", "shared"], None, None),
+    (["--agent-rewards", "own"], None, "--agent-rewards is for --mode shared"),
+    (["--engine", "rllib", "--agent-rewards", "own"], None, "SB3 engine's --mode shared"),
+])
+def test_cli_train_agent_rewards_reach_the_parallel_env(argv, want, err, monkeypatch, capsys):
+    """``train --mode shared --agent-rewards own`` passes the PettingZoo env's per-robot
+    rewards to training; the flag is refused outside SB3's shared mode, in one line."""
+    pytest.importorskip("stable_baselines3")
+    import agents.train as tr
+
+    called = []
+    monkeypatch.setattr(tr, "train", lambda *a, **k: called.append(k) or Path("x"))
+    rc = main(["train", "surveillance", "--timesteps", "1", *argv])
+    if err is None:
+        assert rc == 0 and called[0].get("env_kwargs") == want
+    else:
+        assert rc == 2 and called == []
+        msg = capsys.readouterr().err
+        assert err in msg and len(msg.strip().splitlines()) == 1
