@@ -256,7 +256,13 @@ def _policy_weights(sc, policy: str) -> tuple[str, str, str | None]:
         from agents.evaluate import load_model
         from agents.residual import residual_of
 
+        from agents.shared import mode_of
+
         model = load_model(policy)
+        if mode_of(model, policy) == "shared":
+            raise ValueError(f"model {policy} was trained with --mode shared (one robot's "
+                             "view); the Robotarium bundle runs joint models only: evaluate "
+                             "it with cbf-envs evaluate/run, or export a --mode joint model")
         residual = residual_of(model, policy)  # a residual model adds its nominal
         from cbf_envs.env import LassoEnv
 

@@ -163,6 +163,11 @@ def test_shared_model_acts_on_the_joint_env_per_robot(tmp_path):
     # evaluate() and the CLI's run take it as any model
     row = evaluate("surveillance", str(out / "model.zip"), True, episodes=1, max_steps=30)
     assert row["episodes"][0]["steps"] == 30
+    # the Robotarium export refuses it by name (its bundle runs a joint MLP)
+    from agents.export import export_robotarium
+
+    with pytest.raises(ValueError, match="--mode shared"):
+        export_robotarium("surveillance", tmp_path / "bundle", policy=str(out / "model.zip"))
     # a joint model is not taken for a shared one, and a wrong scenario is named
     with pytest.raises(ValueError, match="one robot's observation"):
         SharedPolicy(pol.model, gym.make("cbf_envs/Swarm20-v0"))
