@@ -255,7 +255,6 @@ def _policy_weights(sc, policy: str) -> tuple[str, str, str | None]:
             raise ValueError(f"no model file {policy!r}")
         from agents.evaluate import load_model
         from agents.residual import residual_of
-
         from agents.shared import mode_of
 
         model = load_model(policy)
