@@ -26,11 +26,12 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+
+from agents.run_files import run_config_value
 
 __all__ = [
     "NOMINALS",
@@ -141,15 +142,8 @@ def residual_of(model, path: str | Path | None = None) -> str | None:
     else None.
     """
     name = getattr(model, "cbf_residual", None)
-    if name is None and path is not None:
-        p = Path(path)
-        for cfg in (p.parent / "config.json", p.parent.parent / "config.json"):
-            if cfg.exists():
-                try:
-                    name = json.loads(cfg.read_text()).get("residual")
-                except (OSError, json.JSONDecodeError):
-                    name = None
-                break
+    if name is None:
+        name = run_config_value(path, "residual")
     if name is not None and name not in NOMINALS:
         raise ValueError(
             f"model {path or ''} is residual to {name!r}, which is not a known nominal "

@@ -44,6 +44,22 @@ def scenario_dict(scenario: str) -> dict[str, Any]:
     return load_scenario(scenario).to_dict()
 
 
+def run_config_value(path: str | Path | None, key: str) -> Any:
+    """``key`` of the ``config.json`` of the run that holds the model file ``path``
+    (beside it, or one level up for ``checkpoints/``); None without a readable one.
+    """
+    if path is None:
+        return None
+    p = Path(path)
+    for cfg in (p.parent / "config.json", p.parent.parent / "config.json"):
+        if cfg.exists():
+            try:
+                return json.loads(cfg.read_text()).get(key)
+            except (OSError, json.JSONDecodeError):
+                return None
+    return None
+
+
 def _versions() -> dict[str, str]:
     out = {"python": sys.version.split()[0], "platform": platform.platform()}
     for pkg in _VERSIONED:

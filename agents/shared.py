@@ -17,7 +17,6 @@ the ``mode`` of their ``config.json``).
 
 from __future__ import annotations
 
-import json
 import warnings
 from pathlib import Path
 
@@ -112,15 +111,10 @@ def mode_of(model, path: str | Path | None = None) -> str:
     ``"joint"``.
     """
     mode = getattr(model, "cbf_mode", None)
-    if mode is None and path is not None:
-        p = Path(path)
-        for cfg in (p.parent / "config.json", p.parent.parent / "config.json"):
-            if cfg.exists():
-                try:
-                    mode = json.loads(cfg.read_text()).get("mode")
-                except (OSError, json.JSONDecodeError):
-                    mode = None
-                break
+    if mode is None:
+        from agents.run_files import run_config_value
+
+        mode = run_config_value(path, "mode")
     return mode if mode in ("joint", "shared") else "joint"
 
 
