@@ -141,9 +141,10 @@ def cmd_train_rllib(args) -> int:
                          "(use --engine sb3)")
     if args.algo != "ppo":
         raise UsageError(f"cbf-envs train: --engine rllib trains PPO only, not {args.algo!r}")
-    if getattr(args, "agent_rewards", None) is not None:
-        raise UsageError("cbf-envs train: --agent-rewards is for the SB3 engine's --mode "
-                         "shared (use --engine sb3)")
+    for flag in ("agent_rewards", "learning_rate"):
+        if getattr(args, flag, None) is not None:
+            raise UsageError(f"cbf-envs train: --{flag.replace('_', '-')} is for the SB3 "
+                             "engine (use --engine sb3)")
     mode = args.mode or "shared"
     if mode not in ("shared", "independent"):
         raise UsageError(f"cbf-envs train: --mode {mode} is the SB3 engine's; with --engine "
@@ -201,6 +202,19 @@ def _train_extra(args) -> dict:
                 raise UsageError(f"cbf-envs train: --gamma must be a number or 'auto', "
                                  f"got {args.gamma!r}") from None
         kw["gamma"] = g
+    if getattr(args, "learning_rate", None) is not None:
+        from agents.train import learning_rate_of
+
+        lr = args.learning_rate
+        try:
+            lr = float(lr)
+        except ValueError:
+            pass  # (lin_RATE)
+        try:
+            learning_rate_of(lr)
+        except ValueError as e:
+            raise UsageError(f"cbf-envs train: --learning-rate: {e}") from None
+        kw["algo_kwargs"] = {"learning_rate": lr}
     if getattr(args, "reward", None) is not None:
         kw["reward"] = args.reward
     if getattr(args, "max_episode_steps", None) is not None:

@@ -98,6 +98,9 @@ def _add_train(sub) -> None:
                    help="do not desynchronise the vector envs' episodes")
     s.add_argument("--gamma", default=None,
                    help="discount, or 'auto' (1 - 1/steps per objective of greedy + shield)")
+    s.add_argument("--learning-rate", default=None, metavar="RATE|lin_RATE",
+                   help="the algorithm's learning rate (default 3e-4), or lin_RATE: "
+                        "falling linearly from RATE to 0 over --timesteps")
     s.add_argument("--reward", choices=["env", "progress"], default=None,
                    help="training reward: the env's own (default) or the env's 'progress' reward")
     s.add_argument("--max-episode-steps", type=_int_at_least(1, "--max-episode-steps"),

@@ -298,7 +298,7 @@ def test_run_scenario_refuses_map_options_for_a_single_map():
     (["--mode", "shared", "--agent-rewards", "team"], {"agent_rewards": "team"}, None),
     (["--mode", "shared"], None, None),
     (["--agent-rewards", "own"], None, "--agent-rewards is for --mode shared"),
-    (["--engine", "rllib", "--agent-rewards", "own"], None, "SB3 engine's --mode shared"),
+    (["--engine", "rllib", "--agent-rewards", "own"], None, "--agent-rewards is for the SB3"),
 ])
 def test_cli_train_agent_rewards_reach_the_parallel_env(argv, want, err, monkeypatch, capsys):
     """``train --mode shared --agent-rewards own`` passes the PettingZoo env's per-robot
@@ -315,3 +315,25 @@ def test_cli_train_agent_rewards_reach_the_parallel_env(argv, want, err, monkeyp
         assert rc == 2 and called == []
         msg = capsys.readouterr().err
         assert err in msg and len(msg.strip().splitlines()) == 1
+
+
+
+@pytest.mark.parametrize("value, want, err", [
+    ("1e-3", 1e-3, None), ("lin_3e-4", "lin_3e-4", None),
+    ("fast", None, "'lin_<rate>'"), ("lin_x", None, "'lin_<rate>'"), ("-1", None, "> 0"),
+])
+def test_cli_train_learning_rate(value, want, err, monkeypatch, capsys):
+    """``train --learning-rate RATE|lin_RATE`` reaches train()'s algo_kwargs; a bad value
+    exits 2 with one line naming the flag."""
+    pytest.importorskip("stable_baselines3")
+    import agents.train as tr
+
+    called = []
+    monkeypatch.setattr(tr, "train", lambda *a, **k: called.append(k) or Path("x"))
+    rc = main(["train", "surveillance", "--timesteps", "1", "--learning-rate", value])
+    if err is None:
+        assert rc == 0 and called[0]["algo_kwargs"] == {"learning_rate": want}
+    else:
+        assert rc == 2 and called == []
+        msg = capsys.readouterr().err
+        assert "--learning-rate" in msg and err in msg and len(msg.strip().splitlines()) == 1

@@ -188,3 +188,32 @@ def test_mode_of_reads_the_model_then_the_run_config(tmp_path):
     assert mode_of(m, tmp_path / "model.zip") == "joint"
     with pytest.raises(ValueError, match="'joint' or 'shared'"):
         mark_mode(m, "independent")
+
+
+
+def test_linear_learning_rate_falls_to_zero_and_is_saved(tmp_path):
+    """``learning_rate="lin_<rate>"`` (rl-zoo's spelling) falls linearly to 0 over the run,
+    is recorded as given in config.json, and the saved model loads with it."""
+    from agents.evaluate import load_model
+    from agents.train import LinearLR, learning_rate_of
+
+    sched = learning_rate_of("lin_2e-3")
+    assert isinstance(sched, LinearLR) and sched(1.0) == 2e-3 and sched(0.25) == 5e-4
+    assert learning_rate_of(3e-4) == 3e-4
+    for bad in ("2e-3", "lin_", "lin_-1", True, 0.0):
+        with pytest.raises(ValueError, match="learning_rate"):
+            learning_rate_of(bad)
+    with pytest.raises(ValueError, match="learning_rate"):
+        train("priority", timesteps=64, out=tmp_path / "bad", progress=False,
+              algo_kwargs={"learning_rate": "slow"})
+    assert not (tmp_path / "bad" / "config.json").exists()  # (failed before writing)
+    out = train("priority", timesteps=256, n_envs=1, out=tmp_path / "lin", progress=False,
+                checkpoint_freq=0, max_episode_steps=64,
+                algo_kwargs={"learning_rate": "lin_2e-3", "n_steps": 128, "batch_size": 64,
+                             "n_epochs": 1})
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["algo_kwargs"]["learning_rate"] == "lin_2e-3"
+    model = load_model(out / "model.zip")
+    assert model.lr_schedule(0.5) == pytest.approx(1e-3)
+    # SB3 logs the rate it used last: below the start, at the end of the run
+    assert model.policy.optimizer.param_groups[0]["lr"] < 2e-3
