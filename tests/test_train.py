@@ -217,3 +217,10 @@ def test_linear_learning_rate_falls_to_zero_and_is_saved(tmp_path):
     assert model.lr_schedule(0.5) == pytest.approx(1e-3)
     # SB3 logs the rate it used last: below the start, at the end of the run
     assert model.policy.optimizer.param_groups[0]["lr"] < 2e-3
+
+
+
+@pytest.mark.parametrize("scenario", ["random", "trap"])
+def test_shared_mode_on_the_map_families_says_why_not(scenario, tmp_path):
+    with pytest.raises(ValueError, match="draws a map per reset: use mode='joint'"):
+        train(scenario, mode="shared", timesteps=64, out=tmp_path / "x", progress=False)
