@@ -162,7 +162,10 @@ def train(
     out : path, optional
         Output directory; default ``runs/<scenario>-<algo>-<shield|noshield>-s<seed>``.
     mode : {"joint", "shared"}
-        Joint action of one policy, or parameter sharing over the PettingZoo env.
+        Joint action of one policy, or parameter sharing over the PettingZoo env
+        (:mod:`agents.shared`; fixed-map scenarios; ``env_kwargs={"agent_rewards":
+        "own"}`` gives each robot its own part of the shaping; the mode is saved with the
+        model, so ``evaluate`` runs it on the joint env).
     checkpoint_freq : int
         Environment steps between checkpoints (``out/checkpoints``); 0 turns them off.
     progress : bool
