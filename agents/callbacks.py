@@ -26,7 +26,9 @@ returns them with the logged history (written to ``metrics.json`` by
 
 With parameter sharing (``agents_per_env > 1``) the vector env has one slot per agent;
 every agent of an environment carries the same joint ``info``, so only the first slot
-of each environment is counted.
+of each environment is counted. At a ``done`` slot the info of the step that ended the
+episode is read from ``info["terminal_info"]`` when present (SuperSuit merges the next
+episode's reset info over it; :class:`agents.shared.TerminalInfo` keeps it).
 """
 
 from __future__ import annotations
@@ -107,6 +109,8 @@ class SafetyCallback(BaseCallback):
         w = self._win
         for e, i in enumerate(range(0, len(infos), k)):
             info = infos[i]
+            if bool(dones[i]) and "terminal_info" in info:  # (SuperSuit: agents.shared)
+                info = info["terminal_info"]
             cost = float(info.get("cost", 0.0))
             w.steps += 1
             w.cost += cost

@@ -22,7 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["make_shared_vec", "SharedPolicy", "mark_mode", "mode_of"]
+from shields.wrappers import ParallelWrapper
+
+__all__ = ["make_shared_vec", "SharedPolicy", "TerminalInfo", "mark_mode", "mode_of"]
 
 
 def make_shared_vec(scenario, shield, n_envs, vec, seed, max_episode_steps, env_kwargs,
@@ -57,7 +59,7 @@ def make_shared_vec(scenario, shield, n_envs, vec, seed, max_episode_steps, env_
         penv = ParallelShieldWrapper(penv, include_reach=include_reach,
                                      correction_penalty=correction_penalty)
     n_agents = len(penv.possible_agents)
-    venv = ss.pettingzoo_env_to_vec_env_v1(penv)
+    venv = ss.pettingzoo_env_to_vec_env_v1(TerminalInfo(penv))
     venv = ss.concat_vec_envs_v1(
         venv, n_envs, num_cpus=n_envs if vec == "subproc" else 0,
         base_class="stable_baselines3",
@@ -65,6 +67,25 @@ def make_shared_vec(scenario, shield, n_envs, vec, seed, max_episode_steps, env_
     with warnings.catch_warnings():  # SuperSuit's wrapper lacks render_mode; SB3 warns
         warnings.filterwarnings("ignore", message="The `render_mode` attribute")
         return VecMonitor(_seeded_supersuit(venv, int(seed))), n_agents
+
+
+class TerminalInfo(ParallelWrapper):
+    """Keep the last step's info of an episode where SuperSuit would lose it.
+
+    SuperSuit's vector env resets a finished env inside ``step`` and merges the reset's
+    infos over the step's (``{**step_info, **reset_info}``), so at a ``done`` slot SB3
+    sees the new episode's ``cost``, ``stage``, ``prefix_done``, ``cycles``. This
+    ParallelEnv wrapper copies every agent's info of the step that ends the episode into
+    ``info["terminal_info"]`` (a key the reset has not), as SuperSuit does with
+    ``terminal_observation``; :class:`agents.callbacks.SafetyCallback` reads it.
+    """
+
+    def step(self, actions):
+        obs, rew, terms, truncs, infos = self.env.step(actions)
+        if all(terms.get(a, False) or truncs.get(a, False) for a in infos):
+            for a, info in infos.items():
+                info["terminal_info"] = dict(info)
+        return obs, rew, terms, truncs, infos
 
 
 def _seeded_supersuit(venv, seed: int):

@@ -224,3 +224,35 @@ def test_linear_learning_rate_falls_to_zero_and_is_saved(tmp_path):
 def test_shared_mode_on_the_map_families_says_why_not(scenario, tmp_path):
     with pytest.raises(ValueError, match="draws a map per reset: use mode='joint'"):
         train(scenario, mode="shared", timesteps=64, out=tmp_path / "x", progress=False)
+
+
+def test_shared_training_metrics_read_the_episode_that_ended(tmp_path):
+    """SuperSuit merges the next episode's reset info over the last step's: the training
+    metrics of --mode shared must count the episode that ended (its stage, its cost), as
+    agents.shared.TerminalInfo keeps it in info["terminal_info"]."""
+    ss = pytest.importorskip("supersuit")
+    import cbf_envs
+    from agents import GreedyParallelPolicy
+    from agents.callbacks import SafetyCallback
+    from agents.shared import TerminalInfo
+    from shields.wrappers import ParallelShieldWrapper
+
+    penv = ParallelShieldWrapper(cbf_envs.parallel_env("surveillance", max_cycles=400))
+    greedy = GreedyParallelPolicy(penv)
+    venv = ss.pettingzoo_env_to_vec_env_v1(TerminalInfo(penv))
+    venv.reset(seed=0)
+    cb = SafetyCallback(agents_per_env=3)
+    cb._ep_cost = None
+    for t in range(400):
+        acts, _ = greedy.predict()
+        obs, rew, terms, truncs, infos = venv.step(
+            np.stack([acts[a] for a in penv.possible_agents]))
+        dones = terms | truncs
+        cb.locals = {"infos": infos, "dones": dones}
+        cb.num_timesteps = t + 1
+        cb._on_step()
+    assert dones.all() and infos[0]["stage"] == 0  # (the reset's, merged over the step's)
+    last = infos[0]["terminal_info"]
+    assert last["stage"] >= 1 and "shield" in last  # greedy got r3 to A in 400 steps
+    assert cb.episodes == 1 and cb.episode_log[-1]["stage"] == last["stage"]
+    assert cb.total_steps == 400 and cb.total_cost == 0.0
