@@ -83,7 +83,7 @@ class TerminalInfo(ParallelWrapper):
     def step(self, actions):
         obs, rew, terms, truncs, infos = self.env.step(actions)
         if all(terms.get(a, False) or truncs.get(a, False) for a in infos):
-            for a, info in infos.items():
+            for info in infos.values():
                 info["terminal_info"] = dict(info)
         return obs, rew, terms, truncs, infos
 
