@@ -40,6 +40,7 @@ from agents.run_files import (  # noqa: F401  (re-exported: agents.train is the 
     _write_json,
     scenario_dict,
 )
+from agents.schedules import LinearLR, learning_rate_of  # noqa: F401  (re-exported)
 from agents.train_envs import (  # noqa: F401
     _curriculum_env,
     _make_joint_vec,
@@ -270,12 +271,7 @@ def train(
         tensorboard_log=str(out / "tb"), policy_kwargs=policy_kwargs,
         **{**hyper, "learning_rate": learning_rate_of(hyper["learning_rate"])},
     )
-    __import__("agents.shared").shared.mark_mode(model, mode)  # (evaluate reads it)
-    if residual is not None:
-        from agents.residual import mark_residual, zero_action_head
-
-        zero_action_head(model)  # start exactly at the nominal's behaviour
-        mark_residual(model, residual)  # saved in model.zip (and every checkpoint)
+    _mark(model, mode, residual)
     wall = _learn(model, venv, out, algo, int(timesteps), int(checkpoint_freq), log_every,
                   agents_per_env, progress)
     model.save(out / "model.zip")
@@ -283,6 +279,20 @@ def train(
                   final_timesteps=int(model.num_timesteps))
     _write_json(out / "config.json", config)
     return out
+
+
+def _mark(model, mode: str, residual: str | None) -> None:
+    """Save on ``model`` what ``evaluate`` needs to run it (its mode; a residual model's
+    nominal, with the action head zeroed so training starts at the nominal's behaviour).
+    """
+    from agents.shared import mark_mode
+
+    mark_mode(model, mode)
+    if residual is not None:
+        from agents.residual import mark_residual, zero_action_head
+
+        zero_action_head(model)  # start exactly at the nominal's behaviour
+        mark_residual(model, residual)  # saved in model.zip (and every checkpoint)
 
 
 def _check_train_args(algo, mode, vec, timesteps, n_envs, scenario, max_episode_steps,
@@ -311,43 +321,6 @@ def _check_train_args(algo, mode, vec, timesteps, n_envs, scenario, max_episode_
     if mode == "shared" and scenario in ("random", "trap"):
         raise ValueError(f"mode='shared' runs over the PettingZoo env, which has one map; "
                          f"{scenario!r} draws a map per reset: use mode='joint'")
-
-
-class LinearLR:
-    """A learning rate falling linearly from ``initial`` to 0 over training (SB3 calls it
-    with the progress remaining, 1 -> 0; rl-zoo's ``"lin_<rate>"``). A class, so a saved
-    model unpickles it anywhere.
-    """
-
-    def __init__(self, initial: float):
-        self.initial = float(initial)
-
-    def __call__(self, progress_remaining: float) -> float:
-        return progress_remaining * self.initial
-
-    def __repr__(self) -> str:
-        return f"lin_{self.initial:g}"
-
-
-def learning_rate_of(value: Any) -> Any:
-    """``value`` as SB3 takes it: a number stays, ``"lin_<rate>"`` (rl-zoo's spelling, e.g.
-    ``"lin_3e-4"``) is a :class:`LinearLR`; anything else is a ``ValueError`` naming it.
-    """
-    if isinstance(value, str):
-        rate = value[4:] if value.startswith("lin_") else None
-        try:
-            r = float(rate) if rate is not None else None
-        except ValueError:
-            r = None
-        if r is None or not r > 0.0:
-            raise ValueError(f"learning_rate must be a number > 0 or 'lin_<rate>' (e.g. "
-                             f"'lin_3e-4'), got {value!r}")
-        return LinearLR(r)
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
-        if callable(value):
-            return value
-        raise ValueError(f"learning_rate must be a number > 0 or 'lin_<rate>', got {value!r}")
-    return float(value)
 
 
 def _hyperparameters(algo, algo_kwargs, gamma, scenario, residual) -> tuple[dict, Any]:
