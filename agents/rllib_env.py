@@ -40,10 +40,11 @@ def make_parallel_env(
     if reward not in ("env", "progress"):
         raise ValueError(f"reward must be 'env' or 'progress', got {reward!r}")
     env_id, skw = resolve_scenario(scenario)
-    if env_id == "cbf_envs/RandomLasso-v0":
+    if env_id in ("cbf_envs/RandomLasso-v0", "cbf_envs/TrapLasso-v0"):
         raise ValueError(
             "the RLlib engine trains on the PettingZoo env of a scenario (a built-in name or "
-            "a TOML path); 'random' (RandomLasso) has no PettingZoo env"
+            f"a TOML path); {scenario!r} ({env_id.split('/')[1]}) draws a map per reset and "
+            "has no PettingZoo env: use --engine sb3"
         )
     kw = dict(env_kwargs or {})
     if reward == "progress":  # the env computes it (cbf_envs.rewards.ProgressReward)

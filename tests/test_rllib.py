@@ -93,15 +93,16 @@ def test_safety_metrics_count_cost_interventions_and_lasso_progress():
     assert all(v == 0.0 for v in log3.values("sum").values())
 
 
-def test_make_parallel_env_is_shielded_and_refuses_random():
+def test_make_parallel_env_is_shielded_and_refuses_random_and_trap():
     env = rllib.make_parallel_env("priority", shield=True, max_cycles=10)
     assert isinstance(env, ParallelShieldWrapper)
     assert env.unwrapped.max_cycles == 10
     assert type(env.unwrapped.lasso_env.reward_fn).__name__ == "ProgressReward"  # the env's
     assert not isinstance(rllib.make_parallel_env("priority", shield=False, reward="env"),
                           ParallelShieldWrapper)
-    with pytest.raises(ValueError, match="no PettingZoo env"):
-        rllib.make_parallel_env("random")
+    for name in ("random", "trap"):  # (trap once failed as an unknown scenario)
+        with pytest.raises(ValueError, match=f"'{name}' .*no PettingZoo env"):
+            rllib.make_parallel_env(name)
     with pytest.raises(ValueError, match="unknown scenario"):
         rllib.make_parallel_env("nope")
 
