@@ -318,9 +318,6 @@ def _check_train_args(algo, mode, vec, timesteps, n_envs, scenario, max_episode_
             )
         if mode != "joint":
             raise ValueError("residual training needs mode='joint' (the joint action)")
-    if mode == "shared" and scenario in ("random", "trap"):
-        raise ValueError(f"mode='shared' runs over the PettingZoo env, which has one map; "
-                         f"{scenario!r} draws a map per reset: use mode='joint'")
 
 
 def _hyperparameters(algo, algo_kwargs, gamma, scenario, residual) -> tuple[dict, Any]:

@@ -10,6 +10,7 @@ and :func:`raw_env` is that AEC env without the order enforcing wrapper.
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -103,7 +104,11 @@ class LassoParallelEnv(ParallelEnv):
 
     The scenario's starts (``[[robots]] start``), without noise, or a stage's reference
     state: ``reset(options={"stage": k})`` / ``{"stage": "random"}`` and the
-    ``start_stage`` argument, as in ``LassoEnv``.
+    ``start_stage`` argument, as in ``LassoEnv``. With ``scenario="random"`` or
+    ``"trap"`` (a map family: the PettingZoo form of ``cbf_envs/RandomLasso-v0`` /
+    ``TrapLasso-v0``) every ``reset`` draws a new map exactly as the Gymnasium env does
+    (``reset(seed=k)`` is map ``k``; the family's options such as ``difficulty``); the
+    robots (``r1``, ``r2``) and the spaces are the same for every map.
 
     ## Episode End
 
@@ -125,7 +130,8 @@ class LassoParallelEnv(ParallelEnv):
 
     | argument               | default            | meaning                                |
     |------------------------|--------------------|----------------------------------------|
-    | scenario               | ``"surveillance"`` | built-in name, TOML path or Scenario   |
+    | scenario               | ``"surveillance"`` | built-in name, TOML path, Scenario, or |
+    |                        |                    | a map family ``"random"`` / ``"trap"`` |
     | max_cycles             | ``None``           | steps before truncation (None: the     |
     |                        |                    | scenario's ``max_steps``)              |
     | render_mode            | ``None``           | ``"rgb_array"`` or ``"human"``         |
@@ -135,7 +141,9 @@ class LassoParallelEnv(ParallelEnv):
     |                        |                    | ``reward``, ``bonus``, ``shaping``,    |
     |                        |                    | ``discount``, ``cost_weight``,         |
     |                        |                    | ``time_penalty``, ``start_stage``,     |
-    |                        |                    | ``render_size``, ``n_stages``          |
+    |                        |                    | ``render_size``, ``n_stages``; the     |
+    |                        |                    | family's (``check``, ``difficulty``,   |
+    |                        |                    | ``template``, ``shapes``, ...)         |
 
     ## Version History
 
@@ -164,10 +172,8 @@ class LassoParallelEnv(ParallelEnv):
             raise ValueError(f"max_cycles must be a positive integer or None, got {max_cycles!r}")
         if agent_rewards not in ("team", "own"):
             raise ValueError(f"agent_rewards must be 'team' or 'own', got {agent_rewards!r}")
-        self._env = LassoEnv(
-            scenario=scenario, render_mode=render_mode,
-            terminate_on_violation=terminate_on_violation, **kwargs,
-        )
+        self._env = _lasso_env(scenario, render_mode=render_mode,
+                               terminate_on_violation=terminate_on_violation, **kwargs)
         if agent_rewards == "own" and not hasattr(self._env.reward_fn, "per_agent"):
             raise ValueError(
                 "agent_rewards='own' needs a reward with per_agent(env, events, P) (the "
@@ -175,7 +181,6 @@ class LassoParallelEnv(ParallelEnv):
             )
         self.agent_rewards = agent_rewards
         sc = self._env.scenario
-        self.scenario = sc
         self.render_mode = render_mode
         self.terminate_on_violation = bool(terminate_on_violation)
         self.max_cycles = int(max_cycles) if max_cycles is not None else int(sc.max_steps)
@@ -195,6 +200,13 @@ class LassoParallelEnv(ParallelEnv):
         self.state_space = self._env.observation_space
         self.np_random, self.np_random_seed = seeding.np_random()
         self._steps = 0
+
+    @property
+    def scenario(self) -> Scenario:
+        """The current map's :class:`~cbf_envs.scenario.Scenario` (a map family draws a
+        new one at every ``reset``).
+        """
+        return self._env.scenario
 
     # -- spaces ---------------------------------------------------------------------------
     def observation_space(self, agent: str) -> spaces.Box:
@@ -295,6 +307,13 @@ class LassoParallelEnv(ParallelEnv):
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
         if seed is not None:
             self.np_random, self.np_random_seed = seeding.np_random(seed)
+        known = getattr(self._env, "RESET_OPTIONS", None)  # a family strict about options
+        if options and known is not None and set(options) - set(known):
+            warnings.warn(
+                f"{type(self._env).__name__} ignores the reset options "
+                f"{sorted(set(options) - set(known))}; it takes {list(known)}", stacklevel=2,
+            )  # (PettingZoo's API test passes an unknown option; the Gymnasium env raises)
+            options = {k: v for k, v in options.items() if k in known}
         full, info = self._env.reset(seed=seed, options=options)
         self._steps = 0
         self.agents = list(self.possible_agents)
@@ -343,6 +362,22 @@ class LassoParallelEnv(ParallelEnv):
 
     def close(self):
         self._env.close()
+
+
+MAP_FAMILIES = ("random", "trap")
+
+
+def _lasso_env(scenario, **kwargs) -> LassoEnv:
+    """The joint env behind the ``ParallelEnv``: ``LassoEnv`` of one scenario, or the
+    map family's env (a new map per ``reset``) for ``"random"`` / ``"trap"``.
+    """
+    if isinstance(scenario, str) and scenario in MAP_FAMILIES:
+        if scenario == "random":
+            from cbf_envs.random_maps import RandomLassoEnv as family
+        else:
+            from cbf_envs.trap_maps import TrapLassoEnv as family
+        return family(**kwargs)
+    return LassoEnv(scenario=scenario, **kwargs)
 
 
 def parallel_env(scenario: str | Path | Scenario = "surveillance", **kwargs) -> LassoParallelEnv:

@@ -247,6 +247,8 @@ class TrapLassoEnv(LassoEnv):
     ``info["traps"]`` say how the map was made.
     """
 
+    RESET_OPTIONS = ("difficulty",)
+
     def __init__(self, render_mode: str | None = None, difficulty: str = "hard",
                  check: bool = False, check_steps: int = 3000, max_attempts: int = 20,
                  template: int | None = None, **kwargs):
@@ -264,7 +266,7 @@ class TrapLassoEnv(LassoEnv):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super(LassoEnv, self).reset(seed=seed)  # seeds self.np_random (unused for maps)
         options = dict(options or {})
-        unknown = set(options) - {"difficulty"}
+        unknown = set(options) - set(self.RESET_OPTIONS)
         if unknown:
             raise ValueError(f"unknown reset options {sorted(unknown)}; TrapLasso takes "
                              "'difficulty'")

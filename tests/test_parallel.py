@@ -11,6 +11,7 @@ from __future__ import annotations
 import random
 import warnings
 
+import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import data_equivalence
@@ -394,3 +395,73 @@ def test_shielded_parallel_replaces_nonfinite():
         assert info["shield"]["fallback"] is True
         assert info["cost"] == 0.0
     assert np.all(np.isfinite(env.unwrapped.sim.x))
+
+
+# -- map families (random, trap): the PettingZoo form of RandomLasso / TrapLasso ---------
+FAMILIES = [("random", {"check": False}, "cbf_envs/RandomLasso-v0"),
+            ("trap", {"difficulty": "easy"}, "cbf_envs/TrapLasso-v0")]
+
+
+@pytest.mark.parametrize("family,kw,gym_id", FAMILIES)
+def test_family_parallel_env_passes_pettingzoo_checks(family, kw, gym_id):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # (the API test's made-up reset option, below)
+        parallel_api_test(cbf_envs.parallel_env(family, **kw), num_cycles=100)
+    parallel_seed_test(lambda: cbf_envs.parallel_env(family, **kw))
+    parallel_seed_test(lambda: ParallelShieldWrapper(cbf_envs.parallel_env(family, **kw)))
+
+
+@pytest.mark.parametrize("family,kw,gym_id", FAMILIES)
+def test_family_parallel_env_is_the_gymnasium_family_map_for_map(family, kw, gym_id):
+    """reset(seed=k) is the Gymnasium env's map k, a reset without a seed draws the next
+    map, and the same joint actions give the same trajectory and observations."""
+    par = cbf_envs.parallel_env(family, **kw)
+    genv = gym.make(gym_id, **kw).unwrapped
+    specs = []
+    for k in (4, 9):
+        pobs, pinfo = par.reset(seed=k)
+        gobs, ginfo = genv.reset(seed=k)
+        assert par.scenario.spec_text == genv.scenario.spec_text == ginfo["spec"]
+        assert pinfo["r1"]["spec"] == ginfo["spec"]
+        specs.append(ginfo["spec"])
+        rng = np.random.default_rng(k)
+        for _ in range(25):
+            a = rng.uniform(-1, 1, 4).astype(np.float32)
+            pobs, *_ = par.step({"r1": a[:2], "r2": a[2:]})
+            gobs, *_ = genv.step(a)
+        views = genv.agent_observations()
+        np.testing.assert_array_equal(pobs["r1"], views[0])
+        np.testing.assert_array_equal(pobs["r2"], views[1])
+        np.testing.assert_array_equal(par.state(), gobs)
+    last = par.state()
+    pobs, _ = par.reset()  # no seed: the next map of the stream, as the Gymnasium env's
+    gobs, _ = genv.reset()
+    np.testing.assert_array_equal(par.state(), gobs)
+    np.testing.assert_array_equal(pobs["r2"], genv.agent_observations()[1])
+    assert not np.array_equal(par.state(), last)
+
+
+@pytest.mark.parametrize("family,kw,gym_id", FAMILIES)
+def test_family_parallel_env_shielded_is_safe_on_every_map(family, kw, gym_id):
+    """The shield reads the current map's safety set after every reset (its rows are not
+    cached from the first map): adversarial random actions, cost 0 on 3 maps."""
+    env = ParallelShieldWrapper(cbf_envs.parallel_env(family, max_cycles=150, **kw))
+    rng = np.random.default_rng(0)
+    for k in range(3):
+        env.reset(seed=20 + k)
+        while env.agents:
+            acts = {a: rng.uniform(-1, 1, 2).astype(np.float32) for a in env.agents}
+            _, _, _, _, infos = env.step(acts)
+            assert all(i["cost"] == 0.0 for i in infos.values())
+
+
+def test_trap_parallel_env_warns_and_drops_an_unknown_reset_option():
+    """The Gymnasium TrapLasso refuses unknown reset options; its PettingZoo form (whose
+    checker passes a made-up one) keeps the known ones and names what it ignored."""
+    par = cbf_envs.parallel_env("trap")
+    with pytest.warns(UserWarning, match=r"ignores the reset options \['difficuly'\]"):
+        par.reset(seed=1, options={"difficuly": "easy", "difficulty": "easy"})
+    assert par.unwrapped._env.difficulty == "hard"  # (the env's default; the option is per reset)
+    ref = cbf_envs.parallel_env("trap", difficulty="easy")
+    ref.reset(seed=1)
+    assert par.scenario.spec_text == ref.scenario.spec_text

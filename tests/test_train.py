@@ -220,10 +220,25 @@ def test_linear_learning_rate_falls_to_zero_and_is_saved(tmp_path):
 
 
 
-@pytest.mark.parametrize("scenario", ["random", "trap"])
-def test_shared_mode_on_the_map_families_says_why_not(scenario, tmp_path):
-    with pytest.raises(ValueError, match="draws a map per reset: use mode='joint'"):
-        train(scenario, mode="shared", timesteps=64, out=tmp_path / "x", progress=False)
+@pytest.mark.parametrize("scenario,kw", [("random", {"check": False}),
+                                         ("trap", {"difficulty": "easy"})])
+def test_shared_mode_on_the_map_families(scenario, kw, tmp_path):
+    """--mode shared on random/trap trains over the family's PettingZoo env (a new map
+    per reset, every one shielded), and its model evaluates on the Gymnasium family."""
+    pytest.importorskip("supersuit")
+    out = train(scenario, mode="shared", shield=True, timesteps=1024, n_envs=2,
+                out=tmp_path / "fam", progress=False, checkpoint_freq=0,
+                max_episode_steps=64, env_kwargs=kw, seed=5,
+                algo_kwargs={"n_steps": 128, "batch_size": 128, "n_epochs": 1},
+                log_every=128)
+    cfg = json.loads((out / "config.json").read_text())
+    m = json.loads((out / "metrics.json").read_text())
+    assert cfg["mode"] == "shared" and cfg["agents_per_env"] == 2
+    # 2 envs x 128 steps x 2 rollouts, episodes of 64 steps: 8 episodes, each its own map
+    assert m["steps"] == 512 and m["episodes"] == 8 and m["total_cost"] == 0.0
+    row = evaluate(scenario, str(out / "model.zip"), True, episodes=2, max_steps=40,
+                   env_kwargs=kw)
+    assert [e["steps"] for e in row["episodes"]] == [40, 40]
 
 
 def test_shared_training_metrics_read_the_episode_that_ended(tmp_path):
