@@ -42,9 +42,10 @@ def make_parallel_env(
     env_id, skw = resolve_scenario(scenario)
     if env_id in ("cbf_envs/RandomLasso-v0", "cbf_envs/TrapLasso-v0"):
         raise ValueError(
-            "the RLlib engine trains on the PettingZoo env of a scenario (a built-in name or "
-            f"a TOML path); {scenario!r} ({env_id.split('/')[1]}) draws a map per reset and "
-            "has no PettingZoo env: use --engine sb3"
+            "the RLlib engine trains on one scenario (a built-in name or a TOML path); "
+            f"{scenario!r} ({env_id.split('/')[1]}) draws a map per reset, which its env "
+            "runners do not seed yet: use --engine sb3 (--mode shared trains on its "
+            "PettingZoo env there)"
         )
     kw = dict(env_kwargs or {})
     if reward == "progress":  # the env computes it (cbf_envs.rewards.ProgressReward)

@@ -101,7 +101,7 @@ def test_make_parallel_env_is_shielded_and_refuses_random_and_trap():
     assert not isinstance(rllib.make_parallel_env("priority", shield=False, reward="env"),
                           ParallelShieldWrapper)
     for name in ("random", "trap"):  # (trap once failed as an unknown scenario)
-        with pytest.raises(ValueError, match=f"'{name}' .*no PettingZoo env"):
+        with pytest.raises(ValueError, match=f"'{name}' .*draws a map per reset.*sb3"):
             rllib.make_parallel_env(name)
     with pytest.raises(ValueError, match="unknown scenario"):
         rllib.make_parallel_env("nope")
