@@ -7,12 +7,21 @@ import numpy as np
 
 
 def daqp_minimiser(G, h, r):
-    """``(x, flag)``: DAQP's ``argmin ||u - r||^2`` s.t. ``G u <= h`` (flag 1: optimal)."""
+    """``(x, flag)``: DAQP's ``argmin ||u - r||^2`` s.t. ``G u <= h`` (flag 1: optimal).
+
+    Each row is scaled to unit norm first (the same feasible set): DAQP's primal
+    tolerance is absolute, so a row of norm 4e-4 violated by 4e-7 (1 mm along its normal)
+    would pass as satisfied and DAQP return the unconstrained ``r`` (hypothesis found
+    one: seed 5480 of the dual-QP review test).
+    """
     import daqp
 
     m = G.shape[1]
-    x, _, flag, _ = daqp.solve(2.0 * np.eye(m), -2.0 * r, np.ascontiguousarray(G), h,
-                               -1e30 * np.ones(len(h)), np.zeros(len(h), dtype=c_int))
+    G, h = np.asarray(G, float), np.asarray(h, float)
+    n = np.linalg.norm(G, axis=1)
+    s = np.where(n > 0, 1.0 / np.where(n > 0, n, 1.0), 1.0)
+    x, _, flag, _ = daqp.solve(2.0 * np.eye(m), -2.0 * r, np.ascontiguousarray(G * s[:, None]),
+                               h * s, -1e30 * np.ones(len(h)), np.zeros(len(h), dtype=c_int))
     return x, flag
 
 

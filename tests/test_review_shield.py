@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from cbf_envs.vector import LassoVectorEnv
@@ -43,6 +43,7 @@ def _run(G, h, r, l1, warm):
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 2**31 - 1), m=st.integers(2, 10), hscale=st.sampled_from(
     [1e-3, 1.0, 1e3, 1e6]), rscale=st.sampled_from([1e-2, 1.0, 1e2]))
+@example(seed=5480, m=2, hscale=1e-3, rscale=1e-2)  # rows of norm 4e-4 (DAQP's tolerance)
 def test_dual_qp_on_sparse_mixed_scale_rows_with_any_warm_start(seed, m, hscale, rscale):
     """Rows touching <= 4 columns (the shield's), right-hand sides and references over
     many scales, near-parallel rows, a random (maybe stale, repeated) warm start: the
