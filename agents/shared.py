@@ -117,8 +117,6 @@ def _seeded_supersuit(venv, seed: int):
     return SeededVecEnv(venv)
 
 
-
-
 def mark_mode(model, mode: str) -> None:
     """Store the training mode (``"joint"`` or ``"shared"``) on ``model`` (saved with it)."""
     if mode not in ("joint", "shared"):

@@ -178,6 +178,7 @@ class LassoEnv(gym.Env):
         self.sim = Simulation(sc, formulation=self.formulation, record=False,
                               plant=getattr(self, "plant", None))
         self.obs_builder = ObservationBuilder(self.sim.task, self._n_stages)
+        self._agent_lohi = None  # (this map's per-robot bounds, on first use)
         lo, hi = self.obs_builder.bounds()
         if not hasattr(self, "observation_space") or self.observation_space.shape != lo.shape:
             self.observation_space = spaces.Box(lo, hi, dtype=np.float32)
@@ -324,7 +325,7 @@ class LassoEnv(gym.Env):
                          for i in range(self.scenario.n)])
 
     def _agent_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        if getattr(self, "_agent_lohi", None) is None:
+        if self._agent_lohi is None:
             self._agent_lohi = self.obs_builder.agent_bounds()
         return self._agent_lohi
 

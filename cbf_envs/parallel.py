@@ -189,8 +189,7 @@ class LassoParallelEnv(ParallelEnv):
         self.possible_agents: list[str] = list(sc.robots)
         self.agents: list[str] = []
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
-        lo, hi = self._env.obs_builder.agent_bounds()
-        self._agent_lo, self._agent_hi = lo, hi
+        lo, hi = self._env._agent_bounds()
         self.observation_spaces = {
             a: spaces.Box(lo, hi, dtype=np.float32) for a in self.possible_agents
         }
