@@ -6,7 +6,7 @@ and adapted to SB3 by :func:`cbf_envs.vector.to_sb3` (which also writes the
 ``info["episode"]`` statistics that ``Monitor`` writes for ``DummyVecEnv``).
 Supports the joint mode with the env's own reward and ``stagger`` (the first episodes
 cut as ``agents.curriculum.StaggeredStart`` does, in the adapter); the options that wrap single envs
-(``reward="progress"``, ``residual``, ``include_reach``) are refused with a
+(a reward other than the env's default, ``residual``, ``include_reach``) are refused with a
 ValueError naming them (use ``--vec dummy`` for those).
 """
 
@@ -36,7 +36,7 @@ def auto_vec(mode: str, reward, residual, include_reach: bool, log=None,
     """
     looped = scenario is not None and not compiled_vector(scenario)
     bad = [name for name, on in (("mode='shared'", mode != "joint"),
-                                 ("reward='progress'", reward == "progress"),
+                                 (f"reward={reward!r}", reward != "env"),
                                  ("residual", residual is not None),
                                  ("include_reach", include_reach),
                                  ("a map per env (loop mode)", looped)) if on]
@@ -56,7 +56,7 @@ def make_batched_vec(scenario, shield, n_envs, seed, max_episode_steps, env_kwar
     from agents.train import resolve_scenario
     from cbf_envs.vector import to_sb3
 
-    bad = [name for name, on in (("reward='progress'", reward == "progress"),
+    bad = [name for name, on in ((f"reward={reward!r}", reward != "env"),
                                  ("residual", residual is not None),
                                  ("include_reach", include_reach)) if on]
     if bad:

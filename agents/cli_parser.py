@@ -101,8 +101,10 @@ def _add_train(sub) -> None:
     s.add_argument("--learning-rate", default=None, metavar="RATE|lin_RATE",
                    help="the algorithm's learning rate (default 3e-4), or lin_RATE: "
                         "falling linearly from RATE to 0 over --timesteps")
-    s.add_argument("--reward", choices=["env", "progress"], default=None,
-                   help="training reward: the env's own (default) or the env's 'progress' reward")
+    s.add_argument("--reward", choices=["env", "progress", "geodesic"], default=None,
+                   help="training reward: the env's own (default), its 'progress' reward, or "
+                        "'geodesic' (the env's reward with goal distances measured around "
+                        "the unsafe regions: cbf_envs.geodesic)")
     s.add_argument("--max-episode-steps", type=_int_at_least(1, "--max-episode-steps"),
                    default=None,
                    help="training episode length (default 6000, capped at the scenario's)")

@@ -36,9 +36,9 @@ def make_parallel_env(
     """The PettingZoo env of one env runner: shielded, with the training reward."""
     import cbf_envs
     from agents.train import resolve_scenario
+    from agents.train_envs import env_reward_kwargs
 
-    if reward not in ("env", "progress"):
-        raise ValueError(f"reward must be 'env' or 'progress', got {reward!r}")
+    kw = env_reward_kwargs(dict(env_kwargs or {}), reward)
     env_id, skw = resolve_scenario(scenario)
     if env_id in ("cbf_envs/RandomLasso-v0", "cbf_envs/TrapLasso-v0"):
         raise ValueError(
@@ -47,9 +47,6 @@ def make_parallel_env(
             "runners do not seed yet: use --engine sb3 (--mode shared trains on its "
             "PettingZoo env there)"
         )
-    kw = dict(env_kwargs or {})
-    if reward == "progress":  # the env computes it (cbf_envs.rewards.ProgressReward)
-        kw.setdefault("reward", "progress")
     if max_cycles is not None:
         kw["max_cycles"] = int(max_cycles)
     penv = cbf_envs.parallel_env(scenario=skw.get("scenario", scenario), **kw)

@@ -44,9 +44,9 @@ def make_shared_vec(scenario, shield, n_envs, vec, seed, max_episode_steps, env_
         raise NotImplementedError("mode='shared' needs SuperSuit: pip install supersuit") from e
     from stable_baselines3.common.vec_env import VecMonitor
 
-    kw = dict(env_kwargs or {})
-    if reward == "progress":  # the env computes it (cbf_envs.rewards.ProgressReward)
-        kw.setdefault("reward", "progress")
+    from agents.train_envs import env_reward_kwargs
+
+    kw = env_reward_kwargs(dict(env_kwargs or {}), reward)
     if max_episode_steps is not None:
         kw["max_cycles"] = int(max_episode_steps)
     from agents.train import resolve_scenario

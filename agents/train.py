@@ -190,12 +190,15 @@ def train(
         Environment steps between the callback's TensorBoard logs.
     torch_threads : int, optional
         ``torch.set_num_threads`` (1 suits small MLPs on a shared CPU; None leaves it).
-    reward : {"env", "progress"}
+    reward : {"env", "progress", "geodesic"}
         Training reward: the env's own (default: ``cbf_envs.rewards.LassoReward``, a
         completion reward per objective, potential-based shaping over the whole lasso
         with the env's own shaping ``discount`` 1, a time penalty and the cost), or
         the env's ``reward="progress"`` (what the old training wrapper computed before the
-        env's reward was fixed).
+        env's reward was fixed), or ``reward="geodesic"``
+        (:class:`cbf_envs.geodesic.GeodesicReward`: the env's reward with goal distances
+        measured around the unsafe regions, for maps with walls; shaping ``discount`` 1
+        as for ``"env"``).
     residual : str, optional
         Residual RL (:mod:`agents.residual`): ``"greedy"``, ``"greedy-preposition"`` or
         ``"baseline"`` (Algorithm 2). The learned action is added to that controller's
@@ -237,7 +240,7 @@ def train(
     out.mkdir(parents=True, exist_ok=True)
     hyper, gamma_info = _hyperparameters(algo, algo_kwargs, gamma, scenario, residual)
     env_kwargs = dict(env_kwargs or {})
-    if reward == "env":
+    if reward in ("env", "geodesic"):
         env_kwargs.setdefault("discount", 1.0)  # (the env's own: see the docstring)
     if random_stage:
         env_kwargs.setdefault("start_stage", "random")

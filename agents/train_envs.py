@@ -39,6 +39,20 @@ def resolve_scenario(scenario: str) -> tuple[str, dict[str, Any]]:
     )
 
 
+TRAIN_REWARDS = ("env", "progress", "geodesic")
+"""Training rewards: ``"env"`` is the env's own default (``"lasso"``); the others are the
+env's registered rewards of that name (:mod:`cbf_envs.rewards`)."""
+
+
+def env_reward_kwargs(kw: dict[str, Any], reward: str) -> dict[str, Any]:
+    """``kw`` with the env's ``reward=`` for the training reward ``reward``."""
+    if reward not in TRAIN_REWARDS:
+        raise ValueError(f"reward must be one of {list(TRAIN_REWARDS)}, got {reward!r}")
+    if reward != "env":  # the env computes it (cbf_envs.rewards)
+        kw.setdefault("reward", reward)
+    return kw
+
+
 def make_env(
     scenario: str,
     shield: bool = True,
@@ -55,17 +69,14 @@ def make_env(
     ``max_episode_steps`` overrides the registry's time limit (for a TOML path it can
     only shorten the scenario's ``max_steps``); ``env_kwargs`` go to the env (e.g.
     ``bonus``, ``shaping``, ``discount``, ``cost_weight``, ``check`` for RandomLasso);
-    ``reward`` is ``"env"`` (the env's own reward, ``cbf_envs.rewards``) or ``"progress"``
-    (the env's ``reward="progress"``, :class:`cbf_envs.rewards.ProgressReward`);
+    ``reward`` is ``"env"`` (the env's own reward, ``cbf_envs.rewards``), ``"progress"``
+    (the env's ``reward="progress"``, :class:`cbf_envs.rewards.ProgressReward`) or
+    ``"geodesic"`` (:class:`cbf_envs.geodesic.GeodesicReward`);
     ``residual`` names a nominal controller (:data:`agents.residual.NOMINALS`) whose
     action is added to the agent's before the shield (:class:`agents.residual.ResidualAction`).
     """
-    if reward not in ("env", "progress"):
-        raise ValueError(f"reward must be 'env' or 'progress', got {reward!r}")
     env_id, kw = resolve_scenario(scenario)
-    kw = {**kw, **(env_kwargs or {})}
-    if reward == "progress":  # the env computes it (cbf_envs.rewards.ProgressReward)
-        kw.setdefault("reward", "progress")
+    kw = env_reward_kwargs({**kw, **(env_kwargs or {})}, reward)
     if render_mode is not None:
         kw["render_mode"] = render_mode
     if max_episode_steps is not None:

@@ -1,7 +1,8 @@
 """Rewards as a named component of the env: a small registry, the lasso reward, yours.
 
 :class:`~cbf_envs.env.LassoEnv` (and through it the PettingZoo env and every registered
-id) takes ``reward=``: a registered name (``"lasso"``, the default, or ``"progress"``),
+id) takes ``reward=``: a registered name (``"lasso"``, the default, ``"geodesic"`` or
+``"progress"``),
 a callable, or a class. After every step the env calls
 
 ``reward(env, events, P) -> float``
@@ -30,6 +31,10 @@ Built-ins:
 * ``"lasso"`` (:class:`LassoReward`): a completion reward per objective reached, a
   per-step time penalty, the cost, and potential-based shaping with a potential over the
   whole lasso that stays valid across objective switches and covers idle robots.
+* ``"geodesic"`` (:class:`cbf_envs.geodesic.GeodesicReward`): ``"lasso"`` with every
+  positive region goal literal measured by the geodesic distance around the unsafe
+  regions (a grid shortest path) instead of the straight line; for maps with walls
+  between a robot and its goal (TrapLasso). Needs scipy.
 * ``"progress"`` (:class:`ProgressReward`): the progress reward that
   ``agents.train.ProgressReward`` computed by wrapping the env (undiscounted progress on
   the objective in force before the step; not potential-based).
@@ -250,5 +255,12 @@ class ProgressReward:
         return float(r)
 
 
+def _geodesic(env):
+    from cbf_envs.geodesic import GeodesicReward  # (needs scipy; imported when asked)
+
+    return GeodesicReward.from_env(env)
+
+
 register_reward("lasso", LassoReward.from_env)
 register_reward("progress", ProgressReward.from_env)
+register_reward("geodesic", _geodesic)
