@@ -16,6 +16,7 @@ from cbf_envs.planner import PlannerPolicy
 from cbf_envs.scenario import load_scenario
 from shields import ShieldWrapper
 
+
 def _toml(dynamics="single_integrator", spec="F r1.A & F r2.B", extra=""):
     th = ", 0.0" if dynamics == "unicycle" else ""
     return f"""
