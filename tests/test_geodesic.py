@@ -253,3 +253,23 @@ def test_a_goal_with_no_free_cell_falls_back_to_the_straight_line(tmp_path):
     assert np.all(np.isfinite(v)) and math.isfinite(env.reward_fn.potential(env))
     # A lies inside O: its term is the straight line; B's is geodesic
     assert v[0] == pytest.approx(_straight(env.sim.task, 0, env.sim.points())[0])
+
+
+@pytest.mark.parametrize("mode", ["joint", "shared"])
+def test_train_with_the_geodesic_reward_end_to_end(tmp_path, mode):
+    """`cbf-envs train trap --reward geodesic` trains (joint: DummyVecEnv, as --vec auto
+    picks for a non-default reward; shared: the PettingZoo env with own rewards) and
+    records the reward with the shaping discount 1."""
+    import json
+
+    from agents.cli import main
+
+    out = tmp_path / mode
+    argv = ["train", "trap", "--shield", "--reward", "geodesic", "--timesteps", "512",
+            "--n-envs", "2", "--seed", "0", "--out", str(out), "--no-progress"]
+    if mode == "shared":
+        argv += ["--mode", "shared", "--agent-rewards", "own"]
+    assert main(argv) == 0
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["reward"] == "geodesic" and cfg["vec"] != "batched"
+    assert cfg["env_kwargs"]["discount"] == 1.0
