@@ -49,7 +49,8 @@ def _add_run(sub) -> None:
     s = sub.add_parser("run", help="run one episode and print its summary")
     s.add_argument("scenario")
     s.add_argument("--policy", default="baseline",
-                   help="baseline | greedy | greedy-preposition | random | zero | adversarial "
+                   help="baseline | greedy | greedy-preposition | planner | geodesic | random "
+                        "| zero | adversarial "
                         "| MODEL.zip")
     s.add_argument("--shield", action="store_true", help="pass every action through the CBF-QP")
     s.add_argument("--steps", type=_steps, default=None, help="default: the scenario's max_steps")
@@ -129,7 +130,8 @@ def _add_evaluate(sub) -> None:
     s = sub.add_parser("evaluate", help="evaluate a policy over seeded episodes")
     s.add_argument("scenario")
     s.add_argument("--policy", nargs="+", default=["baseline"],
-                   help="baseline | greedy | greedy-preposition | random | zero | adversarial "
+                   help="baseline | greedy | greedy-preposition | planner | geodesic | random "
+                        "| zero | adversarial "
                         "| MODEL.zip | RUN_DIR; several models, run directories or a quoted "
                         "glob: one row across training seeds (mean, median, 95%% t-interval)")
     s.add_argument("--shield", action="store_true")

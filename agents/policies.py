@@ -79,7 +79,8 @@ class AdversarialPolicy:
 
 def make_policy(name: str, env, seed: int | None = None):
     """``"baseline"`` (Algorithm 2), ``"greedy"`` (``"greedy-preposition"``: idle robots
-    head for their next goal), ``"random"``, ``"zero"``, ``"adversarial"``.
+    head for their next goal), ``"planner"`` (the TrapLasso reference), ``"geodesic"``
+    (:class:`cbf_envs.geodesic.GeodesicPolicy`), ``"random"``, ``"zero"``, ``"adversarial"``.
     """
     if name == "baseline":
         from agents.lasso_qp import LassoQPPolicy
@@ -93,10 +94,15 @@ def make_policy(name: str, env, seed: int | None = None):
         from cbf_envs.planner import PlannerPolicy
 
         return PlannerPolicy(env)
+    if name == "geodesic":  # map-aware: full speed down each robot's geodesic field
+        from cbf_envs.geodesic import GeodesicPolicy
+
+        return GeodesicPolicy(env)
     table = {"random": RandomPolicy, "zero": ZeroPolicy, "adversarial": AdversarialPolicy}
     if name not in table:
         raise ValueError(
-            f"unknown policy {name!r}: use baseline, greedy, greedy-preposition, planner, random, "
+            f"unknown policy {name!r}: use baseline, greedy, greedy-preposition, planner, "
+            "geodesic, random, "
             "zero, adversarial or a MODEL.zip"
         )
     return table[name](env, seed)

@@ -222,3 +222,57 @@ class GeodesicReward(LassoReward):
             float(events.cost))
         return r
 
+
+
+class GeodesicPolicy:
+    """Each robot with a lasso term heads at full speed down its geodesic field (the
+    steepest descent of the shortest-path distance to its goal round the unsafe regions;
+    idle robots towards their next goal, as the lasso potential weights them), SB3's
+    ``predict``. A map-aware nominal (it reads the map, as the planner reference does):
+    pass it through :class:`shields.ShieldWrapper`. Robots without a term hold still.
+    """
+
+    def __init__(self, env, probe: float = 0.02):
+        self.env = env
+        self.probe = float(probe)
+        self._fields: GeodesicFields | None = None
+
+    def fields(self) -> GeodesicFields:
+        task = self.env.unwrapped.sim.task
+        if self._fields is None or self._fields.task is not task:
+            fn = getattr(self.env.unwrapped, "reward_fn", None)
+            self._fields = (fn.fields(self.env.unwrapped) if isinstance(fn, GeodesicReward)
+                            else GeodesicFields(task))
+        return self._fields
+
+    def velocities(self) -> np.ndarray:
+        """(N, 2) velocities, m/s: full speed down each robot's field."""
+        base = self.env.unwrapped
+        f = self.fields()
+        task = base.sim.task
+        sc = base.scenario
+        P = base.sim.points()
+        u = np.zeros((sc.n, 2))
+        props = sc.propositions()
+        taken = set()
+        h = self.probe
+        for field, k, s in f._terms[task.index]:
+            if field is None or np.isnan(field[0, 0]):
+                continue
+            r = sc.robot_index(props[k].partition(".")[0])
+            if r in taken:  # (a robot's first goal term leads)
+                continue
+            taken.add(r)
+            p = P[r]
+            if sc.regions[props[k].partition(".")[2]].geometry.distance(p[None])[0] >= 0.02:
+                continue  # inside its goal by 2 cm: hold
+            gx = f._sample(field, p + (h, 0)) - f._sample(field, p - (h, 0))
+            gy = f._sample(field, p + (0, h)) - f._sample(field, p - (0, h))
+            n = math.hypot(gx, gy)
+            if n > 1e-9:
+                u[r] = -np.array([gx, gy]) / n * sc.max_speed
+        return u
+
+    def predict(self, observation=None, state=None, episode_start=None, deterministic=True):
+        base = self.env.unwrapped
+        return base.action_from_velocity(self.velocities()), state

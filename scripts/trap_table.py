@@ -9,7 +9,10 @@ Runs every baseline on the maps ``reset(seed=k)``, ``k`` in ``--seeds`` (default
 * ``alg2-relaxed``: the same with the relaxed rung of eq. (14) allowed (``--relaxed``);
 * ``greedy``: ``agents.GreedyPolicy`` through ``shields.ShieldWrapper``;
 * ``planner``: ``cbf_envs.planner.PlannerPolicy`` (A* paths, waypoint nominal) through
-  ``shields.ShieldWrapper``: the solvability reference.
+  ``shields.ShieldWrapper``: the solvability reference;
+* ``geodesic`` (on request, ``--policies ...,geodesic``): ``cbf_envs.geodesic.GeodesicPolicy``
+  (full speed down each robot's geodesic field: map-aware, no joint plan) through
+  ``shields.ShieldWrapper``.
 
 Per map: *solved* = prefix done and (when the suffix has goals) one suffix cycle, with
 zero cost; *stalled* = ``info["stalled"]`` at some step (no progress for
@@ -42,7 +45,8 @@ from cbf_envs.env import LassoEnv  # noqa: E402
 from cbf_envs.planner import PlannerPolicy  # noqa: E402
 from shields.wrappers import ShieldWrapper  # noqa: E402
 
-POLICIES = ("alg2", "greedy", "planner")
+POLICIES = ("alg2", "greedy", "planner")  # the default set (acceptance needs all three)
+EXTRA = ("geodesic",)
 FROZEN = 0.05  # m: a run whose robots never get this far from their starts is "frozen"
 
 
@@ -57,6 +61,10 @@ def _make(name: str, sc):
         env = LassoEnv(sc.with_cbf(relax=True))
         return env, LassoQPPolicy(env)
     env = ShieldWrapper(LassoEnv(sc))
+    if name == "geodesic":
+        from cbf_envs.geodesic import GeodesicPolicy
+
+        return env, GeodesicPolicy(env)
     return env, (GreedyPolicy(env) if name == "greedy" else PlannerPolicy(env))
 
 
@@ -142,7 +150,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--relaxed", action="store_true",
                    help="also run Algorithm 2 with the relaxed rung (eq. (14)) allowed")
     p.add_argument("--policies", default=",".join(POLICIES),
-                   help="comma-separated subset of alg2,greedy,planner (acceptance needs all)")
+                   help="comma-separated subset of alg2,greedy,planner,geodesic (acceptance needs "
+                        "the first three)")
     p.add_argument("--json", default=None)
     p.add_argument("--md", default=None)
     a = p.parse_args(argv)
@@ -154,9 +163,9 @@ def main(argv: list[str] | None = None) -> int:
     if not seeds or a.steps < 1:
         p.error("need at least one seed and --steps >= 1")
     names = tuple(n for n in a.policies.split(",") if n)
-    bad = [n for n in names if n not in POLICIES]
+    bad = [n for n in names if n not in POLICIES + EXTRA]
     if bad or not names:
-        p.error(f"--policies: unknown {bad}; use a subset of {','.join(POLICIES)}")
+        p.error(f"--policies: unknown {bad}; use a subset of {','.join(POLICIES + EXTRA)}")
     names += ("alg2-relaxed",) if a.relaxed else ()
     t0 = time.time()
     env = gym.make("cbf_envs/TrapLasso-v0", difficulty=a.difficulty)

@@ -273,3 +273,25 @@ def test_train_with_the_geodesic_reward_end_to_end(tmp_path, mode):
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["reward"] == "geodesic" and cfg["vec"] != "batched"
     assert cfg["env_kwargs"]["discount"] == 1.0
+
+
+def test_geodesic_policy_goes_round_where_greedy_stalls():
+    """GeodesicPolicy + shield finishes the prefix of hard trap maps whose prefix greedy +
+    shield stalls on (map-aware: it reads the map, as the planner does), cost 0."""
+    from agents.policies import make_policy
+
+    done = {}
+    for name in ("greedy", "geodesic"):
+        for seed in (3, 4):
+            env = ShieldWrapper(gym.make("cbf_envs/TrapLasso-v0"))
+            pol = make_policy(name, env)
+            obs, _ = env.reset(seed=seed)
+            cost = 0.0
+            for _ in range(2000):
+                obs, r, term, trunc, info = env.step(pol.predict(obs)[0])
+                cost += info["cost"]
+                if info["prefix_done"]:
+                    break
+            done[name, seed] = (bool(info["prefix_done"]), cost)
+    assert done["geodesic", 3] == (True, 0.0) and done["geodesic", 4] == (True, 0.0), done
+    assert not done["greedy", 3][0] and not done["greedy", 4][0], done
