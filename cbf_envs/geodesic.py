@@ -256,7 +256,7 @@ class GeodesicPolicy:
         props = sc.propositions()
         taken = set()
         h = self.probe
-        for field, k, s in f._terms[task.index]:
+        for field, k, _ in f._terms[task.index]:
             if field is None or np.isnan(field[0, 0]):
                 continue
             r = sc.robot_index(props[k].partition(".")[0])
