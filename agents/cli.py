@@ -225,6 +225,8 @@ def _train_extra(args) -> dict:
             raise UsageError("cbf-envs train: --agent-rewards is for --mode shared (the "
                              "PettingZoo env's per-robot rewards)")
         env_kwargs["agent_rewards"] = args.agent_rewards
+    if getattr(args, "local_map", None) is not None:
+        env_kwargs["local_map"] = args.local_map  # (evaluate/run read it back: run_files)
     if env_kwargs:
         kw["env_kwargs"] = env_kwargs
     return kw

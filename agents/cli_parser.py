@@ -102,6 +102,9 @@ def _add_train(sub) -> None:
     s.add_argument("--learning-rate", default=None, metavar="RATE|lin_RATE",
                    help="the algorithm's learning rate (default 3e-4), or lin_RATE: "
                         "falling linearly from RATE to 0 over --timesteps")
+    s.add_argument("--local-map", type=_odd_at_least_3, default=None, metavar="L",
+                   help="append each robot's L x L local map of clearances (0.1 m apart) to "
+                        "the observation (cbf_envs.observation); evaluate/run reapply it")
     s.add_argument("--reward", choices=["env", "progress", "geodesic"], default=None,
                    help="training reward: the env's own (default), its 'progress' reward, or "
                         "'geodesic' (the env's reward with goal distances measured around "
@@ -171,6 +174,16 @@ def _add_bench(sub) -> None:
     s = sub.add_parser("bench", help="measure the shield, the controller and the solvers")
     s.add_argument("--json", action="store_true")
     s.add_argument("--quick", action="store_true")
+
+
+def _odd_at_least_3(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        v = None
+    if v is None or v < 3 or v % 2 == 0:
+        raise argparse.ArgumentTypeError(f"must be an odd integer >= 3, got {text!r}")
+    return v
 
 
 def _map_flags(s) -> None:

@@ -46,7 +46,9 @@ def run_scenario(
     sc = _scenario(scenario, seed, map_kwargs)
     if solver:
         sc = sc.with_cbf(solver=solver)
-    base = _make_env(LassoEnv, sc, formulation, plant)
+    from agents.run_files import observation_kwargs
+
+    base = _make_env(LassoEnv, sc, formulation, plant, **observation_kwargs(policy))
     base.sim.record = True
     env = ShieldWrapper(base) if shield else base
     pol = _policy(policy, env, base, sc, seed)
@@ -139,10 +141,12 @@ def _rollout(env, base, pol, n_steps: int, seed: int) -> dict:
             "wall": time.perf_counter() - t0, "qp_seconds": qp_s}
 
 
-def _make_env(cls, sc, formulation, plant):
-    """The run's env; a missing rps (``--plant robotarium``) is a usage error."""
+def _make_env(cls, sc, formulation, plant, **kw):
+    """The run's env; a missing rps (``--plant robotarium``) is a usage error. ``kw``:
+    the observation options of the policy's run (``local_map``).
+    """
     try:
-        return cls(sc, formulation=formulation, plant=plant)
+        return cls(sc, formulation=formulation, plant=plant, **kw)
     except ImportError as e:
         raise UsageError(f"cbf-envs: {e}") from e
 

@@ -205,6 +205,10 @@ def evaluate(
         from agents.video import check_video_path
 
         check_video_path(video)
+    from agents.run_files import observation_kwargs
+
+    # a model trained with an observation option (local_map) gets it again
+    env_kwargs = {**observation_kwargs(policy), **(env_kwargs or {})} or None
     env, rec, recorder = _eval_env(make_env(
         scenario, shield=False, max_episode_steps=max_steps, env_kwargs=env_kwargs,
         render_mode="rgb_array" if video is not None else None,

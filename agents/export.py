@@ -262,6 +262,13 @@ def _policy_weights(sc, policy: str) -> tuple[str, str, str | None]:
             raise ValueError(f"model {policy} was trained with --mode shared (one robot's "
                              "view); the Robotarium bundle runs joint models only: evaluate "
                              "it with cbf-envs evaluate/run, or export a --mode joint model")
+        from agents.run_files import observation_kwargs
+
+        extra = observation_kwargs(policy)
+        if extra:
+            raise ValueError(f"model {policy} was trained with the observation option(s) "
+                             f"{extra}; the Robotarium bundle encodes the default observation "
+                             "only: export a model trained without them")
         residual = residual_of(model, policy)  # a residual model adds its nominal
         from cbf_envs.env import LassoEnv
 

@@ -60,6 +60,21 @@ def run_config_value(path: str | Path | None, key: str) -> Any:
     return None
 
 
+#: env arguments that change the observation: a model trained with them needs them again
+OBSERVATION_KEYS = ("local_map",)
+
+
+def observation_kwargs(policy: str | Path | None) -> dict[str, Any]:
+    """The env arguments of :data:`OBSERVATION_KEYS` that the run of the model file
+    ``policy`` trained with (its ``config.json``'s ``env_kwargs``); {} for a named policy
+    or a model without a run directory.
+    """
+    if policy is None or not str(policy).endswith(".zip"):
+        return {}
+    kw = run_config_value(policy, "env_kwargs") or {}
+    return {k: kw[k] for k in OBSERVATION_KEYS if kw.get(k) is not None}
+
+
 def _versions() -> dict[str, str]:
     out = {"python": sys.version.split()[0], "platform": platform.platform()}
     for pkg in _VERSIONED:

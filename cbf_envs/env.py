@@ -121,7 +121,9 @@ class LassoEnv(gym.Env):
     ``"progress"`` rewards' constants), ``start_stage``, ``render_size``, ``n_stages``,
     ``plant`` (``"exact"`` or ``"robotarium"``: the Robotarium's simulator ``rps`` steps a
     unicycle team and ``info["robotarium_errors"]`` counts its ``actuator``,
-    ``collision`` and ``boundary`` errors; default the scenario's ``plant``).
+    ``collision`` and ``boundary`` errors; default the scenario's ``plant``),
+    ``local_map`` (odd ``L`` >= 3: append each robot's ``L x L`` local map of clearances
+    to the observation, :mod:`cbf_envs.observation`; default None).
 
     ## Version History
 
@@ -146,6 +148,7 @@ class LassoEnv(gym.Env):
         time_penalty: float = 0.01,
         start_stage: int | str = 0,
         plant: str | None = None,
+        local_map: int | None = None,
     ):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
@@ -160,6 +163,7 @@ class LassoEnv(gym.Env):
         self.discount, self.cost_weight = float(discount), float(cost_weight)
         self.render_size = render_size
         self._n_stages = n_stages
+        self.local_map = local_map
         self.plant = plant  # None: the scenario's plant (cbf_envs.robotarium)
         self._renderer = None
         self.time_penalty = float(time_penalty)
@@ -177,7 +181,8 @@ class LassoEnv(gym.Env):
         self.scenario = sc
         self.sim = Simulation(sc, formulation=self.formulation, record=False,
                               plant=getattr(self, "plant", None))
-        self.obs_builder = ObservationBuilder(self.sim.task, self._n_stages)
+        self.obs_builder = ObservationBuilder(self.sim.task, self._n_stages,
+                                              getattr(self, "local_map", None))
         self._agent_lohi = None  # (this map's per-robot bounds, on first use)
         lo, hi = self.obs_builder.bounds()
         if not hasattr(self, "observation_space") or self.observation_space.shape != lo.shape:

@@ -17,6 +17,8 @@ block          size     entries                                            units
 ``targets``    N*6      per robot: has a current goal (0/1), c_x - p_x,      1, m, m,
                         c_y - p_y of it; has a next goal (0/1), its c - p   1, m, m
 ``progress``   3        prefix done (0/1), lasso progress, Phi (m)          1, 1, m
+``local``      N*L*L    optional (``local_map=L``): per robot, the          m
+                        clearance at an L x L grid of points round it
 =============  =======  =================================================  ==========
 
 ``d`` is the distance-like barrier of ``robot.region`` (metres, > 0 inside). The
@@ -29,6 +31,17 @@ flag and the vector are 0. *Lasso progress* is ``1 + phi_i / D`` in ``[0, 1]``, 
 goals and idle robots' next goals) and ``D`` its bound; ``Phi`` is the potential of
 the goal literals alone (minus the total remaining distance to them). Every entry is
 bounded and takes the same range in every episode (no counter of cycles or steps).
+
+``local`` (off by default; ``LassoEnv(local_map=L)``, ``L`` odd >= 3) is a robot-centred
+local map, what a range sensor would give: at the points ``p_i + LOCAL_SPACING * (a, b)``,
+``a, b`` in ``-(L-1)/2 .. (L-1)/2`` (rows ``b``, then columns ``a``, world axes), the
+clearance of robot ``i``'s labelled point: the distance to the nearest unsafe region (a
+region of a negated literal about ``i`` in some safety set of the lasso), negative
+inside one, and to the arena's edge, clipped to ``[-LOCAL_CLIP, LOCAL_CLIP]`` m. It is
+sampled (bilinear) from the planner's grid of region metrics (:class:`cbf_envs.grid.Grid`,
+2.5 cm; an ellipse's metric is a lower bound of its distance). Where a wall is, and its
+shape, is local and in the robot's frame, the same on every map: what a policy needs to go
+round one (TrapLasso) without learning the map from the region list.
 """
 
 from __future__ import annotations
@@ -42,7 +55,10 @@ from cbf_envs.task import Task
 from shields import jit
 from shields.dynamics import dynamics_class
 
-__all__ = ["ObservationBuilder"]
+__all__ = ["ObservationBuilder", "LOCAL_SPACING", "LOCAL_CLIP"]
+
+LOCAL_SPACING = 0.1  # m between the points of the local map
+LOCAL_CLIP = 0.5  # m: clearances are clipped to [-LOCAL_CLIP, LOCAL_CLIP]
 
 
 class ObservationBuilder:
@@ -54,9 +70,12 @@ class ObservationBuilder:
     n_stages : int, optional
         Size ``K`` of the one-hot stage block (default: the lasso's length). Random maps
         fix it to their largest lasso so the space does not change between maps.
+    local_map : int, optional
+        Side ``L`` (odd, >= 3) of each robot's local map block (module docstring); None
+        (default): no such block.
     """
 
-    def __init__(self, task: Task, n_stages: int | None = None):
+    def __init__(self, task: Task, n_stages: int | None = None, local_map: int | None = None):
         sc = task.scenario
         self.task = task
         self.n = sc.n
@@ -76,14 +95,17 @@ class ObservationBuilder:
         xmin, xmax, ymin, ymax = sc.arena
         self.diag = float(math.hypot(xmax - xmin, ymax - ymin))
         self.extent = float(max(abs(xmin), abs(xmax), abs(ymin), abs(ymax)))
-        self.size = (
+        self.base_size = (
             self.n * self.s + self.n * len(self.regions) * 3 + len(self.named)
             + 2 * len(self.props) + self.K + 6 * self.n + 3
         )
+        self._local = _LocalMap(task, local_map) if local_map is not None else None
+        self.local_size = 0 if self._local is None else self._local.size
+        self.size = self.base_size + self.n * self.local_size
         self._layout = self._make_layout()
         self._mine = [self._agent_props(i) for i in range(self.n)]
         lo, hi = self.bounds()
-        self._lo, self._hi = lo, hi
+        self._lo, self._hi = lo[: self.base_size], hi[: self.base_size]
         self._compile()
         self.jit = jit.ENABLED  # (compiled kernels: the batched env reads it)
 
@@ -131,7 +153,7 @@ class ObservationBuilder:
                                 if self.unicycle else [], dtype=np.intp)
         self._templates = []  # goal and safety flags, stage one-hot: fixed per objective
         for i, flags in enumerate(self._flags):
-            o = np.zeros(self.size, dtype=np.float32)
+            o = np.zeros(self.base_size, dtype=np.float32)
             o[lay["goal"].start : lay["safety"].stop] = flags
             o[lay["stage"].start + i] = 1.0
             cur, nxt = self.task.targets(i)
@@ -170,6 +192,8 @@ class ObservationBuilder:
         hi += [1.0] * k + [1.0] * self.K + [1.0, big, big, 1.0, big, big] * self.n
         lo += [0.0, 0.0, -big * max(1, len(self.props))]
         hi += [1.0, 1.0, 0.0]
+        lo += [-LOCAL_CLIP] * (self.n * self.local_size)
+        hi += [LOCAL_CLIP] * (self.n * self.local_size)
         return np.array(lo, dtype=np.float32), np.array(hi, dtype=np.float32)
 
     def layout(self) -> dict[str, slice]:
@@ -197,6 +221,7 @@ class ObservationBuilder:
             ("stage", self.K),
             ("targets", 6 * self.n),
             ("progress", 3),
+            ("local", self.n * self.local_size),
         ):
             out[name] = slice(k, k + size)
             k += size
@@ -221,7 +246,10 @@ class ObservationBuilder:
         prog = (1.0 if t.prefix_done else 0.0,
                 1.0 + t.lasso_potential(P) / D if D > 0 else 1.0, t.phi)
         o = np.empty(self.size, dtype=np.float32)
-        kernels.encode(*self._obs_plans[t.index], P, t.world(P)[0], x, prog, o)
+        kernels.encode(*self._obs_plans[t.index], P, t.world(P)[0], x, prog,
+                       o[: self.base_size])
+        if self._local is not None:
+            o[self.base_size:] = self._local.encode(P).reshape(-1)
         return o
 
     def encode_agent(
@@ -233,7 +261,8 @@ class ObservationBuilder:
         Layout: own ``s`` | regions ``R*3`` | others ``(N-1)*2`` (p_j - p_i, m) |
         named ``Q`` | goal ``M`` | safety ``M`` | mine ``M`` (1 where the proposition is
         about agent i) | stage ``K`` | targets ``6`` (its row of the ``targets`` block) |
-        progress ``3``. ``full``: the joint observation of
+        progress ``3`` | its local map ``L*L`` (with ``local_map``). ``full``: the joint
+        observation of
         the same state, if already encoded (it is sliced, not recomputed).
         """
         if full is None:
@@ -245,7 +274,8 @@ class ObservationBuilder:
         return np.concatenate(
             [own, reg, others, full[lay["named"]], full[lay["goal"]], full[lay["safety"]],
              self._mine[i], full[lay["stage"]], full[lay["targets"]][6 * i: 6 * i + 6],
-             full[lay["progress"]]]
+             full[lay["progress"]],
+             full[lay["local"]][self.local_size * i: self.local_size * (i + 1)]]
         ).astype(np.float32)
 
     def agent_bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -255,10 +285,63 @@ class ObservationBuilder:
         parts_lo = [lo[lay["robots"]][:s], lo[lay["regions"]][: R * 3],
                     np.full((self.n - 1) * 2, -self.diag), lo[lay["named"]],
                     lo[lay["goal"]], lo[lay["safety"]], np.zeros(M), lo[lay["stage"]],
-                    lo[lay["targets"]][:6], lo[lay["progress"]]]
+                    lo[lay["targets"]][:6], lo[lay["progress"]],
+                    lo[lay["local"]][: self.local_size]]
         parts_hi = [hi[lay["robots"]][:s], hi[lay["regions"]][: R * 3],
                     np.full((self.n - 1) * 2, self.diag), hi[lay["named"]],
                     hi[lay["goal"]], hi[lay["safety"]], np.ones(M), hi[lay["stage"]],
-                    hi[lay["targets"]][:6], hi[lay["progress"]]]
+                    hi[lay["targets"]][:6], hi[lay["progress"]],
+                    hi[lay["local"]][: self.local_size]]
         return (np.concatenate(parts_lo).astype(np.float32),
                 np.concatenate(parts_hi).astype(np.float32))
+
+
+class _LocalMap:
+    """The ``local`` block's sampler (module docstring): per robot, a clearance grid."""
+
+    def __init__(self, task: Task, side: int):
+        from cbf_envs.grid import Grid
+
+        if isinstance(side, bool) or not isinstance(side, (int, np.integer)) \
+                or side < 3 or side % 2 == 0:
+            raise ValueError(f"local_map must be an odd int >= 3 (the side of each robot's "
+                             f"local map, in points {LOCAL_SPACING} m apart), got {side!r}")
+        sc = task.scenario
+        self.side = int(side)
+        self.size = self.side * self.side
+        h = (self.side - 1) // 2
+        a = np.arange(-h, h + 1) * LOCAL_SPACING
+        ox, oy = np.meshgrid(a, a)  # rows b (y), columns a (x)
+        self.offsets = np.stack([ox.ravel(), oy.ravel()], axis=1)  # (L*L, 2)
+        g = Grid(sc, res=0.025, margin=0.0)
+        self.x0, self.y0, self.res = g.x0 + 0.5 * g.res, g.y0 + 0.5 * g.res, g.res
+        self.nx, self.ny = g.nx, g.ny
+        self.arena = tuple(float(v) for v in sc.arena)
+        unsafe: list[set[str]] = [set() for _ in range(sc.n)]
+        for o in task.objectives:
+            for lit in o.sigma:
+                if not lit.positive and lit.region in sc.regions and lit.robot in sc.robots:
+                    unsafe[sc.robot_index(lit.robot)].add(lit.region)
+        far = np.full((g.ny, g.nx), LOCAL_CLIP)
+        self.fields = np.stack([
+            np.clip(np.min([-g.metric[r] for r in sorted(u)] + [far], axis=0),
+                    -LOCAL_CLIP, LOCAL_CLIP) for u in unsafe])  # (N, ny, nx)
+
+    def encode(self, P: np.ndarray) -> np.ndarray:
+        """(N, L*L) clearances at the points round each robot."""
+        n = P.shape[0]
+        Q = P[:, None, :] + self.offsets[None]  # (N, L*L, 2)
+        fx = (Q[..., 0] - self.x0) / self.res
+        fy = (Q[..., 1] - self.y0) / self.res
+        c0 = np.clip(np.floor(fx).astype(np.intp), 0, self.nx - 2)
+        r0 = np.clip(np.floor(fy).astype(np.intp), 0, self.ny - 2)
+        tx = np.clip(fx - c0, 0.0, 1.0)
+        ty = np.clip(fy - r0, 0.0, 1.0)
+        i = np.arange(n)[:, None]
+        F = self.fields
+        v = ((1 - ty) * ((1 - tx) * F[i, r0, c0] + tx * F[i, r0, c0 + 1])
+             + ty * ((1 - tx) * F[i, r0 + 1, c0] + tx * F[i, r0 + 1, c0 + 1]))
+        x0, x1, y0, y1 = self.arena
+        edge = np.minimum(np.minimum(Q[..., 0] - x0, x1 - Q[..., 0]),
+                          np.minimum(Q[..., 1] - y0, y1 - Q[..., 1]))
+        return np.clip(np.minimum(v, edge), -LOCAL_CLIP, LOCAL_CLIP)
