@@ -1,0 +1,143 @@
+r"""Experiment: behaviour cloning plus DAgger of the geodesic expert on TrapLasso.
+
+The expert is :class:`cbf_envs.geodesic.GeodesicPolicy` through the shield (map-aware:
+full speed down each robot's geodesic field; 80 % prefix on held-out hard maps). The
+learner is a ``--mode shared`` PPO model (one robot's view in, its action out) made by
+``cbf-envs train`` (``--base``: its run directory, any ``--local-map``); only its actor
+(features, MLP, action head) is fitted, by mean squared error of the deterministic action
+to the expert's normalised action of every robot, Adam 1e-3 (a fresh one per fit),
+batches of 1024, ``torch.manual_seed(0)``:
+
+1. roll the expert + shield on maps ``0..maps-1`` (until the prefix is done or
+   ``max_steps``), fit 20 epochs;
+2. ``--dagger`` times: roll the *learner* + shield on ``dagger_maps`` new maps (seeds
+   drawn from 2000..101999, never the evaluation seeds 1000..1049), label every visited
+   state with the expert's action, add the samples, fit 10 epochs on everything.
+
+The result is saved as ``--out`` (a copy of the base run with the fitted model and a
+``"bc"`` entry in ``config.json``), so ``cbf-envs evaluate trap --policy OUT --shield
+--episodes 50 --seed 1000`` evaluates it on held-out maps::
+
+    cbf-envs train trap --shield --mode shared --agent-rewards own --reward geodesic \
+        --local-map 11 --timesteps 2048 --seed 0 --out runs/bcbase
+    python scripts/trap_bc.py --base runs/bcbase --out runs/bc --maps 1000 --dagger 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import cbf_envs  # noqa: E402,F401
+from cbf_envs.geodesic import GeodesicPolicy  # noqa: E402
+from shields import ShieldWrapper  # noqa: E402
+
+
+def main(argv=None) -> int:
+    """Run the experiment (module docstring); 0 on success."""
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--base", required=True, help="run directory of a --mode shared model")
+    p.add_argument("--out", required=True)
+    p.add_argument("--maps", type=int, default=1000)
+    p.add_argument("--dagger", type=int, default=2)
+    p.add_argument("--dagger-maps", type=int, default=None, help="default max(maps // 3, 20)")
+    p.add_argument("--max-steps", type=int, default=2000)
+    a = p.parse_args(argv)
+    import torch
+    from stable_baselines3 import PPO
+
+    from agents.shared import mark_mode
+
+    base_run, out_run = Path(a.base), Path(a.out)
+    torch.set_num_threads(1)
+    model = PPO.load(base_run / "model.zip", device="cpu")
+    pol = model.policy
+    ekw = json.loads((base_run / "config.json").read_text()).get("env_kwargs", {})
+    kw = {"local_map": ekw["local_map"]} if ekw.get("local_map") else {}
+    env = ShieldWrapper(gym.make("cbf_envs/TrapLasso-v0", **kw))
+    expert = GeodesicPolicy(env)
+    b = env.unwrapped
+
+    def collect(seeds, learner: bool):
+        X, Y, ok = [], [], 0
+        for k in seeds:
+            env.reset(seed=int(k))
+            info = {"prefix_done": False}
+            for _ in range(a.max_steps):
+                views = b.agent_observations()
+                ua = b.action_from_velocity(expert.velocities()).reshape(b.scenario.n, 2)
+                X.append(views)
+                Y.append(ua)
+                if learner:
+                    with torch.no_grad():
+                        act = model.predict(views, deterministic=True)[0].reshape(-1)
+                else:
+                    act = ua.reshape(-1)
+                _, _, term, trunc, info = env.step(act.astype(np.float32))
+                if info["prefix_done"] or term or trunc:
+                    break
+            ok += info["prefix_done"]
+        return np.concatenate(X), np.concatenate(Y), ok / len(seeds)
+
+    params = (list(pol.features_extractor.parameters()) + list(pol.mlp_extractor.parameters())
+              + list(pol.action_net.parameters()))
+
+    def fit(X, Y, epochs):  # (a fresh Adam per fit)
+        opt = torch.optim.Adam(params, lr=1e-3)
+        Xt = torch.as_tensor(X, dtype=torch.float32)
+        Yt = torch.as_tensor(np.clip(Y, -1, 1), dtype=torch.float32)
+        n = len(Xt)
+        for ep in range(epochs):
+            perm = torch.randperm(n)
+            tot = 0.0
+            for i in range(0, n, 1024):
+                idx = perm[i:i + 1024]
+                feats = pol.extract_features(Xt[idx], pol.pi_features_extractor)
+                mean = pol.action_net(pol.mlp_extractor.forward_actor(feats))
+                loss = ((mean - Yt[idx]) ** 2).mean()
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                tot += float(loss.detach()) * len(idx)
+            if ep % 5 == 4 or ep == epochs - 1:
+                print(f"  epoch {ep + 1} mse {tot / n:.4f}", flush=True)
+
+    t0 = time.time()
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    X, Y, rate = collect(np.arange(a.maps), learner=False)
+    print(f"expert data: {len(X)} samples, expert prefix {rate:.2f}, {time.time() - t0:.0f} s",
+          flush=True)
+    fit(X, Y, 20)
+    m = a.dagger_maps or max(a.maps // 3, 20)
+    for it in range(a.dagger):
+        seeds = rng.choice(100000, size=m, replace=False) + 2000
+        Xn, Yn, rate = collect(seeds, learner=True)
+        print(f"dagger {it}: learner prefix on its {m} new maps {rate:.2f}; +{len(Xn)} "
+              f"samples, {time.time() - t0:.0f} s", flush=True)
+        X, Y = np.concatenate([X, Xn]), np.concatenate([Y, Yn])
+        fit(X, Y, 10)
+    if out_run.exists():
+        shutil.rmtree(out_run)
+    shutil.copytree(base_run, out_run)
+    mark_mode(model, "shared")
+    model.save(out_run / "model.zip")
+    cfg = json.loads((out_run / "config.json").read_text())
+    cfg["bc"] = {"expert": "geodesic", "maps": a.maps, "dagger": a.dagger, "dagger_maps": m,
+                 "samples": int(len(X))}
+    (out_run / "config.json").write_text(json.dumps(cfg, indent=1))
+    print(f"saved {out_run}, {time.time() - t0:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
