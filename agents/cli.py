@@ -191,6 +191,8 @@ def _train_extra(args) -> dict:
         kw["residual"] = args.residual
     if getattr(args, "random_stage", False):
         kw["random_stage"] = True
+    if getattr(args, "init", None) is not None:
+        kw["init"] = args.init
     if getattr(args, "no_stagger", False):
         kw["stagger"] = False
     if getattr(args, "gamma", None) is not None:

@@ -93,6 +93,9 @@ def _add_train(sub) -> None:
     s.add_argument("--residual", choices=["greedy", "greedy-preposition", "baseline"],
                    default=None, help="residual RL: add the learned action to this "
                    "controller's before the shield (the policy starts at the nominal)")
+    s.add_argument("--init", default=None, metavar="MODEL.zip",
+                   help="start from this saved model (fine-tuning; same scenario, mode, "
+                        "residual and observation options)")
     s.add_argument("--random-stage", action="store_true",
                    help="reset training episodes into an objective drawn across the lasso")
     s.add_argument("--no-stagger", action="store_true",

@@ -138,6 +138,7 @@ def train(
     stagger: bool = True,
     random_stage: bool = False,
     gamma: float | str | None = None,
+    init: str | Path | None = None,
 ) -> Path:
     """Train ``algo`` on ``scenario``; return the output directory (module docstring).
 
@@ -213,6 +214,11 @@ def train(
         Start every training episode in an objective drawn uniformly across the lasso
         (the env's ``start_stage="random"``: where Algorithm 2's reference rollout was
         when that objective became current, :mod:`cbf_envs.stages`).
+    init : path, optional
+        Start from this saved model (a ``model.zip`` or a checkpoint of the same algorithm)
+        instead of a fresh one: fine-tuning, e.g. a behaviour-cloned policy. Its
+        observation and action spaces, mode and residual nominal must be this run's (a
+        ``ValueError`` names the difference); this run's hyperparameters apply.
     gamma : float or "auto", optional
         Discount; ``"auto"``: :func:`agents.curriculum.horizon_gamma` (``1 - 1/L``, ``L``
         the mean steps per objective of greedy + shield). Default
@@ -269,12 +275,16 @@ def train(
         "scenario_dict": scenario_dict(str(scenario)), "status": "running",
     }
     _write_json(out / "config.json", config)
-    model = (PPO if algo == "ppo" else SAC)(
-        "MlpPolicy", venv, seed=int(seed), device=device, verbose=0,
-        tensorboard_log=str(out / "tb"), policy_kwargs=policy_kwargs,
-        **{**hyper, "learning_rate": learning_rate_of(hyper["learning_rate"])},
-    )
-    _mark(model, mode, residual)
+    cls = PPO if algo == "ppo" else SAC
+    hyper_lr = {**hyper, "learning_rate": learning_rate_of(hyper["learning_rate"])}
+    if init is not None:
+        model = _load_init(cls, init, venv, mode, residual, seed, device, out, hyper_lr)
+        config["init"] = str(init)
+        _write_json(out / "config.json", config)
+    else:
+        model = cls("MlpPolicy", venv, seed=int(seed), device=device, verbose=0,
+                    tensorboard_log=str(out / "tb"), policy_kwargs=policy_kwargs, **hyper_lr)
+        _mark(model, mode, residual)
     wall = _learn(model, venv, out, algo, int(timesteps), int(checkpoint_freq), log_every,
                   agents_per_env, progress)
     model.save(out / "model.zip")
@@ -282,6 +292,41 @@ def train(
                   final_timesteps=int(model.num_timesteps))
     _write_json(out / "config.json", config)
     return out
+
+
+def _load_init(cls, init, venv, mode, residual, seed, device, out, hyper):
+    """The model of ``train(init=...)``: ``init`` loaded onto ``venv`` with this run's
+    hyperparameters, after checking that it was trained the same way.
+    """
+    from agents.residual import residual_of
+    from agents.shared import mode_of
+
+    p = Path(init)
+    if not p.is_file():
+        raise ValueError(f"init: no model file {str(init)!r} (give a model.zip or a checkpoint)")
+    try:
+        probe = cls.load(p, device="cpu")
+    except Exception as e:  # noqa: BLE001 - a wrong algorithm or a damaged file
+        raise ValueError(f"init: {str(init)!r} does not load as a {cls.__name__} model: {e}") \
+            from None
+    for what, have, want in (
+            ("observation space", probe.observation_space.shape, venv.observation_space.shape),
+            ("action space", probe.action_space.shape, venv.action_space.shape),
+            ("mode", mode_of(probe, p), mode),
+            ("residual nominal", residual_of(probe, p), residual)):
+        if have != want:
+            raise ValueError(f"init: {str(init)!r} has {what} {have!r}, this run has {want!r} "
+                             "(train it with the same scenario, mode, residual and "
+                             "observation options)")
+    model = cls.load(p, env=venv, device=device, seed=int(seed), verbose=0,
+                     tensorboard_log=str(out / "tb"), **hyper)
+    model.set_random_seed(int(seed))
+    _mark(model, mode, None)
+    if residual is not None:
+        from agents.residual import mark_residual
+
+        mark_residual(model, residual)  # (the head is the loaded one: not zeroed again)
+    return model
 
 
 def _mark(model, mode: str, residual: str | None) -> None:

@@ -271,3 +271,40 @@ def test_shared_training_metrics_read_the_episode_that_ended(tmp_path):
     assert last["stage"] >= 1 and "shield" in last  # greedy got r3 to A in 400 steps
     assert cb.episodes == 1 and cb.episode_log[-1]["stage"] == last["stage"]
     assert cb.total_steps == 400 and cb.total_cost == 0.0
+
+
+def test_init_starts_from_a_saved_model_and_refuses_a_mismatch(shielded_run, tmp_path):
+    """train(init=...) continues from the saved weights (fine-tuning) with this run's
+    hyperparameters, and names what differs when the model does not fit the run."""
+    import torch
+    from stable_baselines3 import PPO
+
+    src = PPO.load(shielded_run / "model.zip", device="cpu")
+    kw = dict(algo="ppo", shield=True, n_envs=2, seed=1, progress=False,
+              max_episode_steps=256, log_every=256,
+              algo_kwargs={"n_steps": 256, "batch_size": 128, "n_epochs": 1,
+                           "learning_rate": 1e-12})
+    out = train("surveillance", timesteps=256, out=tmp_path / "ft",
+                init=str(shielded_run / "model.zip"), **kw)
+    ft = PPO.load(Path(out) / "model.zip", device="cpu")
+    # a learning rate of 1e-12: the weights are the source's (to float precision), not new
+    for a, b in zip(src.policy.parameters(), ft.policy.parameters(), strict=True):
+        assert torch.allclose(a, b, atol=1e-6)
+    assert ft.learning_rate == 1e-12
+    cfg = json.loads((Path(out) / "config.json").read_text())
+    assert cfg["init"] == str(shielded_run / "model.zip") and cfg["status"] == "done"
+    # a fresh model with the same seed is different (so the check above is not vacuous)
+    fresh = train("surveillance", timesteps=256, out=tmp_path / "fresh", **kw)
+    fr = PPO.load(Path(fresh) / "model.zip", device="cpu")
+    assert not all(torch.allclose(a, b, atol=1e-6)
+                   for a, b in zip(src.policy.parameters(), fr.policy.parameters(), strict=True))
+    with pytest.raises(ValueError, match="has observation space"):
+        train("corridor", timesteps=256, out=tmp_path / "bad",
+              init=str(shielded_run / "model.zip"), **kw)
+    src.cbf_mode = "shared"  # same spaces, another mode
+    src.save(tmp_path / "shared.zip")
+    with pytest.raises(ValueError, match="has mode 'shared', this run has 'joint'"):
+        train("surveillance", timesteps=256, out=tmp_path / "bad2",
+              init=str(tmp_path / "shared.zip"), **kw)
+    with pytest.raises(ValueError, match="no model file"):
+        train("surveillance", timesteps=256, out=tmp_path / "bad3", init="nope.zip", **kw)
