@@ -246,10 +246,12 @@ class ObservationBuilder:
         prog = (1.0 if t.prefix_done else 0.0,
                 1.0 + t.lasso_potential(P) / D if D > 0 else 1.0, t.phi)
         o = np.empty(self.size, dtype=np.float32)
+        if self._local is None:
+            kernels.encode(*self._obs_plans[t.index], P, t.world(P)[0], x, prog, o)
+            return o
         kernels.encode(*self._obs_plans[t.index], P, t.world(P)[0], x, prog,
                        o[: self.base_size])
-        if self._local is not None:
-            o[self.base_size:] = self._local.encode(P).reshape(-1)
+        o[self.base_size:] = self._local.encode(P).reshape(-1)
         return o
 
     def encode_agent(
