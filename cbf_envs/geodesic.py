@@ -98,6 +98,7 @@ class GeodesicFields:
         self._y0 = g.y0 + 0.5 * g.res
         cache: dict[tuple, np.ndarray] = {}
         graphs: dict[bytes, object] = {}
+        # per objective, per lasso term: (field or None, proposition, sign, robot index)
         self._terms: list[list[tuple[np.ndarray | None, int, float, int]]] = []
         props = sc.propositions()
         for i, o in enumerate(task.objectives):
@@ -106,8 +107,9 @@ class GeodesicFields:
             for k, s in zip(idx.tolist(), sign.tolist(), strict=True):
                 prop = props[k]
                 robot, _, region = prop.partition(".")
-                field = None
+                field, ri = None, -1
                 if s > 0 and region in sc.regions and robot in sc.robots:
+                    ri = sc.robot_index(robot)
                     sig = frozenset(lit for lit in o.sigma if lit.robot == robot
                                     and lit.region in sc.regions)
                     key = (robot, region, sig)
@@ -120,7 +122,7 @@ class GeodesicFields:
                         field = self._field(graphs[fb], free, g.metric[region] >= 0.0,
                                             ndimage, dijkstra)
                         cache[key] = field
-                out.append((field, k, s))
+                out.append((field, k, s, ri))
             self._terms.append(out)
         self.n_fields = len(cache)
 
@@ -154,16 +156,13 @@ class GeodesicFields:
         """Shortfalls (m, <= 0) of objective ``i``'s lasso terms at the points ``P``."""
         task = self.task
         metric = task.at(P).metric
-        sc = task.scenario
         out = np.empty(len(self._terms[i]))
-        for t, (field, k, s) in enumerate(self._terms[i]):
+        for t, (field, k, s, ri) in enumerate(self._terms[i]):
             straight = min(max(s * float(metric[k]), -task.diag), 0.0)
             if field is None or straight == 0.0 or np.isnan(field[0, 0]):
                 out[t] = straight
                 continue
-            robot = sc.propositions()[k].partition(".")[0]
-            p = P[sc.robot_index(robot)]
-            out[t] = -max(self._sample(field, p), -straight)
+            out[t] = -max(self._sample(field, P[ri]), -straight)
         return out
 
 
@@ -253,18 +252,15 @@ class GeodesicPolicy:
         sc = base.scenario
         P = base.sim.points()
         u = np.zeros((sc.n, 2))
-        props = sc.propositions()
+        metric = task.at(P).metric
         taken = set()
         h = self.probe
-        for field, k, _ in f._terms[task.index]:
-            if field is None or np.isnan(field[0, 0]):
-                continue
-            r = sc.robot_index(props[k].partition(".")[0])
-            if r in taken:  # (a robot's first goal term leads)
-                continue
+        for field, k, _, r in f._terms[task.index]:
+            if field is None or np.isnan(field[0, 0]) or r in taken:
+                continue  # (a robot's first goal term leads)
             taken.add(r)
             p = P[r]
-            if sc.regions[props[k].partition(".")[2]].geometry.distance(p[None])[0] >= 0.02:
+            if metric[k] >= 0.02:
                 continue  # inside its goal by 2 cm: hold
             gx = f._sample(field, p + (h, 0)) - f._sample(field, p - (h, 0))
             gy = f._sample(field, p + (0, h)) - f._sample(field, p - (0, h))
