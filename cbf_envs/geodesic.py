@@ -125,6 +125,7 @@ class GeodesicFields:
                 out.append((field, k, s, ri))
             self._terms.append(out)
         self.n_fields = len(cache)
+        self._last: tuple | None = None  # (key, values) of the last call
 
     def _field(self, graph, free, inside, ndimage, dijkstra) -> np.ndarray:
         g = self.grid
@@ -153,7 +154,12 @@ class GeodesicFields:
                      + ty * ((1 - tx) * f[1, 0] + tx * f[1, 1]))
 
     def values(self, i: int, P: np.ndarray) -> np.ndarray:
-        """Shortfalls (m, <= 0) of objective ``i``'s lasso terms at the points ``P``."""
+        """Shortfalls (m, <= 0) of objective ``i``'s lasso terms at the points ``P`` (the
+        last result is kept: a step's team and per-agent rewards ask for the same points).
+        """
+        key = (i, P.shape, P.tobytes())
+        if self._last is not None and self._last[0] == key:
+            return self._last[1].copy()
         task = self.task
         metric = task.at(P).metric
         out = np.empty(len(self._terms[i]))
@@ -163,6 +169,7 @@ class GeodesicFields:
                 out[t] = straight
                 continue
             out[t] = -max(self._sample(field, P[ri]), -straight)
+        self._last = (key, out.copy())
         return out
 
 

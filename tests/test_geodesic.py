@@ -295,3 +295,22 @@ def test_geodesic_policy_goes_round_where_greedy_stalls():
             done[name, seed] = (bool(info["prefix_done"]), cost)
     assert done["geodesic", 3] == (True, 0.0) and done["geodesic", 4] == (True, 0.0), done
     assert not done["greedy", 3][0] and not done["greedy", 4][0], done
+
+
+def test_values_are_computed_once_per_state_and_fresh_for_new_points():
+    env = _trap(0)
+    env.reset(seed=3)
+    base = env.unwrapped
+    f = base.reward_fn.fields(base)
+    P = base.sim.points()
+    calls = []
+    orig = f._sample
+    f._sample = lambda field, p: calls.append(1) or orig(field, p)
+    v1 = f.values(0, P)
+    n = len(calls)
+    v1[:] = 99.0  # (the caller's copy: the kept value is not changed)
+    v2 = f.values(0, P.copy())
+    assert n > 0 and len(calls) == n and np.all(v2 <= 0)
+    Q = P + 0.01
+    v3 = f.values(0, Q)
+    assert len(calls) > n and not np.array_equal(v3, v2)
