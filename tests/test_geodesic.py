@@ -303,6 +303,7 @@ def test_values_are_computed_once_per_state_and_fresh_for_new_points():
     base = env.unwrapped
     f = base.reward_fn.fields(base)
     P = base.sim.points()
+    f._last = None  # (the reset's reward already asked for these points)
     calls = []
     orig = f._sample
     f._sample = lambda field, p: calls.append(1) or orig(field, p)
