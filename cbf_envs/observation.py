@@ -280,6 +280,45 @@ class ObservationBuilder:
              full[lay["local"]][self.local_size * i: self.local_size * (i + 1)]]
         ).astype(np.float32)
 
+    def mirror_agents(self, views: np.ndarray, sx: float, sy: float) -> np.ndarray:
+        """Agent views ``(..., D)`` of the state mirrored in the world axes (``x -> sx x``,
+        ``y -> sy y``, ``sx, sy`` in ``{1, -1}``; the map, regions and robots mirrored
+        with it, a connectivity proposition with its offset ``delta1`` times ``sx``): the
+        view that :meth:`encode_agent` gives in the mirrored world, for data augmentation
+        (the arena must be symmetric about the origin in each flipped axis).
+        Positions, offsets and vectors flip, headings flip with them (``cos``: ``sx``,
+        ``sin``: ``sy``), distance-like values and flags stay, each local map is mirrored
+        along its flipped axes. The matching action is the velocity ``(sx vx, sy vy)``.
+        """
+        if sx not in (1, -1) or sy not in (1, -1):
+            raise ValueError(f"sx and sy must be 1 or -1, got {sx!r}, {sy!r}")
+        x0, x1, y0, y1 = self.task.scenario.arena
+        if (sx == -1 and not math.isclose(x0, -x1)) or (sy == -1 and not math.isclose(y0, -y1)):
+            raise ValueError(f"mirroring needs an arena symmetric about 0 in each flipped "
+                             f"axis; this one is {self.task.scenario.arena}")
+        v = np.array(views, dtype=np.float32, copy=True)
+        f = np.ones(v.shape[-1], dtype=np.float32)
+        R, M, L = len(self.regions), len(self.props), self.local_size
+        pairs = [0] + [self.s + 3 * g for g in range(R)]  # own x, y; each c - p
+        k = self.s + 3 * R
+        pairs += [k + 2 * j for j in range(self.n - 1)]  # p_j - p_i
+        t0 = k + 2 * (self.n - 1) + len(self.named) + 3 * M + self.K  # targets row
+        pairs += [t0 + 1, t0 + 4]
+        for j in pairs:
+            f[j], f[j + 1] = sx, sy
+        if self.unicycle:
+            f[2], f[3] = sx, sy
+        v *= f
+        if L:
+            side = self._local.side
+            grid = v[..., v.shape[-1] - L:].reshape(v.shape[:-1] + (side, side))
+            if sx == -1:
+                grid = grid[..., ::-1]  # columns a (x)
+            if sy == -1:
+                grid = grid[..., ::-1, :]  # rows b (y)
+            v[..., v.shape[-1] - L:] = grid.reshape(v.shape[:-1] + (L,))
+        return v
+
     def agent_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         lo, hi = self.bounds()
         lay = self.layout()

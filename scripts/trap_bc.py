@@ -14,6 +14,13 @@ batches of 1024, ``torch.manual_seed(0)``:
    drawn from 2000..101999, never the evaluation seeds 1000..1049), label every visited
    state with the expert's action, add the samples, fit 10 epochs on everything.
 
+``--augment``: every batch of a fit is mirrored at random, each sample in x, y, both or
+neither (:meth:`cbf_envs.observation.ObservationBuilder.mirror_agents`: TrapLasso's arena
+is symmetric and single integrators mirror exactly; a label ``(a_x, a_y)`` becomes
+``(sx a_x, sy a_y)``), so each epoch costs the same and the learner sees four mirror maps
+per map. ``--cache FILE.npz`` keeps the expert's samples (the same for every seed) and
+reuses them. ``torch.manual_seed`` is the base run's seed.
+
 The result is saved as ``--out`` (a copy of the base run with the fitted model and a
 ``"bc"`` entry in ``config.json``), so ``cbf-envs evaluate trap --policy OUT --shield
 --episodes 50 --seed 1000`` evaluates it on held-out maps::
@@ -51,6 +58,8 @@ def main(argv=None) -> int:
     p.add_argument("--dagger", type=int, default=2)
     p.add_argument("--dagger-maps", type=int, default=None, help="default max(maps // 3, 20)")
     p.add_argument("--max-steps", type=int, default=2000)
+    p.add_argument("--augment", action="store_true", help="random x / y mirrors per batch")
+    p.add_argument("--cache", default=None, help="npz of the expert samples (made if absent)")
     a = p.parse_args(argv)
     import torch
     from stable_baselines3 import PPO
@@ -88,6 +97,17 @@ def main(argv=None) -> int:
             ok += info["prefix_done"]
         return np.concatenate(X), np.concatenate(Y), ok / len(seeds)
 
+    flips = [(1, 1), (-1, 1), (1, -1), (-1, -1)] if a.augment else [(1, 1)]
+    maps = []  # each flip as a signed column permutation: X' = X[:, perm] * sign
+    for sx, sy in flips:
+        eye = np.eye(b.agent_observations().shape[1], dtype=np.float32)
+        Mk = b.obs_builder.mirror_agents(eye, sx, sy)  # row i: the mirror of e_i
+        perm = np.abs(Mk).argmax(axis=0)
+        sign = Mk[perm, np.arange(Mk.shape[1])]
+        assert np.count_nonzero(Mk) == Mk.shape[1] and np.all(np.abs(sign) == 1)
+        maps.append((torch.as_tensor(perm), torch.as_tensor(sign),
+                     torch.tensor([sx, sy], dtype=torch.float32)))
+
     params = (list(pol.features_extractor.parameters()) + list(pol.mlp_extractor.parameters())
               + list(pol.action_net.parameters()))
 
@@ -101,9 +121,17 @@ def main(argv=None) -> int:
             tot = 0.0
             for i in range(0, n, 1024):
                 idx = perm[i:i + 1024]
-                feats = pol.extract_features(Xt[idx], pol.pi_features_extractor)
+                xb, yb = Xt[idx], Yt[idx]
+                if len(maps) > 1:  # a random mirror per sample
+                    k = torch.randint(len(maps), (len(idx),))
+                    xb, yb = xb.clone(), yb.clone()
+                    for j, (cols, sign, f) in enumerate(maps[1:], start=1):
+                        m = k == j
+                        xb[m] = xb[m][:, cols] * sign
+                        yb[m] = yb[m] * f
+                feats = pol.extract_features(xb, pol.pi_features_extractor)
                 mean = pol.action_net(pol.mlp_extractor.forward_actor(feats))
-                loss = ((mean - Yt[idx]) ** 2).mean()
+                loss = ((mean - yb) ** 2).mean()
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
@@ -112,9 +140,21 @@ def main(argv=None) -> int:
                 print(f"  epoch {ep + 1} mse {tot / n:.4f}", flush=True)
 
     t0 = time.time()
-    torch.manual_seed(0)
+    seed = int(json.loads((base_run / "config.json").read_text()).get("seed", 0))
+    torch.manual_seed(seed)
     rng = np.random.default_rng(0)
-    X, Y, rate = collect(np.arange(a.maps), learner=False)
+    cache = Path(a.cache) if a.cache else None
+    if cache is not None and cache.exists():
+        z = np.load(cache)
+        X, Y, rate = z["X"], z["Y"], float(z["rate"])
+        if X.shape[1] != b.agent_observations().shape[1] or int(z["maps"]) != a.maps:
+            raise SystemExit(f"{cache} holds {int(z['maps'])} maps of views of size "
+                             f"{X.shape[1]}; this run needs {a.maps} of "
+                             f"{b.agent_observations().shape[1]}: pass another --cache")
+    else:
+        X, Y, rate = collect(np.arange(a.maps), learner=False)
+        if cache is not None:
+            np.savez(cache, X=X, Y=Y, rate=rate, maps=a.maps)
     print(f"expert data: {len(X)} samples, expert prefix {rate:.2f}, {time.time() - t0:.0f} s",
           flush=True)
     fit(X, Y, 20)
@@ -133,7 +173,7 @@ def main(argv=None) -> int:
     model.save(out_run / "model.zip")
     cfg = json.loads((out_run / "config.json").read_text())
     cfg["bc"] = {"expert": "geodesic", "maps": a.maps, "dagger": a.dagger, "dagger_maps": m,
-                 "samples": int(len(X))}
+                 "samples": int(len(X)), "augment": bool(a.augment), "torch_seed": seed}
     (out_run / "config.json").write_text(json.dumps(cfg, indent=1))
     print(f"saved {out_run}, {time.time() - t0:.0f} s")
     return 0
