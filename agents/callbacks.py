@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
-__all__ = ["SafetyCallback"]
+__all__ = ["CriticWarmup", "SafetyCallback"]
 
 
 class _Window:
@@ -207,3 +207,57 @@ class SafetyCallback(BaseCallback):
             "history": self.history,
             "episode_log": self.episode_log,
         }
+
+
+class CriticWarmup(BaseCallback):
+    """Train only the value function for the first ``steps`` timesteps (PPO / A2C-style
+    policies with ``mlp_extractor.value_net``), then everything.
+
+    Fine-tuning a pretrained actor (``train(init=...)``, e.g. a cloned policy) with a
+    fresh or mismatched critic lets the first updates follow noisy advantages away from
+    it. While warming, every parameter outside the critic (``mlp_extractor.value_net``,
+    ``value_net``) has ``requires_grad`` off, so Adam leaves it exactly as it was; the
+    switch happens before the first update after ``steps``. ``warm_updates``: the number
+    of rollouts trained that way.
+    """
+
+    def __init__(self, steps: int):
+        super().__init__()
+        if int(steps) < 1:
+            raise ValueError(f"critic warm-up needs steps >= 1, got {steps!r}")
+        self.steps = int(steps)
+        self.warm_updates = 0
+        self._frozen: list = []
+
+    def _critic(self) -> set[int]:
+        pol = self.model.policy
+        keep = list(pol.mlp_extractor.value_net.parameters()) + list(
+            pol.value_net.parameters())
+        return {id(p) for p in keep}
+
+    def _on_training_start(self) -> None:
+        if self.model.num_timesteps >= self.steps:
+            return
+        critic = self._critic()
+        self._frozen = [p for p in self.model.policy.parameters()
+                        if id(p) not in critic and p.requires_grad]
+        for p in self._frozen:
+            p.requires_grad_(False)
+
+    def _on_rollout_end(self) -> None:  # (called just before the update of this rollout)
+        if not self._frozen:
+            return
+        if self.model.num_timesteps > self.steps:
+            for p in self._frozen:
+                p.requires_grad_(True)
+            self._frozen = []
+        else:
+            self.warm_updates += 1
+
+    def _on_training_end(self) -> None:
+        for p in self._frozen:  # (a run shorter than the warm-up: leave it trainable)
+            p.requires_grad_(True)
+        self._frozen = []
+
+    def _on_step(self) -> bool:
+        return True

@@ -193,6 +193,8 @@ def _train_extra(args) -> dict:
         kw["random_stage"] = True
     if getattr(args, "init", None) is not None:
         kw["init"] = args.init
+    if getattr(args, "critic_warmup", 0):
+        kw["critic_warmup"] = args.critic_warmup
     if getattr(args, "no_stagger", False):
         kw["stagger"] = False
     if getattr(args, "gamma", None) is not None:

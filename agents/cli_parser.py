@@ -96,6 +96,9 @@ def _add_train(sub) -> None:
     s.add_argument("--init", default=None, metavar="MODEL.zip",
                    help="start from this saved model (fine-tuning; same scenario, mode, "
                         "residual and observation options)")
+    s.add_argument("--critic-warmup", type=int, default=0, metavar="N",
+                   help="PPO: train only the value function for the first N timesteps "
+                        "(fine-tuning from --init)")
     s.add_argument("--random-stage", action="store_true",
                    help="reset training episodes into an objective drawn across the lasso")
     s.add_argument("--no-stagger", action="store_true",

@@ -140,6 +140,7 @@ def train(
     random_stage: bool = False,
     gamma: float | str | None = None,
     init: str | Path | None = None,
+    critic_warmup: int = 0,
 ) -> Path:
     """Train ``algo`` on ``scenario``; return the output directory (module docstring).
 
@@ -220,6 +221,9 @@ def train(
         instead of a fresh one: fine-tuning, e.g. a behaviour-cloned policy. Its
         observation and action spaces, mode and residual nominal must be this run's (a
         ``ValueError`` names the difference); this run's hyperparameters apply.
+    critic_warmup : int
+        PPO: train only the critic for the first this many timesteps
+        (:class:`agents.callbacks.CriticWarmup`; for fine-tuning from ``init``). 0: off.
     gamma : float or "auto", optional
         Discount; ``"auto"``: :func:`agents.curriculum.horizon_gamma` (``1 - 1/L``, ``L``
         the mean steps per objective of greedy + shield). Default
@@ -238,6 +242,9 @@ def train(
         vec = __import__("agents.batched").batched.auto_vec(mode, reward, residual, include_reach,
                                                             scenario=scenario)
     _check_train_args(algo, mode, vec, timesteps, n_envs, scenario, max_episode_steps, residual)
+    if critic_warmup and (algo != "ppo" or int(critic_warmup) < 0):
+        raise ValueError(f"critic_warmup needs algo='ppo' and steps >= 0, got "
+                         f"{critic_warmup!r} with {algo!r}")
     import torch
     from stable_baselines3 import PPO, SAC
 
@@ -269,7 +276,8 @@ def train(
         "correction_penalty": float(correction_penalty), "reward": reward,
         "residual": residual, "stagger": bool(stagger) and mode == "joint",
         "random_stage": bool(random_stage), "gamma_auto": gamma_info, "device": device,
-        "policy": "MlpPolicy", "policy_kwargs": policy_kwargs or {}, "algo_kwargs": hyper,
+        "critic_warmup": int(critic_warmup), "policy": "MlpPolicy",
+        "policy_kwargs": policy_kwargs or {}, "algo_kwargs": hyper,
         "max_episode_steps": max_episode_steps, "env_kwargs": env_kwargs or {},
         "log_every": int(log_every), "torch_threads": torch_threads, "command": sys.argv,
         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "versions": _versions(),
@@ -287,7 +295,7 @@ def train(
                     tensorboard_log=str(out / "tb"), policy_kwargs=policy_kwargs, **hyper_lr)
         mark_model(model, mode, residual)
     wall = _learn(model, venv, out, algo, int(timesteps), int(checkpoint_freq), log_every,
-                  agents_per_env, progress)
+                  agents_per_env, progress, int(critic_warmup))
     model.save(out / "model.zip")
     config.update(status="done", wall_seconds=wall, finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                   final_timesteps=int(model.num_timesteps))
@@ -369,7 +377,7 @@ def _registry_limit(scenario) -> int:
 
 
 def _learn(model, venv, out: Path, algo: str, timesteps: int, checkpoint_freq: int,
-           log_every: int, agents_per_env: int, progress: bool) -> float:
+           log_every: int, agents_per_env: int, progress: bool, warmup: int = 0) -> float:
     """``model.learn`` with the safety callback (and checkpoints); ``metrics.json`` is
     written and the vector env closed even if training stops early. The wall seconds.
     """
@@ -379,6 +387,10 @@ def _learn(model, venv, out: Path, algo: str, timesteps: int, checkpoint_freq: i
 
     safety = SafetyCallback(log_every=log_every, agents_per_env=agents_per_env)
     callbacks = [safety]
+    if warmup:
+        from agents.callbacks import CriticWarmup
+
+        callbacks.append(CriticWarmup(warmup))
     if checkpoint_freq and checkpoint_freq > 0:
         slots = venv.num_envs
         callbacks.append(CheckpointCallback(

@@ -308,3 +308,36 @@ def test_init_starts_from_a_saved_model_and_refuses_a_mismatch(shielded_run, tmp
               init=str(tmp_path / "shared.zip"), **kw)
     with pytest.raises(ValueError, match="no model file"):
         train("surveillance", timesteps=256, out=tmp_path / "bad3", init="nope.zip", **kw)
+
+
+def test_critic_warmup_trains_only_the_critic_then_everything(shielded_run, tmp_path):
+    """train(init=..., critic_warmup=N): the first N timesteps move the value function
+    only (the actor and log_std stay the source's exactly); after them, both move."""
+    import torch
+    from stable_baselines3 import PPO
+
+    src = PPO.load(shielded_run / "model.zip", device="cpu")
+    kw = dict(algo="ppo", shield=True, n_envs=2, seed=1, progress=False,
+              max_episode_steps=256, log_every=256, init=str(shielded_run / "model.zip"),
+              algo_kwargs={"n_steps": 128, "batch_size": 128, "n_epochs": 2,
+                           "learning_rate": 1e-3})
+
+    def parts(model):
+        pol = model.policy
+        critic = {id(p) for p in list(pol.mlp_extractor.value_net.parameters())
+                  + list(pol.value_net.parameters())}
+        actor = [p.detach().clone() for p in pol.parameters() if id(p) not in critic]
+        return actor, [p.detach().clone() for p in pol.parameters() if id(p) in critic]
+
+    sa, sc = parts(src)
+    out = train("surveillance", timesteps=256, out=tmp_path / "warm", critic_warmup=256, **kw)
+    wa, wc = parts(PPO.load(Path(out) / "model.zip", device="cpu"))
+    assert all(torch.equal(a, b) for a, b in zip(sa, wa, strict=True))
+    assert not all(torch.allclose(a, b) for a, b in zip(sc, wc, strict=True))
+    assert json.loads((Path(out) / "config.json").read_text())["critic_warmup"] == 256
+    out = train("surveillance", timesteps=512, out=tmp_path / "both", critic_warmup=256, **kw)
+    ba, _ = parts(PPO.load(Path(out) / "model.zip", device="cpu"))
+    assert not all(torch.allclose(a, b) for a, b in zip(sa, ba, strict=True))
+    with pytest.raises(ValueError, match="critic_warmup needs algo='ppo'"):
+        train("surveillance", timesteps=256, out=tmp_path / "bad", **{**kw, "algo": "sac",
+              "algo_kwargs": None, "init": None}, critic_warmup=10)
