@@ -60,6 +60,8 @@ def main(argv=None) -> int:
     p.add_argument("--max-steps", type=int, default=2000)
     p.add_argument("--augment", action="store_true", help="random x / y mirrors per batch")
     p.add_argument("--cache", default=None, help="npz of the expert samples (made if absent)")
+    p.add_argument("--log-std", type=float, default=None,
+                   help="set the saved policy's log std (its noise when fine-tuned by PPO)")
     a = p.parse_args(argv)
     import torch
     from stable_baselines3 import PPO
@@ -170,10 +172,14 @@ def main(argv=None) -> int:
         shutil.rmtree(out_run)
     shutil.copytree(base_run, out_run)
     mark_mode(model, "shared")
+    if a.log_std is not None:
+        with torch.no_grad():
+            pol.log_std.fill_(a.log_std)
     model.save(out_run / "model.zip")
     cfg = json.loads((out_run / "config.json").read_text())
     cfg["bc"] = {"expert": "geodesic", "maps": a.maps, "dagger": a.dagger, "dagger_maps": m,
-                 "samples": int(len(X)), "augment": bool(a.augment), "torch_seed": seed}
+                 "samples": int(len(X)), "augment": bool(a.augment), "torch_seed": seed,
+                 "log_std": a.log_std}
     (out_run / "config.json").write_text(json.dumps(cfg, indent=1))
     print(f"saved {out_run}, {time.time() - t0:.0f} s")
     return 0
