@@ -78,8 +78,11 @@ def main(argv=None) -> int:
     expert = GeodesicPolicy(env)
     b = env.unwrapped
 
+    cost = {"expert": [0.0, 0], "dagger": [0.0, 0]}  # info["cost"] summed, steps
+
     def collect(seeds, learner: bool):
         X, Y, ok = [], [], 0
+        tally = cost["dagger" if learner else "expert"]
         for k in seeds:
             env.reset(seed=int(k))
             info = {"prefix_done": False}
@@ -94,6 +97,8 @@ def main(argv=None) -> int:
                 else:
                     act = ua.reshape(-1)
                 _, _, term, trunc, info = env.step(act.astype(np.float32))
+                tally[0] += float(info["cost"])
+                tally[1] += 1
                 if info["prefix_done"] or term or trunc:
                     break
             ok += info["prefix_done"]
@@ -149,6 +154,7 @@ def main(argv=None) -> int:
     if cache is not None and cache.exists():
         z = np.load(cache)
         X, Y, rate = z["X"], z["Y"], float(z["rate"])
+        cost["expert"] = [float(v) for v in z["cost"]] if "cost" in z else [float("nan"), 0]
         if X.shape[1] != b.agent_observations().shape[1] or int(z["maps"]) != a.maps:
             raise SystemExit(f"{cache} holds {int(z['maps'])} maps of views of size "
                              f"{X.shape[1]}; this run needs {a.maps} of "
@@ -156,7 +162,7 @@ def main(argv=None) -> int:
     else:
         X, Y, rate = collect(np.arange(a.maps), learner=False)
         if cache is not None:
-            np.savez(cache, X=X, Y=Y, rate=rate, maps=a.maps)
+            np.savez(cache, X=X, Y=Y, rate=rate, maps=a.maps, cost=cost["expert"])
     print(f"expert data: {len(X)} samples, expert prefix {rate:.2f}, {time.time() - t0:.0f} s",
           flush=True)
     fit(X, Y, 20)
@@ -179,8 +185,11 @@ def main(argv=None) -> int:
     cfg = json.loads((out_run / "config.json").read_text())
     cfg["bc"] = {"expert": "geodesic", "maps": a.maps, "dagger": a.dagger, "dagger_maps": m,
                  "samples": int(len(X)), "augment": bool(a.augment), "torch_seed": seed,
-                 "log_std": a.log_std}
+                 "log_std": a.log_std, "train_cost": cost}
     (out_run / "config.json").write_text(json.dumps(cfg, indent=1))
+    print(f"training cost (info['cost'] summed over the shielded rollouts): expert "
+          f"{cost['expert'][0]} in {cost['expert'][1]} steps, DAgger {cost['dagger'][0]} in "
+          f"{cost['dagger'][1]} steps", flush=True)
     print(f"saved {out_run}, {time.time() - t0:.0f} s")
     return 0
 
