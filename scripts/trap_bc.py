@@ -187,6 +187,16 @@ def main(argv=None) -> int:
                  "samples": int(len(X)), "augment": bool(a.augment), "torch_seed": seed,
                  "log_std": a.log_std, "train_cost": cost}
     (out_run / "config.json").write_text(json.dumps(cfg, indent=1))
+    # metrics.json (what ``evaluate`` reports as training figures): the base run's PPO
+    # steps plus every shielded rollout of this script
+    mpath = out_run / "metrics.json"
+    met = json.loads(mpath.read_text()) if mpath.exists() else {}
+    met = {"total_cost": float(met.get("total_cost", 0.0)) + cost["expert"][0]
+           + cost["dagger"][0],
+           "steps": int(met.get("steps", 0)) + cost["expert"][1] + cost["dagger"][1],
+           "base_ppo": {k: met[k] for k in ("total_cost", "steps") if k in met},
+           "bc_rollouts": cost}
+    mpath.write_text(json.dumps(met, indent=1))
     print(f"training cost (info['cost'] summed over the shielded rollouts): expert "
           f"{cost['expert'][0]} in {cost['expert'][1]} steps, DAgger {cost['dagger'][0]} in "
           f"{cost['dagger'][1]} steps", flush=True)
