@@ -60,6 +60,9 @@ def main(argv=None) -> int:
     p.add_argument("--max-steps", type=int, default=2000)
     p.add_argument("--augment", action="store_true", help="random x / y mirrors per batch")
     p.add_argument("--cache", default=None, help="npz of the expert samples (made if absent)")
+    p.add_argument("--count-only", action="store_true",
+                   help="stop after the last DAgger rollouts and print the training cost "
+                        "(to count it for a run made before the count; nothing is saved)")
     p.add_argument("--log-std", type=float, default=None,
                    help="set the saved policy's log std (its noise when fine-tuned by PPO)")
     a = p.parse_args(argv)
@@ -172,6 +175,11 @@ def main(argv=None) -> int:
         Xn, Yn, rate = collect(seeds, learner=True)
         print(f"dagger {it}: learner prefix on its {m} new maps {rate:.2f}; +{len(Xn)} "
               f"samples, {time.time() - t0:.0f} s", flush=True)
+        if a.count_only and it == a.dagger - 1:
+            print(f"count only: training cost expert {cost['expert'][0]} in "
+                  f"{cost['expert'][1]} steps, DAgger {cost['dagger'][0]} in "
+                  f"{cost['dagger'][1]} steps", flush=True)
+            return 0
         X, Y = np.concatenate([X, Xn]), np.concatenate([Y, Yn])
         fit(X, Y, 10)
     if out_run.exists():
