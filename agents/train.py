@@ -241,10 +241,8 @@ def train(
     if vec == "auto":  # batched where it supports the options, else dummy (agents/batched.py)
         vec = __import__("agents.batched").batched.auto_vec(mode, reward, residual, include_reach,
                                                             scenario=scenario)
-    _check_train_args(algo, mode, vec, timesteps, n_envs, scenario, max_episode_steps, residual)
-    if critic_warmup and (algo != "ppo" or int(critic_warmup) < 0):
-        raise ValueError(f"critic_warmup needs algo='ppo' and steps >= 0, got "
-                         f"{critic_warmup!r} with {algo!r}")
+    _check_train_args(algo, mode, vec, timesteps, n_envs, scenario, max_episode_steps, residual,
+                      critic_warmup)
     import torch
     from stable_baselines3 import PPO, SAC
 
@@ -276,8 +274,8 @@ def train(
         "correction_penalty": float(correction_penalty), "reward": reward,
         "residual": residual, "stagger": bool(stagger) and mode == "joint",
         "random_stage": bool(random_stage), "gamma_auto": gamma_info, "device": device,
-        "critic_warmup": int(critic_warmup), "policy": "MlpPolicy",
-        "policy_kwargs": policy_kwargs or {}, "algo_kwargs": hyper,
+        "init": None if init is None else str(init), "critic_warmup": int(critic_warmup),
+        "policy": "MlpPolicy", "policy_kwargs": policy_kwargs or {}, "algo_kwargs": hyper,
         "max_episode_steps": max_episode_steps, "env_kwargs": env_kwargs or {},
         "log_every": int(log_every), "torch_threads": torch_threads, "command": sys.argv,
         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "versions": _versions(),
@@ -288,8 +286,6 @@ def train(
     hyper_lr = {**hyper, "learning_rate": learning_rate_of(hyper["learning_rate"])}
     if init is not None:
         model = load_init(cls, init, venv, mode, residual, seed, device, out, hyper_lr)
-        config["init"] = str(init)
-        _write_json(out / "config.json", config)
     else:
         model = cls("MlpPolicy", venv, seed=int(seed), device=device, verbose=0,
                     tensorboard_log=str(out / "tb"), policy_kwargs=policy_kwargs, **hyper_lr)
@@ -304,8 +300,11 @@ def train(
 
 
 def _check_train_args(algo, mode, vec, timesteps, n_envs, scenario, max_episode_steps,
-                      residual) -> None:
+                      residual, critic_warmup=0) -> None:
     """:func:`train`'s argument checks (a ``ValueError`` naming the bad one)."""
+    if critic_warmup and (algo != "ppo" or int(critic_warmup) < 0):
+        raise ValueError(f"critic_warmup needs algo='ppo' and steps >= 0, got "
+                         f"{critic_warmup!r} with {algo!r}")
     if algo not in DEFAULT_ALGO_KWARGS:
         raise ValueError(f"algo must be 'ppo' or 'sac', got {algo!r}")
     if mode not in ("joint", "shared"):
