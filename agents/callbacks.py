@@ -217,8 +217,7 @@ class CriticWarmup(BaseCallback):
     fresh or mismatched critic lets the first updates follow noisy advantages away from
     it. While warming, every parameter outside the critic (``mlp_extractor.value_net``,
     ``value_net``) has ``requires_grad`` off, so Adam leaves it exactly as it was; the
-    switch happens before the first update after ``steps``. ``warm_updates``: the number
-    of rollouts trained that way.
+    switch happens before the first update after ``steps``.
     """
 
     def __init__(self, steps: int):
@@ -226,7 +225,6 @@ class CriticWarmup(BaseCallback):
         if int(steps) < 1:
             raise ValueError(f"critic warm-up needs steps >= 1, got {steps!r}")
         self.steps = int(steps)
-        self.warm_updates = 0
         self._frozen: list = []
 
     def _critic(self) -> set[int]:
@@ -251,8 +249,6 @@ class CriticWarmup(BaseCallback):
             for p in self._frozen:
                 p.requires_grad_(True)
             self._frozen = []
-        else:
-            self.warm_updates += 1
 
     def _on_training_end(self) -> None:
         for p in self._frozen:  # (a run shorter than the warm-up: leave it trainable)

@@ -83,6 +83,11 @@ def main(argv=None) -> int:
 
     cost = {"expert": [0.0, 0], "dagger": [0.0, 0]}  # info["cost"] summed, steps
 
+    def cost_line() -> str:
+        return (f"training cost (info['cost'] summed over the shielded rollouts): expert "
+                f"{cost['expert'][0]} in {cost['expert'][1]} steps, DAgger "
+                f"{cost['dagger'][0]} in {cost['dagger'][1]} steps")
+
     def collect(seeds, learner: bool):
         X, Y, ok = [], [], 0
         tally = cost["dagger" if learner else "expert"]
@@ -157,7 +162,8 @@ def main(argv=None) -> int:
     if cache is not None and cache.exists():
         z = np.load(cache)
         X, Y, rate = z["X"], z["Y"], float(z["rate"])
-        cost["expert"] = [float(v) for v in z["cost"]] if "cost" in z else [float("nan"), 0]
+        c = z["cost"] if "cost" in z else (float("nan"), 0)
+        cost["expert"] = [float(c[0]), int(c[1])]
         if X.shape[1] != b.agent_observations().shape[1] or int(z["maps"]) != a.maps:
             raise SystemExit(f"{cache} holds {int(z['maps'])} maps of views of size "
                              f"{X.shape[1]}; this run needs {a.maps} of "
@@ -176,9 +182,7 @@ def main(argv=None) -> int:
         print(f"dagger {it}: learner prefix on its {m} new maps {rate:.2f}; +{len(Xn)} "
               f"samples, {time.time() - t0:.0f} s", flush=True)
         if a.count_only and it == a.dagger - 1:
-            print(f"count only: training cost expert {cost['expert'][0]} in "
-                  f"{cost['expert'][1]} steps, DAgger {cost['dagger'][0]} in "
-                  f"{cost['dagger'][1]} steps", flush=True)
+            print("count only: " + cost_line(), flush=True)
             return 0
         X, Y = np.concatenate([X, Xn]), np.concatenate([Y, Yn])
         fit(X, Y, 10)
@@ -205,9 +209,7 @@ def main(argv=None) -> int:
            "base_ppo": {k: met[k] for k in ("total_cost", "steps") if k in met},
            "bc_rollouts": cost}
     mpath.write_text(json.dumps(met, indent=1))
-    print(f"training cost (info['cost'] summed over the shielded rollouts): expert "
-          f"{cost['expert'][0]} in {cost['expert'][1]} steps, DAgger {cost['dagger'][0]} in "
-          f"{cost['dagger'][1]} steps", flush=True)
+    print(cost_line(), flush=True)
     print(f"saved {out_run}, {time.time() - t0:.0f} s")
     return 0
 
