@@ -36,7 +36,7 @@ from cbf_envs import kernels, task_kernels
 from cbf_envs.task_kernels import TaskTables
 from shields import jit, rowkernels
 from shields.jit import kernel
-from shields.threads import default_chunks, run_ranges
+from shields.threads import default_chunks, pieces
 
 __all__ = ["info_arrays", "WorldRows", "DynParams", "TaskTables", "RewardParams", "ObsTables",
            "BatchState", "step_batch", "step_range", "default_chunks"]
@@ -201,17 +201,13 @@ def step_batch(wr, dp, tt, rp, ot, st, A, reset, chunks=1):
     """Step every env ``b`` with the flat action ``A[b]`` (2N,), or reset it where
     ``reset[b]`` (``st.x[b]`` and the task fields already hold the start: the kernel
     computes the points, potentials and observation; reward 0, no termination).
-    ``chunks > 1`` cuts the batch into that many contiguous ranges stepped on threads
-    (:func:`shields.threads.run_ranges`; each env is independent, the result does not
-    depend on ``chunks``); 1 steps them in one serial call. The kernel is called with
-    the bundles' fields flattened (numba types a tuple of arrays slowly, an array fast).
+    ``chunks > 1`` cuts the batch into that many contiguous ranges stepped on numba's
+    threads in the same compiled call (:func:`shields.threads.pieces`; each env is
+    independent, the result does not depend on ``chunks``); 1 steps them serially. The
+    kernel is called with the bundles' fields flattened (numba types a tuple of arrays
+    slowly, an array fast).
     """
-    B = A.shape[0]
-    if chunks <= 1 or B < 2:
-        step_range_flat(*wr, *dp, *tt, *rp, *ot, *st, A, reset, 0, B)
-        return
-    run_ranges(lambda b0, b1: step_range_flat(*wr, *dp, *tt, *rp, *ot, *st, A, reset, b0, b1),
-               B, chunks)
+    step_range_flat(*wr, *dp, *tt, *rp, *ot, *st, A, reset, 0, A.shape[0], pieces(chunks))
 
 
 @kernel
@@ -258,7 +254,7 @@ def step_range(wr, dp, tt, rp, ot, st, A, reset, b0, b1):  # pragma: no cover - 
                  phi, st.obs[b])
 
 
-@kernel
+@kernel(parallel=True)
 def step_range_flat(  # pragma: no cover - compiled
         wr_C, wr_bz, wr_sidx, wr_kc, wr_ns, wr_midx, wr_inv, wr_sc, wr_conn, wr_n_props, wr_k,
         dp_uni, dp_inv_a, dp_prm, dp_hinv, dp_l, dp_dt, dp_scale, dp_arena, tt_sel_idx,
@@ -268,21 +264,30 @@ def step_range_flat(  # pragma: no cover - compiled
         ot_aff_idx, ot_aff_n, ot_met_idx, ot_cs_idx, ot_lo, ot_hi, st_x, st_P, st_index,
         st_cycles, st_prefix, st_armed, st_best, st_since, st_phi, st_rphi, st_elapsed, st_met,
         st_h, st_obs, st_reward, st_term, st_trunc, st_cost_lit, st_cost_col, st_reached,
-        st_viol, st_bad, st_u, A, reset, b0, b1,
+        st_viol, st_bad, st_u, A, reset, b0, b1, n=1,
 ):
     """step_range with the bundles' fields as arguments (see step_batch: a numba call types
-    arrays fast, a tuple of arrays slowly); the bundles are rebuilt inside.
+    arrays fast, a tuple of arrays slowly); the bundles are rebuilt inside. ``n > 1``:
+    ``n`` contiguous pieces of ``[b0, b1)`` on numba's threads.
     """
-    return step_range(WorldRows(wr_C, wr_bz, wr_sidx, wr_kc, wr_ns, wr_midx, wr_inv, wr_sc,
-        wr_conn, wr_n_props, wr_k), DynParams(dp_uni, dp_inv_a, dp_prm, dp_hinv, dp_l, dp_dt,
-        dp_scale, dp_arena), TaskTables(tt_sel_idx, tt_sel_sign, tt_lp_w, tt_sel_n, tt_succ,
-        tt_stall_steps, tt_diag, tt_tol, tt_n_props), RewardParams(rp_bonus, rp_shaping,
-        rp_discount, rp_cost_weight, rp_time_penalty, rp_D, rp_terminate_on_violation,
-        rp_max_steps), ObsTables(ot_tmpl, ot_aff_col, ot_aff_val, ot_aff_c, ot_aff_idx,
-        ot_aff_n, ot_met_idx, ot_cs_idx, ot_lo, ot_hi), BatchState(st_x, st_P, st_index,
-        st_cycles, st_prefix, st_armed, st_best, st_since, st_phi, st_rphi, st_elapsed, st_met,
-        st_h, st_obs, st_reward, st_term, st_trunc, st_cost_lit, st_cost_col, st_reached,
-        st_viol, st_bad, st_u), A, reset, b0, b1)
+    w = WorldRows(wr_C, wr_bz, wr_sidx, wr_kc, wr_ns, wr_midx, wr_inv, wr_sc, wr_conn,
+                  wr_n_props, wr_k)
+    d = DynParams(dp_uni, dp_inv_a, dp_prm, dp_hinv, dp_l, dp_dt, dp_scale, dp_arena)
+    t = TaskTables(tt_sel_idx, tt_sel_sign, tt_lp_w, tt_sel_n, tt_succ, tt_stall_steps,
+                   tt_diag, tt_tol, tt_n_props)
+    r = RewardParams(rp_bonus, rp_shaping, rp_discount, rp_cost_weight, rp_time_penalty, rp_D,
+                     rp_terminate_on_violation, rp_max_steps)
+    o = ObsTables(ot_tmpl, ot_aff_col, ot_aff_val, ot_aff_c, ot_aff_idx, ot_aff_n, ot_met_idx,
+                  ot_cs_idx, ot_lo, ot_hi)
+    s = BatchState(st_x, st_P, st_index, st_cycles, st_prefix, st_armed, st_best, st_since,
+                   st_phi, st_rphi, st_elapsed, st_met, st_h, st_obs, st_reward, st_term,
+                   st_trunc, st_cost_lit, st_cost_col, st_reached, st_viol, st_bad, st_u)
+    if n <= 1:
+        step_range(w, d, t, r, o, s, A, reset, b0, b1)
+        return
+    for c in jit.prange(n):  # (each piece: its own scratch, its own envs)
+        step_range(w, d, t, r, o, s, A, reset, b0 + c * (b1 - b0) // n,
+                   b0 + (c + 1) * (b1 - b0) // n)
 
 
 @kernel

@@ -26,7 +26,7 @@ sends it through the single shield's ladder. Inputs are the named bundles
 :class:`ShieldBatch` (per-env buffers and outputs), built in :mod:`shields.batch_tables`
 (:func:`compile_shield`, :func:`new_batch`; importable from here as before);
 :func:`run_shield` calls the kernel with their fields flattened, in one or more ranges
-of envs (threads, see :func:`shields.threads.run_ranges`).
+of envs (on numba's threads: :func:`shields.threads.pieces`).
 """
 
 from __future__ import annotations
@@ -45,6 +45,7 @@ from shields.batch_tables import (
     new_batch,
 )
 from shields.jit import kernel
+from shields.threads import pieces
 
 __all__ = ["ShieldTables", "ShieldBatch", "compile_shield", "new_batch", "shield_range",
            "run_shield", "dense_rows"]
@@ -201,7 +202,7 @@ def shield_range(tb, sb, X, Pts, stage, A, skip, b0, b1):  # pragma: no cover - 
             sb.action[b, j] = min(max(u[j] * inv, -1.0), 1.0)
 
 
-@kernel
+@kernel(parallel=True)
 def shield_range_flat(  # pragma: no cover - compiled
         tb_cv0, tb_nnz, tb_hx0, tb_rows, tb_K, tb_k0, tb_C, tb_nC, tb_bz, tb_kc, tb_nq,
         tb_ns, tb_sidx, tb_cidx, tb_nidx, tb_margin, tb_uni, tb_com, tb_prm, tb_box_hi,
@@ -209,16 +210,26 @@ def shield_range_flat(  # pragma: no cover - compiled
         tb_b_margin, tb_bmap, tb_inv_a, tb_hinv, tb_scale, tb_dt, tb_arena, tb_accept,
         tb_itol, tb_max_iter, tb_warm, tb_rp, tb_ci, tb_cq, sb_cv, sb_hx, sb_u, sb_u_nom, sb_path,
         sb_corr, sb_pre, sb_res, sb_action, sb_last, sb_act, sb_nact, sb_iters, X, Pts, stage,
-        A, skip, b0, b1,
+        A, skip, b0, b1, n=1,
 ):
-    """shield_range with the bundles' fields as arguments (see :func:`run_shield`)."""
-    return shield_range(ShieldTables(tb_cv0, tb_nnz, tb_hx0, tb_rows, tb_K, tb_k0, tb_C,
-        tb_nC, tb_bz, tb_kc, tb_nq, tb_ns, tb_sidx, tb_cidx, tb_nidx, tb_margin, tb_uni,
-        tb_com, tb_prm, tb_box_hi, tb_box_lo, tb_walls, tb_alpha, tb_bI, tb_bJ, tb_b_beta,
-        tb_b_ratio, tb_b_dist, tb_b_margin, tb_bmap, tb_inv_a, tb_hinv, tb_scale, tb_dt,
-        tb_arena, tb_accept, tb_itol, tb_max_iter, tb_warm, tb_rp, tb_ci, tb_cq),
-        ShieldBatch(sb_cv, sb_hx, sb_u, sb_u_nom, sb_path, sb_corr, sb_pre, sb_res, sb_action,
-                    sb_last, sb_act, sb_nact, sb_iters), X, Pts, stage, A, skip, b0, b1)
+    """shield_range with the bundles' fields as arguments (see :func:`run_shield`), over
+    ``n`` contiguous pieces of ``[b0, b1)`` on numba's threads (``n <= 1``: serial, no
+    thread is woken).
+    """
+    tb = ShieldTables(tb_cv0, tb_nnz, tb_hx0, tb_rows, tb_K, tb_k0, tb_C, tb_nC, tb_bz, tb_kc,
+                      tb_nq, tb_ns, tb_sidx, tb_cidx, tb_nidx, tb_margin, tb_uni, tb_com,
+                      tb_prm, tb_box_hi, tb_box_lo, tb_walls, tb_alpha, tb_bI, tb_bJ,
+                      tb_b_beta, tb_b_ratio, tb_b_dist, tb_b_margin, tb_bmap, tb_inv_a,
+                      tb_hinv, tb_scale, tb_dt, tb_arena, tb_accept, tb_itol, tb_max_iter,
+                      tb_warm, tb_rp, tb_ci, tb_cq)
+    sb = ShieldBatch(sb_cv, sb_hx, sb_u, sb_u_nom, sb_path, sb_corr, sb_pre, sb_res, sb_action,
+                     sb_last, sb_act, sb_nact, sb_iters)
+    if n <= 1:
+        shield_range(tb, sb, X, Pts, stage, A, skip, b0, b1)
+        return
+    for c in jit.prange(n):  # (each piece: its own scratch, its own envs)
+        shield_range(tb, sb, X, Pts, stage, A, skip, b0 + c * (b1 - b0) // n,
+                     b0 + (c + 1) * (b1 - b0) // n)
 
 
 def run_shield(tb: ShieldTables, sb: ShieldBatch, X, Pts, stage, A, skip,
@@ -226,13 +237,7 @@ def run_shield(tb: ShieldTables, sb: ShieldBatch, X, Pts, stage, A, skip,
     """:func:`shield_range` over the whole batch, called with the bundles' fields
     flattened (numba types a tuple of arrays argument by argument in Python at every
     call, hundreds of microseconds for these bundles; arrays as arguments take its fast
-    path); ``chunks > 1``: that many ranges on threads (:func:`shields.threads.run_ranges`).
+    path); ``chunks > 1``: that many pieces on numba's threads, in the same compiled call
+    (:func:`shields.threads.pieces` decides when that is safe).
     """
-    B = A.shape[0]
-    if chunks <= 1 or B < 2:
-        shield_range_flat(*tb, *sb, X, Pts, stage, A, skip, 0, B)
-        return
-    from shields.threads import run_ranges
-
-    run_ranges(lambda b0, b1: shield_range_flat(*tb, *sb, X, Pts, stage, A, skip, b0, b1),
-               B, chunks)
+    shield_range_flat(*tb, *sb, X, Pts, stage, A, skip, 0, A.shape[0], pieces(chunks))

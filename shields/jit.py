@@ -91,6 +91,20 @@ def _numba_njit():
 
 
 _njit, _compiled = _numba_njit()
+
+
+def _numba_prange():
+    """The ``prange`` of numba (the parallel loop of the batched launchers); ``range``
+    without numba (a Robotarium bundle).
+    """
+    try:
+        from numba import prange as p
+    except ImportError:  # pragma: no cover - numba is a dependency (not on a Robotarium)
+        return range
+    return p
+
+
+prange = _numba_prange()
 #: Whether the kernels are compiled (False with ``NUMBA_DISABLE_JIT=1`` or without
 #: numba: the same functions then run as Python). Read by the batched env to choose
 #: its loop mode; the single env's code paths do not depend on it.

@@ -1,8 +1,9 @@
-"""Ranges of a batch on threads: the batched kernels (``nogil``) over contiguous ranges
-of envs, one range on the calling thread and the others on a small persistent pool.
+"""Pieces of a batch on threads: a batched kernel splits its envs into contiguous
+pieces stepped on numba's threads (``parallel=True``, a ``prange`` over the pieces,
+inside the same compiled call: no Python thread hand-off).
 
 Each env of a batch is independent, so the result does not depend on the number of
-ranges. ``CBF_ENVS_THREADS`` sets it (:func:`default_chunks`); unset, the batch takes
+pieces. ``CBF_ENVS_THREADS`` sets it (:func:`default_chunks`); unset, the batch takes
 the cores the other processes leave free (:func:`auto_threads`, measured in
 ``docs/notes/vecspeed.md``).
 """
@@ -10,36 +11,58 @@ the cores the other processes leave free (:func:`auto_threads`, measured in
 from __future__ import annotations
 
 import os
-import threading
-from concurrent.futures import ThreadPoolExecutor
+import time
 
-__all__ = ["run_ranges", "default_chunks", "auto_threads", "MIN_BATCH", "MIN_WORK"]
+__all__ = ["pieces", "default_chunks", "auto_threads", "own_load", "MIN_BATCH",
+           "MIN_WORK"]
 
-#: Batches below this size run in one range (a thread hand-off costs ~10-50 us).
-MIN_BATCH = 256
+#: Batches below this size run in one piece without a row count (the batched env's own
+#: step: ~1.4 us per surveillance env; two pieces of 16 gain ~7 us, measured in
+#: ``docs/notes/vecthreads.md``, against a launch of ~2-4 us).
+MIN_BATCH = 16
 #: With the rows per env given (the batched shield's QP, :func:`default_chunks`), a batch
-#: runs in one range below this much work, ``B x rows``: the batch of
-#: :data:`MIN_BATCH` surveillance envs (73 rows, ~2.5 us of shield per env), so a
-#: batch of 64 swarm20 envs (370 rows, ~19 us per env: 1.2 ms per call) may split.
-MIN_WORK = MIN_BATCH * 73
+#: runs in one piece below this much work, ``B x rows``: 8 surveillance envs (73 rows,
+#: ~2.9 us of shield each), 2 swarm20 envs (370 rows).
+MIN_WORK = 512
 
-_pools: dict[int, ThreadPoolExecutor] = {}
+_SAMPLES: list[tuple[float, float]] = []
 
 
-def auto_threads(load: float, cpus: int, cap: int = 8) -> int:
-    """Threads for a batch when ``CBF_ENVS_THREADS`` is unset: one per core the other
-    processes leave free (``cpus - load``, the 1-minute load average, which counts this
-    process too) plus this one, within ``[1, min(cpus, cap)]``. On this project's
-    shared 2-core machine the second thread gained 1.4-1.8x with the machine quiet and
-    lost 10-40 % at load 3-5 (``docs/notes/vecspeed.md``).
+def _cpu_seconds() -> float:
+    t = os.times()
+    return t.user + t.system
+
+
+def own_load(horizon: float = 60.0) -> float:
+    """CPU use of this process in cores (every thread, numba's included) over about the
+    last ``horizon`` seconds (the 1-minute load average's), from samples taken at each
+    call and at import; 1.0 (the calling thread) until a second has passed.
     """
-    free = int(round(float(cpus) - float(load)))
-    return max(1, min(int(cpus), int(cap), free + 1))
+    now, cpu = time.monotonic(), _cpu_seconds()
+    _SAMPLES.append((now, cpu))
+    while len(_SAMPLES) > 2 and now - _SAMPLES[1][0] >= horizon:
+        del _SAMPLES[0]
+    t0, c0 = _SAMPLES[0]
+    return 1.0 if now - t0 < 1.0 else max(0.0, (cpu - c0) / (now - t0))
+
+
+def auto_threads(load: float, cpus: int, cap: int = 8, own: float = 1.0) -> int:
+    """Threads for a batch when ``CBF_ENVS_THREADS`` is unset: the cores the other
+    processes leave free, ``cpus - (load - own)`` (``load`` the 1-minute load average,
+    which counts this process's own ``own`` busy threads too), within
+    ``[1, min(cpus, cap)]``. On this project's shared 2-core machine the second thread
+    gained 1.4-2.2x with the machine quiet and lost 10-40 % at load 3-5
+    (``docs/notes/vecspeed.md``, ``docs/notes/vecthreads.md``).
+    """
+    other = max(0.0, float(load) - float(own))
+    free = int(round(float(cpus) - other))
+    return max(1, min(int(cpus), int(cap), free))
 
 
 def default_chunks(B: int, default: int | None = None, rows: int | None = None) -> int:
-    """Ranges for a batch of ``B``: ``CBF_ENVS_THREADS`` (a whole number >= 1), else
-    ``default``, else :func:`auto_threads` at the current load; capped by the CPU count;
+    """Pieces for a batch of ``B``: ``CBF_ENVS_THREADS`` (a whole number >= 1), else
+    ``default``, else :func:`auto_threads` at the current load (less this process's own,
+    :func:`own_load`); capped by the CPU count;
     1 below :data:`MIN_BATCH` envs (``rows`` given, the rows per env of the batched
     shield's QP: below :data:`MIN_WORK` ``= B x rows``) or with the kernels off. The
     result of a step does not depend on it.
@@ -59,66 +82,55 @@ def default_chunks(B: int, default: int | None = None, rows: int | None = None) 
         want = int(default)
     else:
         try:
-            want = auto_threads(os.getloadavg()[0], cpus)
+            want = auto_threads(os.getloadavg()[0], cpus, own=own_load())
         except OSError:  # (no load average on this platform)
             want = 1
     return max(1, min(cpus, want))
 
 
-class _Job:
-    """Pieces of a batch taken one at a time by whichever thread is free (the caller
-    included): a pool thread that wakes late finds nothing left and returns, so the
-    caller never waits for a thread the OS has not scheduled yet.
+def pieces(chunks: int) -> int:
+    """How many pieces a batched kernel call may run in: ``chunks`` (at most numba's
+    thread count), or 1 where numba's threads should not start: without the compiled
+    kernels; on numba's ``workqueue`` layer (no OpenMP or TBB found: a launch costs
+    ~150 us and two Python threads launching at once would abort the process); in a
+    process forked from one that already ran the ``omp`` layer (GNU OpenMP is not
+    fork-safe: numba would end the child).
     """
-
-    def __init__(self, fn, bounds: list[int]):
-        self.fn, self.bounds, self.n = fn, bounds, len(bounds) - 1
-        self.next = self.done = 0
-        self.err: BaseException | None = None
-        self.cv = threading.Condition()
-
-    def work(self) -> None:
-        while True:
-            with self.cv:
-                k = self.next
-                if k >= self.n:
-                    return
-                self.next = k + 1
-            try:
-                self.fn(self.bounds[k], self.bounds[k + 1])
-            except BaseException as e:  # (re-raised in the caller)
-                self.err = e
-            with self.cv:
-                self.done += 1
-                if self.done == self.n:
-                    self.cv.notify_all()
-
-    def wait(self) -> None:
-        with self.cv:
-            while self.done < self.n:
-                self.cv.wait()
-        if self.err is not None:
-            raise self.err
+    global _LAUNCH_PID
+    n = int(chunks)
+    if n <= 1 or not _parallel_ok():
+        return 1
+    if _LAUNCH_PID is None:
+        _LAUNCH_PID = os.getpid()
+    return min(n, _max_threads())
 
 
-def run_ranges(fn, B: int, chunks: int, pieces_per_thread: int = 2) -> None:
-    """``fn(b0, b1)`` over contiguous ranges of ``range(B)`` on ``chunks`` threads (the
-    caller and ``chunks - 1`` pool threads), ``pieces_per_thread`` ranges each, taken
-    dynamically (a thread slowed by other processes takes fewer). Each piece is one
-    call of a kernel with about 70 array arguments, ~5.5 us of dispatch under the GIL:
-    2 pieces per thread stepped surveillance at B = 1024 in 840-874 us, 4 in 904-914
-    (idle machine, 2 threads).
-    """
-    chunks = max(1, min(int(chunks), B))
-    if chunks == 1:
-        fn(0, B)
-        return
-    n = min(B, chunks * max(1, int(pieces_per_thread)))
-    job = _Job(fn, [k * B // n for k in range(n + 1)])
-    pool = _pools.get(chunks - 1)
-    if pool is None:
-        pool = _pools[chunks - 1] = ThreadPoolExecutor(chunks - 1, thread_name_prefix="cbf")
-    for _ in range(chunks - 1):
-        pool.submit(job.work)
-    job.work()
-    job.wait()
+def _parallel_ok() -> bool:
+    from shields import jit
+
+    if not jit.ENABLED:
+        return False
+    if _LAUNCH_PID is None:  # (no launch yet: numba picks its layer at the first)
+        return True
+    import numba
+
+    try:
+        layer = numba.threading_layer()
+    except ValueError:  # (the first launch has not finished)
+        return True
+    if layer == "workqueue":
+        return False
+    return layer != "omp" or _LAUNCH_PID == os.getpid()
+
+
+def _max_threads() -> int:
+    import numba
+
+    return int(numba.config.NUMBA_NUM_THREADS)
+
+
+#: The process that first ran a batched kernel on numba's threads (see :func:`pieces`).
+_LAUNCH_PID: int | None = None
+
+
+own_load()  # (the first sample: this process's CPU time at import)

@@ -175,10 +175,11 @@ def test_thread_threshold_counts_rows_not_envs(monkeypatch):
 
     monkeypatch.setenv("CBF_ENVS_THREADS", "2")
     two = min(2, threads.os.cpu_count() or 1)
-    assert threads.default_chunks(64) == 1  # without rows: the env-count rule, as before
-    assert threads.default_chunks(64, rows=370) == two  # 64 swarm20 envs: enough work
-    assert threads.default_chunks(64, rows=73) == 1  # 64 surveillance envs: not
-    assert threads.default_chunks(threads.MIN_BATCH, rows=73) == two
+    assert threads.default_chunks(threads.MIN_BATCH) == two  # without rows: env count
+    assert threads.default_chunks(threads.MIN_BATCH - 1) == 1
+    assert threads.default_chunks(2, rows=370) == two  # 2 swarm20 envs: enough work
+    assert threads.default_chunks(8, rows=73) == two  # 8 surveillance envs too
+    assert threads.default_chunks(4, rows=73) == 1  # 4 are not
     assert threads.default_chunks(1, rows=10**6) == 1
 
 
@@ -190,5 +191,5 @@ def test_batched_swarm20_at_b64_may_split(monkeypatch):
     monkeypatch.setenv("CBF_ENVS_THREADS", "2")
     vec = VectorShieldWrapper(LassoVectorEnv(64, "swarm20", max_episode_steps=5))
     assert vec._chunks == min(2, threads.os.cpu_count() or 1)
-    one = VectorShieldWrapper(LassoVectorEnv(64, "surveillance", max_episode_steps=5))
+    one = VectorShieldWrapper(LassoVectorEnv(4, "surveillance", max_episode_steps=5))
     assert one._chunks == 1

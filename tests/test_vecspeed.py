@@ -10,6 +10,7 @@ import pytest
 from cbf_envs.vector import LassoVectorEnv
 from shields import VectorShieldWrapper, batch_qp, threads
 from shields import batch as sb
+from shields import jit as J
 
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
 daqp = pytest.importorskip("daqp")
@@ -117,13 +118,17 @@ def test_warm_and_cold_batched_shields_agree_over_episodes():
     assert iters[0] < iters[1]  # the warm start saved iterations
 
 
-def test_threads_give_the_same_batch(monkeypatch):
-    B = threads.MIN_BATCH + 4
+@pytest.mark.parametrize("scenario", ["surveillance", "swarm10"])
+def test_threads_give_the_same_batch(monkeypatch, scenario):
+    B = threads.MIN_BATCH + 5  # (uneven pieces)
     runs = []
-    for n in ("1", "2"):
+    monkeypatch.setattr(threads, "_max_threads", lambda: 8)  # (3 pieces on numba's threads)
+    for n in ("1", "2", "3"):
         monkeypatch.setenv("CBF_ENVS_THREADS", n)
-        vec = VectorShieldWrapper(LassoVectorEnv(B, "surveillance", max_episode_steps=20))
+        monkeypatch.setattr(threads.os, "cpu_count", lambda: 8)
+        vec = VectorShieldWrapper(LassoVectorEnv(B, scenario, max_episode_steps=20))
         assert vec._chunks == int(n) and vec.env.unwrapped._chunks == int(n)
+        assert threads.pieces(vec._chunks) == (int(n) if J.ENABLED else 1)
         vec.reset(seed=1)
         rng = np.random.default_rng(1)
         seq = []
@@ -132,9 +137,10 @@ def test_threads_give_the_same_batch(monkeypatch):
                 rng.uniform(-1, 1, vec.action_space.shape).astype(np.float32))
             seq.append((obs, rew, term | trunc, info["shield"]["correction_norm"]))
         runs.append(seq)
-    for a, b in zip(*runs, strict=True):
-        for x, y in zip(a, b, strict=True):
-            np.testing.assert_array_equal(x, y)
+    for run in runs[1:]:
+        for a, b in zip(runs[0], run, strict=True):
+            for x, y in zip(a, b, strict=True):
+                np.testing.assert_array_equal(x, y)
 
 
 def test_threads_env_var_is_checked(monkeypatch):
@@ -159,10 +165,51 @@ def test_threads_default_follows_the_free_cores(monkeypatch):
     assert threads.default_chunks(threads.MIN_BATCH - 1) == 1
 
 
-def test_run_ranges_covers_the_batch_once():
-    seen = []
-    threads.run_ranges(lambda b0, b1: seen.extend(range(b0, b1)), 1001, 3)
-    assert sorted(seen) == list(range(1001))
+def test_threads_leave_out_this_process_own_load():
+    assert threads.auto_threads(2.0, 2, own=2.0) == 2  # only this process's two threads
+    assert threads.auto_threads(2.0, 2, own=1.0) == 1  # another process on a core
+    assert threads.auto_threads(0.3, 2, own=1.0) == 2
+    assert 0.0 <= threads.own_load() <= (threads.os.cpu_count() or 1) + 0.5
+
+
+def _child_steps(q):  # (in a forked child: the same batch, asked for two threads)
+    import os
+
+    os.environ["CBF_ENVS_THREADS"] = "2"
+    q.put((threads.pieces(2), _run_batch()))
+
+
+def _run_batch():
+    vec = VectorShieldWrapper(LassoVectorEnv(threads.MIN_BATCH + 3, "surveillance",
+                                             max_episode_steps=15))
+    vec.reset(seed=3)
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        obs, *_ = vec.step(rng.uniform(-1, 1, vec.action_space.shape).astype(np.float32))
+    return obs
+
+
+@pytest.mark.skipif(not J.ENABLED, reason="numba's threads only with compiled kernels")
+def test_a_forked_child_steps_serially_after_the_parent_used_threads(monkeypatch):
+    """GNU OpenMP is not fork-safe: numba ends a forked child that starts a parallel region
+    once the parent has. The child of a parent that ran two pieces runs one, with the
+    parent's results (without the guard in ``threads.pieces`` the child dies)."""
+    import multiprocessing as mp
+
+    monkeypatch.setenv("CBF_ENVS_THREADS", "2")
+    want = _run_batch()  # (the parent's numba threads run)
+    assert threads.pieces(2) == min(2, threads._max_threads())
+    ctx = mp.get_context("fork")
+    q = ctx.Queue()
+    p = ctx.Process(target=_child_steps, args=(q,))
+    p.start()
+    p.join(120)
+    assert p.exitcode == 0, f"the forked child ended with {p.exitcode}"
+    n, got = q.get(timeout=5)
+    import numba
+
+    assert n == (1 if numba.threading_layer() == "omp" else min(2, threads._max_threads()))
+    np.testing.assert_array_equal(got, want)
 
 
 def test_bench_reports_every_target():
