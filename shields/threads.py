@@ -13,7 +13,8 @@ from __future__ import annotations
 import os
 import time
 
-__all__ = ["pieces", "default_chunks", "auto_threads", "own_load", "MIN_BATCH",
+__all__ = ["pieces", "default_chunks", "auto_threads", "own_load", "other_load",
+           "MIN_BATCH",
            "MIN_WORK"]
 
 #: Batches below this size run in one piece without a row count (the batched env's own
@@ -46,6 +47,37 @@ def own_load(horizon: float = 60.0) -> float:
     return 1.0 if now - t0 < 1.0 else max(0.0, (cpu - c0) / (now - t0))
 
 
+def other_load(window: float = 0.1) -> float | None:
+    """Cores the other processes keep busy now: the machine's busy time in
+    ``/proc/stat`` over ``window`` seconds, less this process's (None where there is no
+    ``/proc/stat``). Unlike the 1-minute load average it does not lag: a process that
+    ended a second ago is not counted. Kept for 5 s (a batched env and its shield ask
+    together).
+    """
+    now = time.monotonic()
+    if _OTHER and now - _OTHER[0] < 5.0:
+        return _OTHER[1]
+    try:
+        hz = float(os.sysconf("SC_CLK_TCK"))
+        b0, c0, t0 = _busy_ticks(), _cpu_seconds(), time.monotonic()
+        time.sleep(window)
+        b1, c1, t1 = _busy_ticks(), _cpu_seconds(), time.monotonic()
+    except (OSError, ValueError, IndexError):
+        return None
+    other = max(0.0, ((b1 - b0) / hz - (c1 - c0)) / max(t1 - t0, 1e-9))
+    _OTHER[:] = [time.monotonic(), other]
+    return other
+
+
+def _busy_ticks() -> int:
+    with open("/proc/stat") as f:
+        v = [int(x) for x in f.readline().split()[1:9]]
+    return sum(v) - v[3] - v[4]  # (user .. steal, less idle and iowait)
+
+
+_OTHER: list[float] = []
+
+
 def auto_threads(load: float, cpus: int, cap: int = 8, own: float = 1.0) -> int:
     """Threads for a batch when ``CBF_ENVS_THREADS`` is unset: the cores the other
     processes leave free, ``cpus - (load - own)`` (``load`` the 1-minute load average,
@@ -61,8 +93,9 @@ def auto_threads(load: float, cpus: int, cap: int = 8, own: float = 1.0) -> int:
 
 def default_chunks(B: int, default: int | None = None, rows: int | None = None) -> int:
     """Pieces for a batch of ``B``: ``CBF_ENVS_THREADS`` (a whole number >= 1), else
-    ``default``, else :func:`auto_threads` at the current load (less this process's own,
-    :func:`own_load`); capped by the CPU count;
+    ``default``, else :func:`auto_threads` at what the other processes use now
+    (:func:`other_load`; without ``/proc/stat`` the load average less this process's
+    own, :func:`own_load`); capped by the CPU count;
     1 below :data:`MIN_BATCH` envs (``rows`` given, the rows per env of the batched
     shield's QP: below :data:`MIN_WORK` ``= B x rows``) or with the kernels off. The
     result of a step does not depend on it.
@@ -82,7 +115,9 @@ def default_chunks(B: int, default: int | None = None, rows: int | None = None) 
         want = int(default)
     else:
         try:
-            want = auto_threads(os.getloadavg()[0], cpus, own=own_load())
+            other = other_load()
+            want = (auto_threads(os.getloadavg()[0], cpus, own=own_load()) if other is None
+                    else auto_threads(other, cpus, own=0.0))
         except OSError:  # (no load average on this platform)
             want = 1
     return max(1, min(cpus, want))

@@ -158,11 +158,34 @@ def test_threads_default_follows_the_free_cores(monkeypatch):
     assert threads.auto_threads(3.5, 2) == 1  # a loaded machine: serial
     assert threads.auto_threads(0.0, 64) == 8  # (capped)
     monkeypatch.delenv("CBF_ENVS_THREADS", raising=False)
+    two = min(2, threads.os.cpu_count() or 1)
+    monkeypatch.setattr(threads, "other_load", lambda: 9.0)  # (busy cores, now)
+    assert threads.default_chunks(1024) == 1
+    monkeypatch.setattr(threads, "other_load", lambda: 0.0)
+    assert threads.default_chunks(1024) == two
+    assert threads.default_chunks(threads.MIN_BATCH - 1) == 1
+    monkeypatch.setattr(threads, "other_load", lambda: None)  # (no /proc/stat)
     monkeypatch.setattr(threads.os, "getloadavg", lambda: (9.0, 9.0, 9.0))
     assert threads.default_chunks(1024) == 1
     monkeypatch.setattr(threads.os, "getloadavg", lambda: (0.0, 0.0, 0.0))
-    assert threads.default_chunks(1024) == min(2, threads.os.cpu_count() or 1)
-    assert threads.default_chunks(threads.MIN_BATCH - 1) == 1
+    assert threads.default_chunks(1024) == two
+
+
+@pytest.mark.skipif(not __import__("os").path.exists("/proc/stat"), reason="Linux /proc")
+def test_other_load_sees_a_busy_process_now(monkeypatch):
+    import subprocess
+    import sys
+    import time
+
+    busy = subprocess.Popen([sys.executable, "-c",
+                             "import time\nt = time.time()\nwhile time.time() - t < 3: pass"])
+    try:
+        time.sleep(0.5)
+        monkeypatch.setattr(threads, "_OTHER", [])
+        assert threads.other_load(window=0.5) >= 0.5  # (the busy loop: about one core)
+    finally:
+        busy.kill()
+        busy.wait()
 
 
 def test_threads_leave_out_this_process_own_load():
