@@ -9,7 +9,7 @@ steps at large ``B``), and their ratio (``quick``: ``B = 1, 64`` only). Random a
 Each figure is ``B`` over the median step time (the lowest median of 5 consecutive
 chunks, as ``agents.bench._stats``). The batched figures use the default number of
 threads (``batched.<s>.B<B>.threads``: ``CBF_ENVS_THREADS``, else the cores the load
-leaves free, :func:`shields.threads.auto_threads`); at ``B >= 256`` the 1- and 2-thread
+leaves free, :func:`shields.threads.auto_threads`); at ``B >= 64`` the 1- and 2-thread
 figures are reported too (``raw_1thread_*``, ``raw_2threads_*``, ``shielded_*``).
 
 ``python -m agents.bench_vector --ppo [--n-envs 16] [--steps 20000] [--repeat 3]`` times
@@ -113,11 +113,11 @@ def batched_figures(out: dict, quick: bool = False, progress=None) -> dict:
             sh = VectorShieldWrapper(LassoVectorEnv(B, name))
             sh.reset(seed=0)
             sh.step(acts[0])
-            # the default (shields.threads.default_chunks: the cores the load leaves free);
-            # at B >= 256 also 1 and 2 threads explicitly
+            # the default (shields.threads.default_chunks: the cores the other processes
+            # leave free); at B >= 64 also 1 and 2 threads explicitly
             pre = f"batched.{name}.B{B}"
             out[f"{pre}.threads"] = raw._chunks
-            for tag, ch in [("", None)] + ([("_1thread", 1), ("_2threads", 2)] if B >= 256
+            for tag, ch in [("", None)] + ([("_1thread", 1), ("_2threads", 2)] if B >= 64
                                            else []):
                 if ch is not None:
                     raw._chunks = sh._chunks = sh.env.unwrapped._chunks = ch

@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import gymnasium as gym
@@ -16,6 +17,7 @@ from cbf_envs.env import LassoEnv
 from cbf_envs.task_kernels import GAM
 from cbf_envs.vector_kernels import BatchState, default_chunks, info_arrays, step_batch
 from cbf_envs.vector_tables import compile_tables
+from shields.threads import Watch
 
 __all__ = ["LassoVectorEnv"]
 
@@ -125,6 +127,7 @@ class LassoVectorEnv(VectorEnv):
         self._start_prefix = task.lasso.p == 0
         self._last_index = np.zeros(B, np.int64)
         self._chunks = default_chunks(B)
+        self._watch = Watch()
 
     # -- the batch's state (read-only views; the shield reads them) --------------------
     @property
@@ -266,7 +269,10 @@ class LassoVectorEnv(VectorEnv):
             self._prepare_reset(reset)
         st = self._st
         self._last_index = st.index.copy()
-        step_batch(*self._tables, st, A, reset, self._chunks)
+        n = self._watch.pieces(self._chunks)
+        t0 = time.perf_counter()
+        step_batch(*self._tables, st, A, reset, n)
+        self._watch.record(time.perf_counter() - t0, n)
         if self.render_mode is not None:
             if reset[0]:
                 self._history = []

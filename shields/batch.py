@@ -30,6 +30,7 @@ logic.
 
 from __future__ import annotations
 
+import time
 from types import MappingProxyType
 
 import gymnasium as gym
@@ -46,7 +47,7 @@ from shields.batch_kernel import (
 )
 from shields.batch_qp import csr_prefilter, csr_residual, dual_qp, solve_dense, to_csr
 from shields.shield import InfoDict
-from shields.threads import default_chunks
+from shields.threads import Watch, default_chunks
 from shields.wrappers import _Core
 
 __all__ = ["dual_qp", "to_csr", "solve_dense", "csr_prefilter", "csr_residual",
@@ -101,6 +102,7 @@ class VectorShieldWrapper(gym.vector.VectorWrapper):
             B, m = env.num_envs, 2 * x.shape[1]
             self._sb = new_batch(self._tables, B, m)
             self._chunks = default_chunks(B, rows=int(self._tables.rows.max()))
+            self._watch = Watch()
             self.mode = "batched"
         else:
             envs = getattr(base, "envs", None)
@@ -119,7 +121,10 @@ class VectorShieldWrapper(gym.vector.VectorWrapper):
         x, P, stage, skip = base.shield_batch_state()
         A = np.ascontiguousarray(A)
         sb = self._sb
-        run_shield(self._tables, sb, x, P, stage, A, skip, self._chunks)
+        n = self._watch.pieces(self._chunks)
+        t0 = time.perf_counter()
+        run_shield(self._tables, sb, x, P, stage, A, skip, n)
+        self._watch.record(time.perf_counter() - t0, n)
         single = np.flatnonzero(sb.path < 0)
         extra = {}
         for b in single:  # the single shield's ladder, for this env only

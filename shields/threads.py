@@ -13,7 +13,7 @@ from __future__ import annotations
 import os
 import time
 
-__all__ = ["pieces", "default_chunks", "auto_threads", "own_load", "other_load",
+__all__ = ["Watch", "pieces", "default_chunks", "auto_threads", "own_load", "other_load",
            "MIN_BATCH",
            "MIN_WORK"]
 
@@ -162,6 +162,57 @@ def _max_threads() -> int:
     import numba
 
     return int(numba.config.NUMBA_NUM_THREADS)
+
+
+class Watch:
+    """Watches the parallel calls of one batched env (or shield) and steps it serially
+    for a while once they stall: numba's threads split a batch statically, so a thread
+    that another process keeps off its core holds the whole call up (with both cores
+    busy elsewhere, 64 surveillance envs took 10x the serial time on average;
+    ``docs/notes/vecthreads.md``). The load is read when the env is built
+    (:func:`default_chunks`); this covers the load that comes later.
+
+    ``n = watch.pieces(chunks)`` before a call, ``watch.record(seconds, n)`` after it. A
+    call slower than ``3 x`` the fastest recent one plus 0.2 ms counts as a stall; three
+    stalls in a row without a fast call between them switch to one piece for ``backoff``
+    seconds (10 s, doubled at every new trip up to 5 min, back to 10 s after 1000 calls
+    without one). The result of a step does not depend on it.
+    """
+
+    __slots__ = ("best", "slow", "until", "backoff", "calm")
+
+    def __init__(self) -> None:
+        self.best = float("inf")
+        self.slow = 0
+        self.until = 0.0
+        self.backoff = 10.0
+        self.calm = 0
+
+    def pieces(self, chunks: int) -> int:
+        """The pieces for the next call (:func:`pieces`; 1 while backing off)."""
+        if chunks <= 1 or (self.until and time.monotonic() < self.until):
+            return 1
+        return pieces(chunks)
+
+    def record(self, seconds: float, n: int) -> None:
+        """Note a call of ``n`` pieces that took ``seconds``."""
+        if n <= 1:
+            return
+        if self.until:  # (back from a serial spell: the recent best is stale)
+            self.until, self.best = 0.0, float("inf")
+        self.best = min(self.best * 1.001, seconds)
+        if seconds > 3.0 * self.best + 2e-4:
+            self.slow += 1
+            self.calm = 0
+            if self.slow >= 3:
+                self.until = time.monotonic() + self.backoff
+                self.backoff = min(2.0 * self.backoff, 300.0)
+                self.slow = 0
+        else:
+            self.slow = 0
+            self.calm += 1
+            if self.calm >= 1000:
+                self.backoff, self.calm = 10.0, 0
 
 
 #: The process that first ran a batched kernel on numba's threads (see :func:`pieces`).

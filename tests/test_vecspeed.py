@@ -343,3 +343,32 @@ def test_train_default_vec_on_the_map_per_env_ids_falls_back_to_dummy(scenario, 
     vec = gym.make_vec(env_id, num_envs=2, vectorization_mode="vector_entry_point",
                        max_episode_steps=40, check=False)
     assert vec.unwrapped.max_episode_steps == 40
+
+
+def test_watch_steps_serially_for_a_while_after_stalls(monkeypatch):
+    """Three stalled parallel calls in a row switch a batched env to one piece for the
+    backoff; after it the pieces come back; a fast call between stalls resets the count."""
+    clock = [100.0]
+    monkeypatch.setattr(threads.time, "monotonic", lambda: clock[0])
+    monkeypatch.setattr(threads, "pieces", lambda c: c)  # (whatever numba allows here)
+    w = threads.Watch()
+    for _ in range(50):
+        w.record(1e-4, 2)  # fast calls
+    assert w.pieces(2) == 2
+    w.record(5e-3, 2), w.record(5e-3, 2), w.record(1e-4, 2), w.record(5e-3, 2)
+    assert w.pieces(2) == 2  # (a fast call in between: no trip)
+    w.record(5e-3, 2), w.record(5e-3, 2)
+    assert w.pieces(2) == 1 and w.pieces(1) == 1  # three in a row: serial
+    w.record(5e-3, 1)  # (serial calls are not judged)
+    clock[0] += 9.9
+    assert w.pieces(2) == 1
+    clock[0] += 0.2
+    assert w.pieces(2) == 2  # the backoff (10 s) is over
+    for _ in range(3):
+        w.record(5e-3, 2)  # (stale best forgotten on return: these set it, then trip)
+    w.record(5e-2, 2), w.record(5e-2, 2), w.record(5e-2, 2)
+    assert w.pieces(2) == 1
+    clock[0] += 15.0
+    assert w.pieces(2) == 1  # the second trip backs off 20 s
+    clock[0] += 5.1
+    assert w.pieces(2) == 2
