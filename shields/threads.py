@@ -165,54 +165,60 @@ def _max_threads() -> int:
 
 
 class Watch:
-    """Watches the parallel calls of one batched env (or shield) and steps it serially
-    for a while once they stall: numba's threads split a batch statically, so a thread
-    that another process keeps off its core holds the whole call up (with both cores
-    busy elsewhere, 64 surveillance envs took 10x the serial time on average;
-    ``docs/notes/vecthreads.md``). The load is read when the env is built
-    (:func:`default_chunks`); this covers the load that comes later.
+    """Watches the parallel calls of one batched env (or shield) against a serial one
+    and steps serially for a while when the threads do not pay: numba's threads split a
+    batch statically, so a thread that another process keeps off its core holds the
+    whole call up (with both cores busy elsewhere, 64 surveillance envs took 10x the
+    serial time on average; ``docs/notes/vecthreads.md``). The load is read when the env
+    is built (:func:`default_chunks`); this covers the load that comes later.
 
-    ``n = watch.pieces(chunks)`` before a call, ``watch.record(seconds, n)`` after it. A
-    call slower than ``3 x`` the fastest recent one plus 0.2 ms counts as a stall; three
-    stalls in a row without a fast call between them switch to one piece for ``backoff``
-    seconds (10 s, doubled at every new trip up to 5 min, back to 10 s after 1000 calls
-    without one). The result of a step does not depend on it.
+    ``n = watch.pieces(chunks)`` before a call, ``watch.record(seconds, n)`` after it.
+    Every :attr:`EVERY` parallel calls, one call runs serially (a probe of what the same
+    work costs now); if the parallel calls since the last probe took longer on average
+    than it, the env steps serially for ``backoff`` seconds (the first 4 calls, which
+    load the kernels, are not judged) (10 s, doubled at every trip
+    in a row up to 5 min, back to 10 s after a probe the threads win). The result of a
+    step does not depend on it.
     """
 
-    __slots__ = ("best", "slow", "until", "backoff", "calm")
+    EVERY = 64
+    __slots__ = ("total", "count", "probing", "until", "backoff")
 
     def __init__(self) -> None:
-        self.best = float("inf")
-        self.slow = 0
+        self.total, self.count = 0.0, -4  # (the first calls load the kernels: not judged)
+        self.probing = False
         self.until = 0.0
         self.backoff = 10.0
-        self.calm = 0
 
     def pieces(self, chunks: int) -> int:
-        """The pieces for the next call (:func:`pieces`; 1 while backing off)."""
-        if chunks <= 1 or (self.until and time.monotonic() < self.until):
+        """The pieces for the next call (:func:`pieces`; 1 for a probe or a serial spell)."""
+        if chunks <= 1:
+            return 1
+        if self.until:
+            if time.monotonic() < self.until:
+                return 1
+            self.until = 0.0
+        if self.count >= self.EVERY:
+            self.probing = True
             return 1
         return pieces(chunks)
 
     def record(self, seconds: float, n: int) -> None:
         """Note a call of ``n`` pieces that took ``seconds``."""
-        if n <= 1:
+        if n > 1:
+            if self.count >= 0:
+                self.total += seconds
+            self.count += 1
             return
-        if self.until:  # (back from a serial spell: the recent best is stale)
-            self.until, self.best = 0.0, float("inf")
-        self.best = min(self.best * 1.001, seconds)
-        if seconds > 3.0 * self.best + 2e-4:
-            self.slow += 1
-            self.calm = 0
-            if self.slow >= 3:
-                self.until = time.monotonic() + self.backoff
-                self.backoff = min(2.0 * self.backoff, 300.0)
-                self.slow = 0
+        if not self.probing:
+            return
+        mean = self.total / max(self.count, 1)
+        self.probing, self.total, self.count = False, 0.0, 0
+        if mean > seconds:  # (the threads lost to one thread doing all the work)
+            self.until = time.monotonic() + self.backoff
+            self.backoff = min(2.0 * self.backoff, 300.0)
         else:
-            self.slow = 0
-            self.calm += 1
-            if self.calm >= 1000:
-                self.backoff, self.calm = 10.0, 0
+            self.backoff = 10.0
 
 
 #: The process that first ran a batched kernel on numba's threads (see :func:`pieces`).

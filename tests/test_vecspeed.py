@@ -345,30 +345,42 @@ def test_train_default_vec_on_the_map_per_env_ids_falls_back_to_dummy(scenario, 
     assert vec.unwrapped.max_episode_steps == 40
 
 
-def test_watch_steps_serially_for_a_while_after_stalls(monkeypatch):
-    """Three stalled parallel calls in a row switch a batched env to one piece for the
-    backoff; after it the pieces come back; a fast call between stalls resets the count."""
+def test_watch_steps_serially_for_a_while_when_threads_lose(monkeypatch):
+    """Every EVERY parallel calls one runs serially; when the parallel calls took longer
+    on average than that serial one, the env steps serially for the backoff (10 s, then
+    20 s in a row), and goes back to its pieces after it."""
     clock = [100.0]
     monkeypatch.setattr(threads.time, "monotonic", lambda: clock[0])
     monkeypatch.setattr(threads, "pieces", lambda c: c)  # (whatever numba allows here)
     w = threads.Watch()
-    for _ in range(50):
-        w.record(1e-4, 2)  # fast calls
-    assert w.pieces(2) == 2
-    w.record(5e-3, 2), w.record(5e-3, 2), w.record(1e-4, 2), w.record(5e-3, 2)
-    assert w.pieces(2) == 2  # (a fast call in between: no trip)
-    w.record(5e-3, 2), w.record(5e-3, 2)
-    assert w.pieces(2) == 1 and w.pieces(1) == 1  # three in a row: serial
-    w.record(5e-3, 1)  # (serial calls are not judged)
+    for _ in range(4):
+        w.record(1.0, w.pieces(2))  # (loading the kernels: not judged)
+
+    def calls(sec):  # EVERY parallel calls of sec each, then the serial probe's turn
+        for _ in range(w.EVERY):
+            n = w.pieces(2)
+            assert n == 2
+            w.record(sec, n)
+        assert w.pieces(2) == 1  # the probe
+
+    calls(1e-4)
+    w.record(3e-4, 1)  # threads won (1e-4 < 3e-4): no serial spell
+    assert w.pieces(2) == 2 and w.until == 0.0
+    w.record(1e-4, 2)
+    for _ in range(w.EVERY - 1):
+        w.record(5e-3, w.pieces(2))  # (stalled calls)
+    assert w.pieces(2) == 1
+    w.record(3e-4, 1)  # threads lost: serial for 10 s
     clock[0] += 9.9
     assert w.pieces(2) == 1
+    w.record(3e-4, 1)  # (serial calls outside a probe are not judged)
     clock[0] += 0.2
-    assert w.pieces(2) == 2  # the backoff (10 s) is over
-    for _ in range(3):
-        w.record(5e-3, 2)  # (stale best forgotten on return: these set it, then trip)
-    w.record(5e-2, 2), w.record(5e-2, 2), w.record(5e-2, 2)
-    assert w.pieces(2) == 1
-    clock[0] += 15.0
-    assert w.pieces(2) == 1  # the second trip backs off 20 s
-    clock[0] += 5.1
-    assert w.pieces(2) == 2
+    calls(5e-3)  # back to two pieces, still losing
+    w.record(3e-4, 1)
+    clock[0] += 19.9
+    assert w.pieces(2) == 1  # the second trip in a row: 20 s
+    clock[0] += 0.2
+    calls(1e-4)
+    w.record(3e-4, 1)
+    assert w.backoff == 10.0 and w.pieces(2) == 2
+    assert w.pieces(1) == 1
