@@ -174,19 +174,22 @@ class Watch:
 
     ``n = watch.pieces(chunks)`` before a call, ``watch.record(seconds, n)`` after it.
     Every :attr:`EVERY` parallel calls, one call runs serially (a probe of what the same
-    work costs now); if the parallel calls since the last probe took longer on average
-    than it, the env steps serially for ``backoff`` seconds (the first 4 calls, which
-    load the kernels, are not judged) (10 s, doubled at every trip
-    in a row up to 5 min, back to 10 s after a probe the threads win). The result of a
-    step does not depend on it.
+    work costs now). A window loses when its parallel calls took longer on average than
+    the probe; after two losing windows in a row (one can be a quiet machine's odd
+    interruption) the env steps serially for ``backoff``
+    seconds (10 s, doubled at every trip in a row up to 5 min, back to 10 s after a
+    window the threads win). The first 4 calls, which load the kernels, are not judged.
+    The result of a step does not depend on it.
     """
 
     EVERY = 64
-    __slots__ = ("total", "count", "probing", "until", "backoff")
+    __slots__ = ("times", "skip", "probing", "lost", "until", "backoff")
 
     def __init__(self) -> None:
-        self.total, self.count = 0.0, -4  # (the first calls load the kernels: not judged)
+        self.times: list[float] = []
+        self.skip = 4
         self.probing = False
+        self.lost = 0
         self.until = 0.0
         self.backoff = 10.0
 
@@ -198,7 +201,7 @@ class Watch:
             if time.monotonic() < self.until:
                 return 1
             self.until = 0.0
-        if self.count >= self.EVERY:
+        if len(self.times) >= self.EVERY:
             self.probing = True
             return 1
         return pieces(chunks)
@@ -206,19 +209,23 @@ class Watch:
     def record(self, seconds: float, n: int) -> None:
         """Note a call of ``n`` pieces that took ``seconds``."""
         if n > 1:
-            if self.count >= 0:
-                self.total += seconds
-            self.count += 1
+            if self.skip:
+                self.skip -= 1
+            else:
+                self.times.append(seconds)
             return
         if not self.probing:
             return
-        mean = self.total / max(self.count, 1)
-        self.probing, self.total, self.count = False, 0.0, 0
-        if mean > seconds:  # (the threads lost to one thread doing all the work)
+        mean = sum(self.times) / max(len(self.times), 1)
+        self.probing, self.times = False, []
+        if mean <= seconds:  # (the threads won)
+            self.lost, self.backoff = 0, 10.0
+            return
+        self.lost += 1
+        if self.lost >= 2:
+            self.lost = 0
             self.until = time.monotonic() + self.backoff
             self.backoff = min(2.0 * self.backoff, 300.0)
-        else:
-            self.backoff = 10.0
 
 
 #: The process that first ran a batched kernel on numba's threads (see :func:`pieces`).

@@ -346,9 +346,9 @@ def test_train_default_vec_on_the_map_per_env_ids_falls_back_to_dummy(scenario, 
 
 
 def test_watch_steps_serially_for_a_while_when_threads_lose(monkeypatch):
-    """Every EVERY parallel calls one runs serially; when the parallel calls took longer
-    on average than that serial one, the env steps serially for the backoff (10 s, then
-    20 s in a row), and goes back to its pieces after it."""
+    """Every EVERY parallel calls one runs serially; two windows in a row whose parallel
+    calls took longer on average than that serial one switch the env to serial steps for
+    the backoff (10 s, then 20 s in a row); one losing window alone does not."""
     clock = [100.0]
     monkeypatch.setattr(threads.time, "monotonic", lambda: clock[0])
     monkeypatch.setattr(threads, "pieces", lambda c: c)  # (whatever numba allows here)
@@ -356,31 +356,31 @@ def test_watch_steps_serially_for_a_while_when_threads_lose(monkeypatch):
     for _ in range(4):
         w.record(1.0, w.pieces(2))  # (loading the kernels: not judged)
 
-    def calls(sec):  # EVERY parallel calls of sec each, then the serial probe's turn
-        for _ in range(w.EVERY):
+    def window(sec, odd=0):  # EVERY parallel calls (odd of them 100x slower), the probe
+        for k in range(w.EVERY):
             n = w.pieces(2)
             assert n == 2
-            w.record(sec, n)
-        assert w.pieces(2) == 1  # the probe
+            w.record(sec * (100 if k < odd else 1), n)
+        assert w.pieces(2) == 1  # the probe's turn
+        w.record(3e-4, 1)
 
-    calls(1e-4)
-    w.record(3e-4, 1)  # threads won (1e-4 < 3e-4): no serial spell
-    assert w.pieces(2) == 2 and w.until == 0.0
-    w.record(1e-4, 2)
-    for _ in range(w.EVERY - 1):
-        w.record(5e-3, w.pieces(2))  # (stalled calls)
-    assert w.pieces(2) == 1
-    w.record(3e-4, 1)  # threads lost: serial for 10 s
+    window(1e-4, odd=1)  # an odd interruption: the threads still win
+    assert w.pieces(2) == 2
+    window(5e-3)  # one losing window: not yet
+    assert w.pieces(2) == 2
+    window(1e-4)
+    window(5e-3)  # (a win in between: still not)
+    assert w.pieces(2) == 2
+    window(5e-3)  # two in a row: serial for 10 s
     clock[0] += 9.9
     assert w.pieces(2) == 1
     w.record(3e-4, 1)  # (serial calls outside a probe are not judged)
     clock[0] += 0.2
-    calls(5e-3)  # back to two pieces, still losing
-    w.record(3e-4, 1)
+    window(5e-3)
+    window(5e-3)
     clock[0] += 19.9
     assert w.pieces(2) == 1  # the second trip in a row: 20 s
     clock[0] += 0.2
-    calls(1e-4)
-    w.record(3e-4, 1)
+    window(1e-4)
     assert w.backoff == 10.0 and w.pieces(2) == 2
     assert w.pieces(1) == 1
