@@ -384,3 +384,30 @@ def test_watch_steps_serially_for_a_while_when_threads_lose(monkeypatch):
     window(1e-4)
     assert w.backoff == 10.0 and w.pieces(2) == 2
     assert w.pieces(1) == 1
+
+
+def test_python_threads_step_their_own_batches_at_once():
+    """Batched envs stepped from several Python threads at once, each on numba's threads,
+    give what each gives alone (numba's omp layer is thread-safe; workqueue is off)."""
+    import threading
+
+    def run(out, k, chunks):
+        vec = VectorShieldWrapper(LassoVectorEnv(threads.MIN_BATCH * 2, "swarm10",
+                                                 max_episode_steps=20))
+        vec._chunks = vec.env.unwrapped._chunks = chunks
+        vec.reset(seed=k)
+        rng = np.random.default_rng(k)
+        for _ in range(40):
+            obs, *_ = vec.step(rng.uniform(-1, 1, vec.action_space.shape).astype(np.float32))
+        out[k] = obs
+
+    want, got = {}, {}
+    for k in range(3):
+        run(want, k, 1)
+    ts = [threading.Thread(target=run, args=(got, k, 2)) for k in range(3)]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+    for k in range(3):
+        np.testing.assert_array_equal(got[k], want[k])
