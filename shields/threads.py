@@ -14,8 +14,7 @@ import os
 import time
 
 __all__ = ["Watch", "pieces", "default_chunks", "auto_threads", "own_load", "other_load",
-           "MIN_BATCH",
-           "MIN_WORK"]
+           "MIN_BATCH", "MIN_WORK"]
 
 #: Batches below this size run in one piece without a row count (the batched env's own
 #: step: ~1.4 us per surveillance env; two pieces of 16 gain ~7 us, measured in
