@@ -71,8 +71,13 @@ def _body_rows(x, P, bI, bJ, beta, ratio, dist, margin, alpha, Gb, hx, K, bm,
 
 @kernel(inline="always")
 def _qp(rp, ci, cv, hx, K, un, u, warm, act_b, nact, qs, max_iter, accept):  # pragma: no cover
-    """:func:`shields.batch_qp.dual_qp` (warm-started from ``act_b[:nact]``) and the
-    single shield's acceptance check: ``(ok, residual, iterations, active rows kept)``.
+    """:func:`shields.batch_qp.dual_qp` (warm-started from ``act_b[:nact]`` when ``warm``)
+    and the single shield's acceptance check: ``(ok, residual, iterations, active rows
+    kept, the last active set held)``. The last: every row of ``act_b[:nact]`` is in the
+    new active set, so a warm start from it would likely have been kept; the caller
+    tries the next warm start only then (with i.i.d. actions a warm start was tried in
+    93 % of swarm20's solves and kept in none; with a policy's correlated actions the
+    active set holds and the warm start pays, ``docs/notes/vecqp.md``).
     """
     act, lam, Qt, Rm, z, w, gp, rw, s0, l1, rows = qs
     row_l1(rp, cv, l1[: hx.shape[0]])
@@ -87,10 +92,20 @@ def _qp(rp, ci, cv, hx, K, un, u, warm, act_b, nact, qs, max_iter, accept):  # p
             hmax = abs(hx[k])
     res = cand_residual(rp, ci, cv, hx, u, rows, nc)  # (= csr_residual's, clipped at 0)
     if st != 0 or not (res <= accept * hmax):
-        return False, 0.0, it, 0
+        return False, 0.0, it, 0, True
+    held = True
+    for k in range(nact):
+        found = False
+        for kk in range(q):
+            if act[kk] == act_b[k]:
+                found = True
+                break
+        if not found:
+            held = False
+            break
     for k in range(q):
         act_b[k] = act[k]
-    return True, max(res, 0.0), it, q
+    return True, max(res, 0.0), it, q, held
 
 
 @kernel(inline="always")
@@ -186,8 +201,9 @@ def shield_range(tb, sb, X, Pts, stage, A, skip, b0, b1):  # pragma: no cover - 
         rp, ci = tb.rp[i], tb.ci[i]
         path, res = csr_prefilter(rp, ci, cv, hx, K, un, _CLOSED_FORM_TOL, cand, s0)
         if path == 2:
-            ok, res, sb.iters[b], sb.nact[b] = _qp(rp, ci, cv, hx, K, un, u, tb.warm, sb.act[b],
-                                                   sb.nact[b], qs, tb.max_iter, tb.accept)
+            ok, res, sb.iters[b], sb.nact[b], sb.warm_try[b] = _qp(
+                rp, ci, cv, hx, K, un, u, tb.warm and sb.warm_try[b], sb.act[b], sb.nact[b],
+                qs, tb.max_iter, tb.accept)
             if not ok:
                 sb.path[b] = -1
                 continue
@@ -209,8 +225,8 @@ def shield_range_flat(  # pragma: no cover - compiled
         tb_box_lo, tb_walls, tb_alpha, tb_bI, tb_bJ, tb_b_beta, tb_b_ratio, tb_b_dist,
         tb_b_margin, tb_bmap, tb_inv_a, tb_hinv, tb_scale, tb_dt, tb_arena, tb_accept,
         tb_itol, tb_max_iter, tb_warm, tb_rp, tb_ci, tb_cq, sb_cv, sb_hx, sb_u, sb_u_nom, sb_path,
-        sb_corr, sb_pre, sb_res, sb_action, sb_last, sb_act, sb_nact, sb_iters, X, Pts, stage,
-        A, skip, b0, b1, n=1,
+        sb_corr, sb_pre, sb_res, sb_action, sb_last, sb_act, sb_nact, sb_iters, sb_warm_try, X,
+        Pts, stage, A, skip, b0, b1, n=1,
 ):
     """shield_range with the bundles' fields as arguments (see :func:`run_shield`), over
     ``n`` contiguous pieces of ``[b0, b1)`` on numba's threads (``n <= 1``: serial, no
@@ -223,7 +239,7 @@ def shield_range_flat(  # pragma: no cover - compiled
                       tb_hinv, tb_scale, tb_dt, tb_arena, tb_accept, tb_itol, tb_max_iter,
                       tb_warm, tb_rp, tb_ci, tb_cq)
     sb = ShieldBatch(sb_cv, sb_hx, sb_u, sb_u_nom, sb_path, sb_corr, sb_pre, sb_res, sb_action,
-                     sb_last, sb_act, sb_nact, sb_iters)
+                     sb_last, sb_act, sb_nact, sb_iters, sb_warm_try)
     if n <= 1:
         shield_range(tb, sb, X, Pts, stage, A, skip, b0, b1)
         return

@@ -93,6 +93,7 @@ class ShieldBatch(NamedTuple):
     act: np.ndarray     # (B, m + 1) the active set of the last compiled solve
     nact: np.ndarray    # (B,) its size (0: none to start from)
     iters: np.ndarray   # (B,) dual_qp iterations of the last step (0: not called)
+    warm_try: np.ndarray  # (B,) bool: warm-start the next solve (the last active set held)
 
 
 def _pad3(mats: list[np.ndarray], cols: int) -> np.ndarray:
@@ -258,7 +259,7 @@ def new_batch(tb: ShieldTables, B: int, m: int) -> ShieldBatch:
                        np.zeros(B), np.zeros(B, bool), np.zeros(B),
                        np.zeros((B, m), np.float32), np.full(B, -1, np.int64),
                        np.zeros((B, m + 1), np.intp), np.zeros(B, np.int64),
-                       np.zeros(B, np.int64))
+                       np.zeros(B, np.int64), np.ones(B, bool))
 
 
 def dense_rows(tb: ShieldTables, sb: ShieldBatch, b: int, i: int):

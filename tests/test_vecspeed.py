@@ -118,6 +118,31 @@ def test_warm_and_cold_batched_shields_agree_over_episodes():
     assert iters[0] < iters[1]  # the warm start saved iterations
 
 
+@pytest.mark.parametrize("walk", [False, True])
+def test_warm_start_is_tried_when_the_last_active_set_held(walk):
+    """The next solve of an env is warm-started only when its last active set held (every
+    row of the previous one still active): with i.i.d. actions that is rare, with a
+    policy's correlated actions common; either way the batch is the cold one."""
+    B, T = 8, 40
+    envs = warm_and_cold(B, "swarm10", 25, 5)
+    rng = np.random.default_rng(5)
+    A = rng.uniform(-1, 1, envs[0].action_space.shape).astype(np.float32)
+    tried = solves = 0
+    for _ in range(T):
+        A = (np.clip(A + rng.normal(0, 0.1, A.shape), -1, 1) if walk
+             else rng.uniform(-1, 1, A.shape)).astype(np.float32)
+        solving = envs[0]._sb.nact > 0
+        tried += int((envs[0]._sb.warm_try & solving).sum())
+        solves += int(solving.sum())
+        for v in envs:
+            v.step(A)
+        np.testing.assert_allclose(envs[0].unwrapped.points, envs[1].unwrapped.points,
+                                   atol=1e-9, rtol=0)
+    assert solves > 50
+    share = tried / solves
+    assert (share > 0.5) if walk else (share < 0.5), share
+
+
 @pytest.mark.parametrize("scenario", ["surveillance", "swarm10"])
 def test_threads_give_the_same_batch(monkeypatch, scenario):
     B = threads.MIN_BATCH + 5  # (uneven pieces)
