@@ -150,14 +150,8 @@ _connectivity_metric = _inlined(rowkernels.connectivity_metric)
 # call that receives a bundle of arrays still costs ~0.05 us per array in numba) -------------
 @kernel(inline="always")
 def world_eval(C, bz, sidx, kc, ns, midx, inv, sc, conn, P, Pz, g, h, met):  # pragma: no cover
-    """``h`` and the metric of every proposition at ``P`` (N, 2): ``Task.world``. Four
-    slots (a pair row in the world) get their own copy, with a constant trip count (the
-    same operations in the same order: the same bits, 20-35 % less time on swarm20).
-    """
-    if ns == 4:
-        _rows_values_metric(C, bz, sidx, kc, 4, P, Pz, g, h, midx, inv, sc, met)
-    else:
-        _rows_values_metric(C, bz, sidx, kc, ns, P, Pz, g, h, midx, inv, sc, met)
+    """``h`` and the metric of every proposition at ``P`` (N, 2): ``Task.world``."""
+    _rows_values_metric(C, bz, sidx, kc, ns, P, Pz, g, h, midx, inv, sc, met)
     _connectivity_metric(conn, P, met)
 
 

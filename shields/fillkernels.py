@@ -124,11 +124,8 @@ def _fill_shield(P, x, t, ri, pf, h0, lo, hi):  # pragma: no cover - compiled
         t.hx[t.K + j] = up
         t.hx[t.K + m + j] = -dn
     nr = t.kc.shape[0] + pf.shape[0]  # (the table's rows)
-    if nr and t.ns == 4:  # (a pair row: a copy with a constant trip count, the same bits)
-        _fill(t.C, t.bz, t.sidx, t.kc, 4, ri, pf, Pz, t.idx, t.buf, -1.0, False, t.kc, h0)
-    elif nr:
-        _fill(t.C, t.bz, t.sidx, t.kc, t.ns, ri, pf, Pz, t.idx, t.buf, -1.0, False, t.kc, h0)
     if nr:
+        _fill(t.C, t.bz, t.sidx, t.kc, t.ns, ri, pf, Pz, t.idx, t.buf, -1.0, False, t.kc, h0)
         for r in range(nr):
             t.hx[t.k0 + r] = _class_k(h0[r], alpha, cubic) - t.margin[r]
 

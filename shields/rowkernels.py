@@ -162,6 +162,19 @@ def table_fill(C, bz, sidx, kc, ns, ri, pf, Pz, idx, out, sign, metric, sc0,
 @kernel(inline="always")  # (each caller gets a copy specialised on its constants)
 def _fill(C, bz, sidx, kc, ns, ri, pf, Pz, idx, out, sign, metric, sc0,
           h):  # pragma: no cover - compiled
+    """:func:`_fill_ns`; four slots (a pair row in the table) get their own copy, with a
+    constant trip count (unrolled by the compiler; the same operations in the same order,
+    so the same bits: 270 swarm20 world rows 4.78 -> 3.07 us).
+    """
+    if ns == 4:
+        _fill_ns(C, bz, sidx, kc, 4, ri, pf, Pz, idx, out, sign, metric, sc0, h)
+    else:
+        _fill_ns(C, bz, sidx, kc, ns, ri, pf, Pz, idx, out, sign, metric, sc0, h)
+
+
+@kernel(inline="always")
+def _fill_ns(C, bz, sidx, kc, ns, ri, pf, Pz, idx, out, sign, metric, sc0,
+             h):  # pragma: no cover - compiled
     """Every row of the row table at the padded points ``Pz``: its value (``metric``:
     its distance-like metric) into ``h`` at its position, ``sign *`` its gradient into
     ``out[idx[i]]`` (``out[i]`` for an empty ``idx``), entries ``i``: the quadratic

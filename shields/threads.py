@@ -132,7 +132,12 @@ def pieces(chunks: int) -> int:
     """
     global _LAUNCH_PID
     n = int(chunks)
-    if n <= 1 or not _parallel_ok():
+    if n <= 1:
+        return 1
+    ok = _VERDICT.get(os.getpid())  # (known once the first launch chose numba's layer)
+    if ok is None:
+        ok = _parallel_ok()
+    if not ok:
         return 1
     if _LAUNCH_PID is None:
         _LAUNCH_PID = os.getpid()
@@ -140,6 +145,7 @@ def pieces(chunks: int) -> int:
 
 
 def _parallel_ok() -> bool:
+    """:func:`pieces`' test (kept per process in ``_VERDICT`` once the layer is known)."""
     from shields import jit
 
     if not jit.ENABLED:
@@ -152,9 +158,9 @@ def _parallel_ok() -> bool:
         layer = numba.threading_layer()
     except ValueError:  # (the first launch has not finished)
         return True
-    if layer == "workqueue":
-        return False
-    return layer != "omp" or _LAUNCH_PID == os.getpid()
+    ok = layer != "workqueue" and (layer != "omp" or _LAUNCH_PID == os.getpid())
+    _VERDICT[os.getpid()] = ok
+    return ok
 
 
 def _max_threads() -> int:
@@ -229,6 +235,8 @@ class Watch:
 
 #: The process that first ran a batched kernel on numba's threads (see :func:`pieces`).
 _LAUNCH_PID: int | None = None
+#: Per process id, whether its batched kernels may use numba's threads.
+_VERDICT: dict[int, bool] = {}
 
 
 own_load()  # (the first sample: this process's CPU time at import)
