@@ -12,6 +12,20 @@ threads (``batched.<s>.B<B>.threads``: ``CBF_ENVS_THREADS``, else the cores the 
 leaves free, :func:`shields.threads.auto_threads`); at ``B >= 64`` the 1- and 2-thread
 figures are reported too (``raw_1thread_*``, ``raw_2threads_*``, ``shielded_*``).
 
+**The ratio compares the same steps.** A batched env and ``B`` single envs seeded alike go
+through the same states for the same actions (to 1e-9, the equality tests), but in the
+same budget the batched env runs ten times as many steps, later into the episodes, where
+swarm20's QPs take more work (more robots close together: 5.7 active rows at step 50,
+10 at step 1400). So ``shielded_speedup_vs_sync`` is measured on identical work: the
+``k`` steps ``SyncVectorEnv`` ran from ``reset(seed=0)`` (``sync_steps_measured``), then
+the batched shield over the same ``k`` steps from the same reset, repeated (``reset``
+between) until the budget is spent; each side's figure is ``B`` over its median step
+time (the batched one: the median over the repeats of each repeat's median;
+``SyncVectorEnv``'s: the lowest of 5 chunk medians, as before, which favours it). The
+batched figure over its own budget (``shielded_env_steps_per_s``, the throughput
+targets) and its ratio to ``SyncVectorEnv`` (``shielded_speedup_vs_sync_unmatched``) are
+reported as before.
+
 ``python -m agents.bench_vector --ppo [--n-envs 16] [--steps 20000] [--repeat 3]`` times
 shielded PPO on surveillance with ``--vec dummy`` and ``--vec batched`` (each in a fresh
 process, so both pay their imports alike; alternated ``--repeat`` times, the lowest
@@ -86,6 +100,26 @@ def _median_step(step, actions, budget_s: float, min_steps: int) -> tuple[float,
     return float(min(np.median(c) for c in chunks)), k
 
 
+def _window_median(step, reset, actions, k: int, budget_s: float,
+                   min_repeats: int = 3) -> tuple[float, int]:
+    """The median seconds of ``step`` over the first ``k`` steps after ``reset()``,
+    repeated at least ``min_repeats`` times or for ``budget_s``: the median over the
+    repeats of each repeat's median, and the number of repeats.
+    """
+    meds = []
+    t_end = time.perf_counter() + budget_s
+    while len(meds) < min_repeats or (time.perf_counter() < t_end and len(meds) < 1000):
+        reset()
+        ts = []
+        for j in range(k):
+            a = actions[j % len(actions)]
+            t0 = time.perf_counter()
+            step(a)
+            ts.append(time.perf_counter() - t0)
+        meds.append(float(np.median(ts)))
+    return float(np.median(meds)), len(meds)
+
+
 def batched_figures(out: dict, quick: bool = False, progress=None) -> dict:
     """Add the ``batched.*`` keys to ``out`` (see the module docstring)."""
     import os
@@ -117,6 +151,7 @@ def batched_figures(out: dict, quick: bool = False, progress=None) -> dict:
             # leave free); at B >= 64 also 1 and 2 threads explicitly
             pre = f"batched.{name}.B{B}"
             out[f"{pre}.threads"] = raw._chunks
+            chunks0 = raw._chunks, sh._chunks, sh.env.unwrapped._chunks
             for tag, ch in [("", None)] + ([("_1thread", 1), ("_2threads", 2)] if B >= 64
                                            else []):
                 if ch is not None:
@@ -125,25 +160,43 @@ def batched_figures(out: dict, quick: bool = False, progress=None) -> dict:
                 out[f"{pre}.raw{tag}_env_steps_per_s"] = B / t
                 t, k = _median_step(sh.step, acts, budget, 5)
                 out[f"{pre}.shielded{tag}_env_steps_per_s"] = B / t
+            raw._chunks, sh._chunks, sh.env.unwrapped._chunks = chunks0
             paths = sh._sb.path
             out[f"batched.{name}.B{B}.solver_share"] = float(np.mean(paths == 2))
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 sync = gym.vector.SyncVectorEnv(
                     [lambda e=eid: ShieldWrapper(gym.make(e)) for _ in range(B)])
-                sync.reset(seed=0)
-                sync.step(acts[0])
                 n_sync = 3 if B >= 1024 else 5
-                t, k = _median_step(sync.step, acts, budget if B < 1024 else 0.0, n_sync)
+                t, k = _sync_steps(sync, acts, budget if B < 1024 else 0.0, n_sync)
                 sync.close()
-            out[f"batched.{name}.B{B}.sync_shielded_env_steps_per_s"] = B / t
-            out[f"batched.{name}.B{B}.sync_steps_measured"] = k
-            out[f"batched.{name}.B{B}.shielded_speedup_vs_sync"] = (
-                out[f"batched.{name}.B{B}.shielded_env_steps_per_s"]
-                / out[f"batched.{name}.B{B}.sync_shielded_env_steps_per_s"])
+            out[f"{pre}.sync_shielded_env_steps_per_s"] = B / t
+            out[f"{pre}.sync_steps_measured"] = k
+            out[f"{pre}.shielded_speedup_vs_sync_unmatched"] = (
+                out[f"{pre}.shielded_env_steps_per_s"]
+                / out[f"{pre}.sync_shielded_env_steps_per_s"])
+            # the batched shield over the same k steps from the same reset (same states)
+            t, reps = _window_median(sh.step, lambda e=sh: e.reset(seed=0), acts, k, budget)
+            out[f"{pre}.shielded_same_steps_env_steps_per_s"] = B / t
+            out[f"{pre}.same_steps_repeats"] = reps
+            out[f"{pre}.shielded_speedup_vs_sync"] = (
+                out[f"{pre}.shielded_same_steps_env_steps_per_s"]
+                / out[f"{pre}.sync_shielded_env_steps_per_s"])
     out["batched.load_average_1min_end"] = os.getloadavg()[0]
     out.update(targets(out))
     return out
+
+
+def _sync_steps(sync, actions, budget_s: float, min_steps: int) -> tuple[float, int]:
+    """:func:`_median_step` of ``sync`` from ``reset(seed=0)`` with ``actions[j]`` at step
+    ``j`` (the sequence the batched env replays over the same steps): the lowest of 5
+    chunk medians, which favours ``SyncVectorEnv`` over the batched side's plain median
+    (a first reset and step load everything; the reset after it starts the clock).
+    """
+    sync.reset(seed=0)
+    sync.step(actions[0])
+    sync.reset(seed=0)
+    return _median_step(sync.step, actions, budget_s, min_steps)
 
 
 def ppo_wall_clock(n_envs: int = 16, steps: int = 20_000, scenario: str = "surveillance",

@@ -436,3 +436,18 @@ def test_python_threads_step_their_own_batches_at_once():
         t.join()
     for k in range(3):
         np.testing.assert_array_equal(got[k], want[k])
+
+
+def test_bench_ratio_replays_the_sync_steps_from_the_same_reset():
+    """The speedup is measured on the same work: the batched side replays, from the
+    same reset, the k steps SyncVectorEnv ran, with the same actions in the same order
+    (each repeat starts with a reset)."""
+    from agents.bench_vector import _window_median
+
+    calls = []
+    acts = np.arange(5.0)
+    t, reps = _window_median(lambda a: calls.append(float(a)), lambda: calls.append("reset"),
+                             acts, 7, 0.0, min_repeats=3)
+    assert reps == 3 and t >= 0.0
+    one = ["reset", 0.0, 1.0, 2.0, 3.0, 4.0, 0.0, 1.0]
+    assert calls == one * 3
