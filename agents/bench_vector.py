@@ -124,11 +124,9 @@ def batched_figures(out: dict, quick: bool = False, progress=None) -> dict:
     """Add the ``batched.*`` keys to ``out`` (see the module docstring)."""
     import os
 
-    import gymnasium as gym
-
     import cbf_envs
     from cbf_envs.vector import LassoVectorEnv
-    from shields import ShieldWrapper, VectorShieldWrapper
+    from shields import VectorShieldWrapper
     from shields.threads import default_chunks
 
     say = progress or (lambda s: None)
@@ -163,13 +161,7 @@ def batched_figures(out: dict, quick: bool = False, progress=None) -> dict:
             raw._chunks, sh._chunks, sh.env.unwrapped._chunks = chunks0
             paths = sh._sb.path
             out[f"batched.{name}.B{B}.solver_share"] = float(np.mean(paths == 2))
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                sync = gym.vector.SyncVectorEnv(
-                    [lambda e=eid: ShieldWrapper(gym.make(e)) for _ in range(B)])
-                n_sync = 3 if B >= 1024 else 5
-                t, k = _sync_steps(sync, acts, budget if B < 1024 else 0.0, n_sync)
-                sync.close()
+            t, k = _sync_steps(eid, B, acts, budget if B < 1024 else 0.0, 3 if B >= 1024 else 5)
             out[f"{pre}.sync_shielded_env_steps_per_s"] = B / t
             out[f"{pre}.sync_steps_measured"] = k
             out[f"{pre}.shielded_speedup_vs_sync_unmatched"] = (
@@ -187,16 +179,29 @@ def batched_figures(out: dict, quick: bool = False, progress=None) -> dict:
     return out
 
 
-def _sync_steps(sync, actions, budget_s: float, min_steps: int) -> tuple[float, int]:
-    """:func:`_median_step` of ``sync`` from ``reset(seed=0)`` with ``actions[j]`` at step
-    ``j`` (the sequence the batched env replays over the same steps): the lowest of 5
-    chunk medians, which favours ``SyncVectorEnv`` over the batched side's plain median
-    (a first reset and step load everything; the reset after it starts the clock).
+def _sync_steps(eid: str, B: int, actions, budget_s: float,
+                min_steps: int) -> tuple[float, int]:
+    """:func:`_median_step` of ``SyncVectorEnv`` of ``B`` ``ShieldWrapper(gym.make(eid))``
+    from ``reset(seed=0)`` with ``actions[j]`` at step ``j`` (the sequence the batched env
+    replays over the same steps): the lowest of 5 chunk medians, which favours
+    ``SyncVectorEnv`` over the batched side's plain median (a first reset and step load
+    everything; the reset after it starts the clock).
     """
-    sync.reset(seed=0)
-    sync.step(actions[0])
-    sync.reset(seed=0)
-    return _median_step(sync.step, actions, budget_s, min_steps)
+    import gymnasium as gym
+
+    from shields import ShieldWrapper
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sync = gym.vector.SyncVectorEnv(
+            [lambda e=eid: ShieldWrapper(gym.make(e)) for _ in range(B)])
+        sync.reset(seed=0)
+        sync.step(actions[0])
+        sync.reset(seed=0)
+        try:
+            return _median_step(sync.step, actions, budget_s, min_steps)
+        finally:
+            sync.close()
 
 
 def ppo_wall_clock(n_envs: int = 16, steps: int = 20_000, scenario: str = "surveillance",

@@ -61,7 +61,9 @@ def test_barrier_jacobian_matches_finite_differences(name):
         P = random_points(rng)
         h, J = term.evaluate(P)
         assert h.shape == (term.k,) and J.shape == (term.k, N, 2)
-        np.testing.assert_allclose(term.value(P), h, rtol=0, atol=1e-14)
+        # (the two paths may round differently: 1 ulp at |h| ~ 89 is 1.4e-14 on a CPU
+        # whose compiled code fuses a multiply-add the other path does not)
+        np.testing.assert_allclose(term.value(P), h, rtol=4e-16, atol=1e-14)
         Jfd = central_jacobian(term.value, P)
         np.testing.assert_allclose(J, Jfd, rtol=1e-6, atol=1e-7)
 
