@@ -4,10 +4,11 @@ One call of :func:`step_batch` does the whole step of every env of the batch: th
 action's clip and scaling into the input limits (:func:`shields.jit.clip_saturate`),
 the dynamics (the unicycle's exact step, :func:`shields.jit.unicycle_advance`, or
 ``p + u dt``), the arena wall, the evaluation of every proposition
-(:func:`shields.jit.rows_values_metric` on the :class:`shields.fast.RowSet` compact
-form of :class:`cbf_envs.task.Task`), the task's cost, switching, stall counter and
-potential (:meth:`cbf_envs.task.Task.update`), the default ``"lasso"`` reward
-(:class:`cbf_envs.rewards.LassoReward`) and the observation
+(:func:`shields.rowkernels.table_values_metric` on the :class:`shields.fast.RowSet`
+row table of :class:`cbf_envs.task.Task`: the quadratic rows' compact form and the
+point rows of shapes with a kernel of their own, a rectangle's say), the task's cost,
+switching, stall counter and potential (:meth:`cbf_envs.task.Task.update`), the default
+``"lasso"`` reward (:class:`cbf_envs.rewards.LassoReward`) and the observation
 (:func:`cbf_envs.kernels.encode`), plus the resets of the envs flagged for one. Every
 formula is the single env's own kernel: the task, reward and wall are
 :mod:`cbf_envs.task_kernels` (which ``Task.update``, ``LassoReward`` and
@@ -43,9 +44,11 @@ __all__ = ["info_arrays", "WorldRows", "DynParams", "TaskTables", "RewardParams"
 
 
 class WorldRows(NamedTuple):
-    """Every proposition's row (and the collision rows) in RowSet compact form, with the
-    metric plan (``midx``, ``inv``, ``sc``: rows whose metric follows from ``h``) and the
-    connectivity rows whose metric does not (``conn``: row, i, j, delta1, delta2).
+    """Every proposition's row (and the collision rows) in RowSet row-table form (the
+    quadratic rows' compact form ``C, bz, sidx, kc, ns``; the point rows ``ri, pf``, empty
+    when every row is quadratic), with the metric plan (``midx``, ``inv``, ``sc``: rows
+    whose metric follows from ``h``) and the connectivity rows whose metric does not
+    (``conn``: row, i, j, delta1, delta2).
     """
 
     C: np.ndarray
@@ -59,6 +62,8 @@ class WorldRows(NamedTuple):
     conn: np.ndarray
     n_props: int
     k: int
+    ri: np.ndarray
+    pf: np.ndarray
 
 
 class DynParams(NamedTuple):
@@ -141,6 +146,7 @@ def _inlined(f):
 
 _clip_saturate = _inlined(jit.clip_saturate)
 _unicycle_advance = _inlined(jit.unicycle_advance)
+_values_metric = _inlined(rowkernels.table_values_metric)
 _rows_values_metric = _inlined(jit.rows_values_metric)
 _nid_points = _inlined(jit.nid_points)
 _connectivity_metric = _inlined(rowkernels.connectivity_metric)
@@ -149,9 +155,15 @@ _connectivity_metric = _inlined(rowkernels.connectivity_metric)
 # -- the steps of step_range (inlined; they take arrays, not the bundles: an inlined
 # call that receives a bundle of arrays still costs ~0.05 us per array in numba) -------------
 @kernel(inline="always")
-def world_eval(C, bz, sidx, kc, ns, midx, inv, sc, conn, P, Pz, g, h, met):  # pragma: no cover
-    """``h`` and the metric of every proposition at ``P`` (N, 2): ``Task.world``."""
-    _rows_values_metric(C, bz, sidx, kc, ns, P, Pz, g, h, midx, inv, sc, met)
+def world_eval(C, bz, sidx, kc, ns, ri, pf, midx, inv, sc, conn, P, Pz, g, h,
+               met):  # pragma: no cover - compiled
+    """``h`` and the metric of every proposition at ``P`` (N, 2): ``Task.world`` (the row
+    table's kernel where there are point rows, else the compact form's: the same values).
+    """
+    if pf.shape[0]:
+        _values_metric(C, bz, sidx, kc, ns, ri, pf, P, Pz, g, h, midx, inv, sc, met)
+    else:
+        _rows_values_metric(C, bz, sidx, kc, ns, P, Pz, g, h, midx, inv, sc, met)
     _connectivity_metric(conn, P, met)
 
 
@@ -214,7 +226,8 @@ def step_batch(wr, dp, tt, rp, ot, st, A, reset, chunks=1):
 def step_range(wr, dp, tt, rp, ot, st, A, reset, b0, b1):  # pragma: no cover - compiled
     """:func:`step_batch` of the envs ``b0 <= b < b1`` (serial)."""
     n = st.x.shape[1]
-    Pz, g, prog = np.empty(2 * n + 2), np.empty(max(wr.bz.shape[0], 1)), np.empty(3)
+    Pz, prog = np.empty(2 * n + 2), np.empty(3)
+    g = np.empty(max(wr.bz.shape[0] + 2 * wr.pf.shape[0], 1))  # (gradient entries)
     x1, P1 = np.empty((n, 3)), np.empty((n, 2))
     for b in range(b0, b1):
         x, P, u, met, h = st.x[b], st.P[b], st.u[b], st.met[b], st.h[b]
@@ -227,8 +240,8 @@ def step_range(wr, dp, tt, rp, ot, st, A, reset, b0, b1):  # pragma: no cover - 
             continue
         else:
             _advance(dp.uni, x, u, dp.dt, dp.l, dp.arena, x1, P1, P)
-        world_eval(wr.C, wr.bz, wr.sidx, wr.kc, wr.ns, wr.midx, wr.inv, wr.sc, wr.conn, P, Pz,
-                   g, h, met)
+        world_eval(wr.C, wr.bz, wr.sidx, wr.kc, wr.ns, wr.ri, wr.pf, wr.midx, wr.inv, wr.sc,
+                   wr.conn, P, Pz, g, h, met)
         i0 = st.index[b]  # -- Task.update, LassoReward (task_kernels: the single env's)
         (i, st.armed[b], st.best[b], st.since[b], phi, lp, cl, cc, switched, cycle,
          prefix) = task_kernels.task_step(tt.sel_idx, tt.sel_sign, tt.lp_w, tt.sel_n, tt.succ,
@@ -257,6 +270,7 @@ def step_range(wr, dp, tt, rp, ot, st, A, reset, b0, b1):  # pragma: no cover - 
 @kernel(parallel=True)
 def step_range_flat(  # pragma: no cover - compiled
         wr_C, wr_bz, wr_sidx, wr_kc, wr_ns, wr_midx, wr_inv, wr_sc, wr_conn, wr_n_props, wr_k,
+        wr_ri, wr_pf,
         dp_uni, dp_inv_a, dp_prm, dp_hinv, dp_l, dp_dt, dp_scale, dp_arena, tt_sel_idx,
         tt_sel_sign, tt_lp_w, tt_sel_n, tt_succ, tt_stall_steps, tt_diag, tt_tol, tt_n_props,
         rp_bonus, rp_shaping, rp_discount, rp_cost_weight, rp_time_penalty, rp_D,
@@ -271,7 +285,7 @@ def step_range_flat(  # pragma: no cover - compiled
     ``n`` contiguous pieces of ``[b0, b1)`` on numba's threads.
     """
     w = WorldRows(wr_C, wr_bz, wr_sidx, wr_kc, wr_ns, wr_midx, wr_inv, wr_sc, wr_conn,
-                  wr_n_props, wr_k)
+                  wr_n_props, wr_k, wr_ri, wr_pf)
     d = DynParams(dp_uni, dp_inv_a, dp_prm, dp_hinv, dp_l, dp_dt, dp_scale, dp_arena)
     t = TaskTables(tt_sel_idx, tt_sel_sign, tt_lp_w, tt_sel_n, tt_succ, tt_stall_steps,
                    tt_diag, tt_tol, tt_n_props)

@@ -49,18 +49,15 @@ def compile_tables(env: LassoEnv, max_steps: int) -> tuple | None:
         return None
     w = task._world_h
     n = sim.n
-    if not (w.pure and w.kq == w.k and w.k > 0):
-        return None
-    dense = w._dense_form(2 * n + 2)
-    if dense is None:
+    if not (w.compiled and w.k > 0):  # (every row in the row table: quadratic or point)
         return None
     midx, inv, sc, _, _ = w._metric_plan(task._n_props)
     conn, rest = w.metric_terms(task._n_props)  # the single env's connectivity table
     if rest:
         return None
-    C, bz, sidx, kc, _, ns = dense
-    wr = WorldRows(C, bz, sidx, kc, int(ns), midx, inv, sc,
-                   conn, int(task._n_props), int(w.k))
+    C, bz, sidx, kc, ns, ri, pf = w.table(2 * n + 2)
+    wr = WorldRows(C, bz, sidx, kc, int(ns), midx, inv, sc, conn, int(task._n_props),
+                   int(w.k), np.asarray(ri, np.int64), np.ascontiguousarray(pf, float))
     uni = dyn.has_heading  # the unicycle's exact step (else p' = p + u dt)
     dp = DynParams(uni, float(dyn._inv_a), np.asarray(dyn._head_prm, dtype=float),
                    np.asarray(dyn._head_inv, dtype=float),

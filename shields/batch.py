@@ -71,6 +71,11 @@ class VectorShieldWrapper(gym.vector.VectorWrapper):
     the envs, with its ``_key`` mask; an env that autoresets this step has none, as in
     ``SyncVectorEnv``), plus ``path`` (``"skip"``, ``"closed_form"``, ``"solver"``,
     ``"single"``: how the QP was solved). Same options as ``ShieldWrapper``.
+
+    ``mode``: ``"batched"`` (every env's QP in the compiled call); ``"per_env"`` (a batched
+    env whose shield rows are not all on the compiled tables, a shape with a kernel of
+    its own say: the env steps batched, each env's action goes through the single
+    shield, path ``"single"``); ``"loop"`` (a vector env over single envs).
     """
 
     def __init__(self, env: gym.vector.VectorEnv, include_reach: bool = False,
@@ -86,11 +91,13 @@ class VectorShieldWrapper(gym.vector.VectorWrapper):
         base = env.unwrapped
         self._base = base
         self._tables = None
-        if hasattr(base, "shield_batch_state") and getattr(base, "mode", "") == "batched":
+        batched = hasattr(base, "shield_batch_state") and getattr(base, "mode", "") == "batched"
+        if batched:
             x, P, _, _ = base.shield_batch_state()
             self._objectives = base.shield_objectives()
             self._qp = base.shield_qp
-            self._tables = compile_shield(self._qp, x[0], self._objectives, base.action_scale)
+            self._scale = float(base.action_scale)
+            self._tables = compile_shield(self._qp, x[0], self._objectives, self._scale)
             self._single_fn = base.single_velocity
             # the keys of info["shield"] are the single shield's (ShieldResult.info)
             xb = x[0].copy()
@@ -104,6 +111,8 @@ class VectorShieldWrapper(gym.vector.VectorWrapper):
             self._chunks = default_chunks(B, rows=int(self._tables.rows.max()))
             self._watch = Watch()
             self.mode = "batched"
+        elif batched:  # rows off the compiled shield (a shape's own kernel): env by env
+            self.mode = "per_env"
         else:
             envs = getattr(base, "envs", None)
             if not envs:
@@ -117,6 +126,8 @@ class VectorShieldWrapper(gym.vector.VectorWrapper):
         A = np.asarray(actions, dtype=float).reshape(self.num_envs, -1)
         if self.mode == "loop":
             return self._step_loop(A)
+        if self.mode == "per_env":
+            return self._step_per_env(A)
         base = self._base
         x, P, stage, skip = base.shield_batch_state()
         A = np.ascontiguousarray(A)
@@ -132,7 +143,7 @@ class VectorShieldWrapper(gym.vector.VectorWrapper):
             xb.flags.writeable = False
             Pb = P[b].copy()
             Pb.flags.writeable = False
-            extra[int(b)] = self._single(b, xb, Pb, A[b], int(stage[b]))
+            sb.action[b], extra[int(b)] = self._single(xb, Pb, A[b], int(stage[b]))
         obs, rew, term, trunc, info = self.env.step(sb.action.copy())
         info["shield"] = self._info(skip, extra)
         info["_shield"] = ~skip
@@ -141,8 +152,10 @@ class VectorShieldWrapper(gym.vector.VectorWrapper):
                 "correction_norm"])
         return obs, rew, term, trunc, info
 
-    def _single(self, b: int, x, P, a, stage: int) -> dict:
-        """``ShieldWrapper``'s step of env ``b`` (``_Core.filter``) by the single shield."""
+    def _single(self, x, P, a, stage: int) -> tuple[np.ndarray, dict]:
+        """``ShieldWrapper``'s step of one env (``_Core.filter``) by the single shield: the
+        shielded action and ``info["shield"]``.
+        """
         qp, terms = self._qp, self._objectives[stage]
         u_nom = self._single_fn(x, a)
         res = qp.project(x, u_nom, terms, None, points=P)
@@ -154,8 +167,7 @@ class VectorShieldWrapper(gym.vector.VectorWrapper):
         info["pre_filter_cost"] = bool(pre)
         info["path"] = "single"
         u = res.u.reshape(-1)
-        self._sb.action[b] = np.clip(u / self._tables.scale, -1.0, 1.0).astype(np.float32)
-        return info
+        return np.clip(u / self._scale, -1.0, 1.0).astype(np.float32), info
 
     def _info(self, skip: np.ndarray, extra: dict) -> dict:
         """``info["shield"]``: one array per key (object arrays share their constant
@@ -191,6 +203,38 @@ class VectorShieldWrapper(gym.vector.VectorWrapper):
             res["_" + k] = have
         return res
 
+    def _step_per_env(self, A):
+        """The batched env stepped once, each env's action through the single shield
+        (the env's shield rows are not all on the compiled tables: :func:`compile_shield`).
+        """
+        base = self._base
+        x, P, stage, skip = base.shield_batch_state()
+        safe = np.zeros(A.shape, np.float32)
+        sinfos = {}
+        for b in np.flatnonzero(~skip):
+            xb, Pb = x[b].copy(), P[b].copy()
+            xb.flags.writeable = Pb.flags.writeable = False
+            safe[b], sinfos[int(b)] = self._single(xb, Pb, A[b], int(stage[b]))
+        return self._finish(safe, sinfos)
+
+    def _finish(self, safe, sinfos: dict):
+        """Step the env with the shielded actions; ``info["shield"]`` from the single
+        shield's info of each env (``sinfos``) in the vector form.
+        """
+        obs, rew, term, trunc, info = self.env.step(safe)
+        vec: dict = {}
+        for b, s in sinfos.items():
+            # (slacks as a read-only mapping per env, an object array as in the batched
+            # mode, not split by Gymnasium's _add_info into one array per slack name)
+            s["slacks"] = MappingProxyType(dict(s["slacks"]))
+            vec = self._base._add_info(vec, {"shield": InfoDict(s)}, b)
+            if self.correction_penalty:
+                rew[b] -= self.correction_penalty * s["correction_norm"]
+        if not sinfos:  # (every env autoresets: the keys are there, as in the batched mode)
+            vec = {"shield": {}, "_shield": np.zeros(self.num_envs, bool)}
+        info.update(vec)
+        return obs, rew, term, trunc, info
+
     def _step_loop(self, A):
         env = self.env
         auto = env.unwrapped.autoreset_envs.copy()
@@ -201,11 +245,4 @@ class VectorShieldWrapper(gym.vector.VectorWrapper):
                 continue
             safe[b], sinfos[b] = core.filter(A[b])
             sinfos[b]["path"] = "single"  # (every env here takes the single shield)
-        obs, rew, term, trunc, info = env.step(safe)
-        vec: dict = {}
-        for b, s in sinfos.items():
-            vec = self.env.unwrapped._add_info(vec, {"shield": InfoDict(s)}, b)
-            if self.correction_penalty:
-                rew[b] -= self.correction_penalty * s["correction_norm"]
-        info.update(vec)
-        return obs, rew, term, trunc, info
+        return self._finish(safe, sinfos)

@@ -8,7 +8,9 @@ inlined steps:
    (:func:`shields.jit.clip_saturate`);
 2. :func:`_fill` -- the rows of the current objective's compiled
    :class:`shields.problem.Problem` at the env's state, by the single shield's kernels
-   (:func:`shields.jit.shield_fill`, :func:`shields.jit.body_fill`), written straight
+   (:func:`shields.jit.shield_fill_table`: the quadratic rows' compact form and the point
+   rows of shapes with a kernel of their own; :func:`shields.jit.body_fill`), written
+   straight
    into the problem's compressed rows (the fixed sparsity pattern: the kernels' flat
    placements are mapped to positions in ``cv``, so no dense matrix is written);
 3. :func:`_solve` -- the first tries of :meth:`Problem.solve`
@@ -45,6 +47,7 @@ from shields.batch_tables import (
     new_batch,
 )
 from shields.jit import kernel
+from shields.rowkernels import call_point
 from shields.threads import pieces
 
 __all__ = ["ShieldTables", "ShieldBatch", "compile_shield", "new_batch", "shield_range",
@@ -148,12 +151,55 @@ def _crossed(C, bz, sidx, kc, ns, P, un2, dt, h0, arena, Pz, hq, g, s0, hx, k0,
     return jit.crossed(C, bz, sidx, kc[:0], ns, P, un2, dt, h0[:0], arena, Pz, hq, g)
 
 
+@kernel
+def _crossed_points(C, bz, sidx, kc, ns, ri, pf, P, un2, dt, h0, arena, Pz, hq, g, s0, hx,
+                    k0, cq):  # pragma: no cover - compiled
+    """:func:`_crossed` of an objective with point rows (``ri``, ``pf``: the row table's,
+    :mod:`shields.rowkernels`), as :func:`shields.jit.table_crossed` answers: its
+    quadratic rows (``h0``, ``s0``, ``hx`` are in the table's row order, quadratic row
+    ``r`` at ``ri[r]``) gathered into the compact form's order for :func:`_crossed`, then
+    each point row by its own kernel at ``P + u dt``. It is out of line: the objectives
+    with quadratic rows alone call :func:`_crossed` directly, as fast as before.
+    """
+    kq = kc.shape[0]
+    h0q, s0q, hxq = np.empty(kq), np.empty(kq), np.empty(kq)
+    for r in range(kq):
+        q = ri[r]
+        h0q[r], s0q[r], hxq[r] = h0[q], s0[k0 + q], hx[k0 + q]
+    if _crossed(C, bz, sidx, kc, ns, P, un2, dt, h0q, arena, Pz, hq, g, s0q, hxq, 0, cq):
+        return True
+    for j in range(pf.shape[0]):
+        t = kq + 3 * j
+        a = ri[t + 1]
+        if h0[ri[t + 2]] >= 0.0:
+            px, py = P[a, 0] + un2[a, 0] * dt, P[a, 1] + un2[a, 1] * dt
+            if pf[j, 0] * call_point(ri[t], pf[j, 1:], px, py, False)[0] < 0.0:
+                return True
+    return False
+
+
 @kernel(inline="always")
 def _correction(u, un):  # pragma: no cover - compiled
     c = 0.0
     for j in range(u.shape[0]):
         c += (u[j] - un[j]) * (u[j] - un[j])
     return math.sqrt(c)
+
+
+@kernel(inline="always")
+def _scratch(tb, m):  # pragma: no cover - compiled
+    """The scratch of :func:`shield_range` for ``m`` velocity entries (one set per range):
+    points, bounds, candidate, the ZCBF values ``h0`` (every row of the row table), the
+    quadratic rows' values and entries, :func:`_qp`'s arrays and the body rows' matrix.
+    """
+    L = max(tb.kc.shape[1], 1)
+    Rx = tb.hx0.shape[1]
+    qs = (np.empty(m + 1, np.intp), np.empty(m + 1), np.empty((m + 1, m)),
+          np.empty((m + 1, m + 1)), np.empty(m), np.empty(m + 1), np.empty(m), np.empty(m + 1),
+          np.empty(Rx), np.empty(Rx), np.empty(Rx, np.intp))
+    return (np.empty(m + 2), np.empty(m), np.empty(m), np.empty(m),
+            np.empty(max(tb.margin.shape[1], 1)), np.empty(L), np.empty(max(tb.bz.shape[1], 1)),
+            qs, np.zeros((max(tb.K.max(), 1), m)))
 
 
 @kernel
@@ -163,15 +209,8 @@ def shield_range(tb, sb, X, Pts, stage, A, skip, b0, b1):  # pragma: no cover - 
     """
     m = A.shape[1]
     n = m // 2
-    Pz, lo, hi, cand = np.empty(m + 2), np.empty(m), np.empty(m), np.empty(m)
-    L = max(tb.kc.shape[1], 1)
-    h0, hq, g = np.empty(L), np.empty(L), np.empty(max(tb.bz.shape[1], 1))
-    Rx = tb.hx0.shape[1]
-    qs = (np.empty(m + 1, np.intp), np.empty(m + 1), np.empty((m + 1, m)),
-          np.empty((m + 1, m + 1)), np.empty(m), np.empty(m + 1), np.empty(m), np.empty(m + 1),
-          np.empty(Rx), np.empty(Rx), np.empty(Rx, np.intp))
+    Pz, lo, hi, cand, h0, hq, g, qs, Gb = _scratch(tb, m)
     s0 = qs[8]
-    Gb = np.zeros((max(tb.K.max(), 1), m))
     inv = 1.0 / tb.scale
     for b in range(b0, b1):
         sb.path[b], sb.iters[b] = 0, 0
@@ -192,9 +231,11 @@ def shield_range(tb, sb, X, Pts, stage, A, skip, b0, b1):  # pragma: no cover - 
             sb.last[b], sb.nact[b] = i, 0
         C, bz, sidx, kc = (tb.C[i, : tb.nC[i], : ns + 1], tb.bz[i, : nq * ns],
                            tb.sidx[i, : nq * ns], tb.kc[i, :nq])
-        jit.shield_fill(P, x, tb.uni, tb.com[i], tb.prm, tb.box_hi, tb.box_lo, tb.walls,
-                        tb.alpha, C, bz, sidx, kc, ns, tb.cidx[i, : tb.nidx[i]],
-                        tb.margin[i, :nq], cv, hx, K, tb.k0[i], Pz, h0[:nq], lo, hi)
+        ks, npf, ri = tb.ks[i], tb.npf[i], tb.ri[i, : tb.nri[i]]
+        jit.shield_fill_table(P, x, tb.uni, tb.com[i], tb.prm, tb.box_hi, tb.box_lo, tb.walls,
+                              tb.alpha, C, bz, sidx, kc, ns, tb.cidx[i, : tb.nidx[i]],
+                              tb.margin[i, :ks], cv, hx, K, tb.k0[i], Pz, ri, tb.pf[i, :npf],
+                              h0[:ks], lo, hi, False)
         if tb.bI.shape[0]:
             _body_rows(x, P, tb.bI, tb.bJ, tb.b_beta, tb.b_ratio, tb.b_dist, tb.b_margin,
                        tb.alpha, Gb, hx, K, tb.bmap[i], cv)
@@ -211,9 +252,11 @@ def shield_range(tb, sb, X, Pts, stage, A, skip, b0, b1):  # pragma: no cover - 
             u[:] = cand
         sb.path[b], sb.res[b] = path, res
         sb.corr[b] = _correction(u, un) if path != 0 else 0.0
-        sb.pre[b] = path != 0 and _crossed(C, bz, sidx, kc, ns, P, un2, tb.dt, h0[:nq],
-                                           tb.arena, Pz, hq[:nq], g[: nq * ns], s0, hx,
-                                           tb.k0[i], tb.cq[i])
+        sb.pre[b] = path != 0 and (
+            _crossed(C, bz, sidx, kc, ns, P, un2, tb.dt, h0[:nq], tb.arena, Pz, hq[:nq],
+                     g[: nq * ns], s0, hx, tb.k0[i], tb.cq[i]) if npf == 0 else
+            _crossed_points(C, bz, sidx, kc, ns, ri, tb.pf[i, :npf], P, un2, tb.dt, h0[:ks],
+                            tb.arena, Pz, hq[:nq], g[: nq * ns], s0, hx, tb.k0[i], tb.cq[i]))
         for j in range(m):
             sb.action[b, j] = min(max(u[j] * inv, -1.0), 1.0)
 
@@ -224,7 +267,8 @@ def shield_range_flat(  # pragma: no cover - compiled
         tb_ns, tb_sidx, tb_cidx, tb_nidx, tb_margin, tb_uni, tb_com, tb_prm, tb_box_hi,
         tb_box_lo, tb_walls, tb_alpha, tb_bI, tb_bJ, tb_b_beta, tb_b_ratio, tb_b_dist,
         tb_b_margin, tb_bmap, tb_inv_a, tb_hinv, tb_scale, tb_dt, tb_arena, tb_accept,
-        tb_itol, tb_max_iter, tb_warm, tb_rp, tb_ci, tb_cq, sb_cv, sb_hx, sb_u, sb_u_nom, sb_path,
+        tb_itol, tb_max_iter, tb_warm, tb_rp, tb_ci, tb_cq, tb_ks, tb_ri, tb_nri, tb_pf,
+        tb_npf, sb_cv, sb_hx, sb_u, sb_u_nom, sb_path,
         sb_corr, sb_pre, sb_res, sb_action, sb_last, sb_act, sb_nact, sb_iters, sb_warm_try, X,
         Pts, stage, A, skip, b0, b1, n=1,
 ):
@@ -237,7 +281,7 @@ def shield_range_flat(  # pragma: no cover - compiled
                       tb_prm, tb_box_hi, tb_box_lo, tb_walls, tb_alpha, tb_bI, tb_bJ,
                       tb_b_beta, tb_b_ratio, tb_b_dist, tb_b_margin, tb_bmap, tb_inv_a,
                       tb_hinv, tb_scale, tb_dt, tb_arena, tb_accept, tb_itol, tb_max_iter,
-                      tb_warm, tb_rp, tb_ci, tb_cq)
+                      tb_warm, tb_rp, tb_ci, tb_cq, tb_ks, tb_ri, tb_nri, tb_pf, tb_npf)
     sb = ShieldBatch(sb_cv, sb_hx, sb_u, sb_u_nom, sb_path, sb_corr, sb_pre, sb_res, sb_action,
                      sb_last, sb_act, sb_nact, sb_iters, sb_warm_try)
     if n <= 1:

@@ -97,11 +97,11 @@ class Problem(ProblemSetup):
     def _jfill(self) -> jit.FillTables | None:
         """:attr:`tables` where they are the whole of :meth:`fill` (the batched shield,
         :mod:`shields.batch`, reads it): no goal rows, a linear ``alpha``, every ZCBF row
-        on the compact form (no point rows: the batched tables carry the compact form
-        alone), limits constant or the unicycle's; else None.
+        in the row table (quadratic or point rows, :attr:`point_rows`), limits constant
+        or the unicycle's; else None.
         """
         if (self.grows is not None or not self.linear or self.jrows is None
-                or self.srows.kp or not (self.uni or self.const_limits)):
+                or not (self.uni or self.const_limits)):
             return None
         return self.tables
 

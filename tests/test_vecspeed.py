@@ -297,13 +297,15 @@ def test_train_defaults_to_the_batched_env_where_it_can(tmp_path):
     assert "residual" in said[0] and "mode='shared'" in said[1] and "include_reach" in said[1]
 
 
-@pytest.mark.parametrize("scenario", ["surveillance", "swarm20", "corridor"])
+@pytest.mark.parametrize("scenario", ["surveillance", "swarm20", "corridor",
+                                      "surveillance_rect"])
 def test_pre_filter_cost_skips_only_rows_that_cannot_cross(scenario):
     """The batched shield's crossing check (rows provably positive at P + u dt are not
-    evaluated) answers as shields.jit.crossed on every row, over states and velocities
-    from small to far past the limits."""
-    from shields import jit
-    from shields.batch_kernel import _crossed
+    evaluated) answers as shields.jit.table_crossed on every row (the point rows of
+    surveillance_rect's rectangles included), over states and velocities from small to
+    far past the limits."""
+    from shields import jit, rowkernels
+    from shields.batch_kernel import _crossed, _crossed_points
     from shields.batch_qp import csr_prefilter
 
     vec = VectorShieldWrapper(LassoVectorEnv(8, scenario))
@@ -322,20 +324,24 @@ def test_pre_filter_cost_skips_only_rows_that_cannot_cross(scenario):
             ns, nq, R = int(tb.ns[i]), int(tb.nq[i]), int(tb.rows[i])
             C, bz = tb.C[i, : tb.nC[i], : ns + 1].copy(), tb.bz[i, : nq * ns].copy()
             sidx, kc = tb.sidx[i, : nq * ns].copy(), tb.kc[i, :nq].copy()
+            ri, pf, ks = tb.ri[i, : tb.nri[i]].copy(), tb.pf[i, : tb.npf[i]].copy(), tb.ks[i]
             m = bt.u.shape[1]
-            Pz, hq, g = np.empty(m + 2), np.empty(max(nq, 1)), np.empty(max(nq * ns, 1))
-            h0 = np.empty(max(nq, 1))
-            jit.rows_eval(C, bz, sidx, kc, ns, np.r_[P[b].ravel(), 0.0, 1.0], h0, g)
+            Pz, hq, g = np.empty(m + 2), np.empty(max(ks, 1)), np.empty(nq * ns + 2 * len(pf))
+            h0 = np.empty(ks)
+            rowkernels.table_fill(C, bz, sidx, kc, ns, ri, pf, np.r_[P[b].ravel(), 0.0, 1.0],
+                                  np.zeros(0, np.intp), g, 1.0, False, kc, h0)
             for scale in (0.01, 0.3, 1.0, 5.0, 50.0):
                 u = rng.normal(size=(m // 2, 2)) * scale
                 s0 = np.empty(R)
                 csr_prefilter(tb.rp[i], tb.ci[i], bt.cv[b], bt.hx[b, :R], int(tb.K[i]),
                               u.ravel(), 1e-12, np.empty(m), s0)
-                want = jit.crossed(C, bz, sidx, kc, ns, P[b], u, tb.dt, h0[:nq], tb.arena,
-                                   Pz, hq[:nq], g[: nq * ns])
-                got = _crossed(C, bz, sidx, kc, ns, P[b], u, tb.dt, h0[:nq], tb.arena, Pz,
-                               hq[:nq], g[: nq * ns], s0, bt.hx[b, :R], int(tb.k0[i]),
-                               tb.cq[i, :nq])
+                want = jit.table_crossed(C, bz, sidx, kc, ns, ri, pf, P[b], u, tb.dt, h0,
+                                         tb.arena, Pz, hq, g)
+                cross = _crossed_points if len(pf) else _crossed  # (as shield_range)
+                args = (ri, pf) if len(pf) else ()
+                got = cross(C, bz, sidx, kc, ns, *args, P[b], u, tb.dt, h0, tb.arena, Pz,
+                            hq[:nq], g[: nq * ns], s0, bt.hx[b, :R], int(tb.k0[i]),
+                            tb.cq[i, :nq])
                 assert got == want
                 n += 1
                 n_true += want

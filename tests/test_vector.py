@@ -29,7 +29,8 @@ def _same_info(single: dict, vec: dict, k: int, where):
             assert a == b, (where, key, a, b)
 
 
-@pytest.mark.parametrize("scenario", ["surveillance", "corridor", "priority", "swarm10"])
+@pytest.mark.parametrize("scenario", ["surveillance", "corridor", "priority", "swarm10",
+                                      "surveillance_rect"])
 def test_batch_follows_single_envs(scenario):
     """Positions, observations, rewards, terminations, truncations and infos of a batch
     equal B single envs made by gym.make and seeded alike, across truncation at

@@ -3,11 +3,15 @@ results per env, the single shield's ladder for an env whose compiled solve fail
 
 from __future__ import annotations
 
+import dataclasses
+
 import gymnasium as gym
 import numpy as np
 import pytest
 
 import cbf_envs
+from cbf_envs.env import LassoEnv
+from cbf_envs.scenario import load_scenario
 from cbf_envs.vector import LassoVectorEnv
 from shields import ShieldWrapper, VectorShieldWrapper
 from shields import batch as sb
@@ -77,12 +81,38 @@ def test_dual_qp_matches_daqp_on_bench_instances(scenario):
     assert checked > 20
 
 
-def _compare(scenario, B=6, T=70, steps=30, scale=1.5):
-    vec = VectorShieldWrapper(gym.make_vec(cbf_envs.env_id(scenario), num_envs=B,
-                                           vectorization_mode="vector_entry_point",
-                                           max_episode_steps=steps))
-    envs = [ShieldWrapper(gym.make(cbf_envs.env_id(scenario), max_episode_steps=steps))
-            for _ in range(B)]
+def _binding(vec) -> int:
+    """Point rows (a shape's own kernel) active at the shielded velocity, over the envs
+    the compiled solver served this step."""
+    x, P, stage, _ = vec.unwrapped.shield_batch_state()
+    tb, bt, n = vec._tables, vec._sb, 0
+    for b in np.flatnonzero(bt.path == 2):
+        i = stage[b]
+        ri = tb.ri[i, : tb.nri[i]]
+        for j in range(tb.npf[i]):
+            row = tb.k0[i] + ri[tb.nq[i] + 3 * j + 2]
+            lo, hi = tb.rp[i][row], tb.rp[i][row + 1]
+            r = bt.cv[b, lo:hi] @ bt.u[b, tb.ci[i][lo:hi]] - bt.hx[b, row]
+            n += bool(r > -1e-9)
+    return n
+
+
+def _compare(scenario, B=6, T=70, steps=30, scale=1.5, mode="batched", toward=None):
+    """The batched env under VectorShieldWrapper (in ``mode``) against B ShieldWrapper
+    envs seeded alike (``scenario``: a registered name, or a Scenario object); actions
+    uniform in ``[-scale, scale]``, or (``toward``: a point) each robot heading there at
+    ``scale`` with noise, so that the point's region binds."""
+    if isinstance(scenario, str):
+        vec = VectorShieldWrapper(gym.make_vec(cbf_envs.env_id(scenario), num_envs=B,
+                                               vectorization_mode="vector_entry_point",
+                                               max_episode_steps=steps))
+        envs = [ShieldWrapper(gym.make(cbf_envs.env_id(scenario), max_episode_steps=steps))
+                for _ in range(B)]
+    else:
+        vec = VectorShieldWrapper(LassoVectorEnv(B, scenario, max_episode_steps=steps))
+        envs = [ShieldWrapper(gym.wrappers.TimeLimit(LassoEnv(scenario=scenario), steps))
+                for _ in range(B)]
+    assert vec.unwrapped.mode == "batched" and vec.mode == mode
     vec.reset(seed=2)
     for k, e in enumerate(envs):
         e.reset(seed=2 + k)
@@ -91,7 +121,13 @@ def _compare(scenario, B=6, T=70, steps=30, scale=1.5):
     paths: dict = {}
     for t in range(T):
         A = rng.uniform(-scale, scale, vec.action_space.shape).astype(np.float32)
+        if toward is not None:
+            d = np.asarray(toward) - vec.unwrapped.points
+            d = scale * d / np.linalg.norm(d, axis=-1, keepdims=True)
+            A = (d + rng.normal(0.0, 0.5, d.shape)).reshape(B, -1).astype(np.float32)
         obs, rew, term, trunc, info = vec.step(A)
+        if toward is not None and mode == "batched":
+            paths["point_rows_binding"] = paths.get("point_rows_binding", 0) + _binding(vec)
         for k, e in enumerate(envs):
             if done[k]:
                 e.reset()
@@ -104,6 +140,7 @@ def _compare(scenario, B=6, T=70, steps=30, scale=1.5):
             assert info["_shield"][k]
             p = info["shield"]["path"][k]
             paths[p] = paths.get(p, 0) + 1
+            paths["pre"] = paths.get("pre", 0) + int(ik["shield"]["pre_filter_cost"])
             for key, a in ik["shield"].items():
                 if key in ("solve_seconds", "build_seconds"):
                     continue
@@ -120,6 +157,25 @@ def _compare(scenario, B=6, T=70, steps=30, scale=1.5):
 def test_batched_shield_matches_shield_wrapper(scenario):
     paths = _compare(scenario)
     assert paths.get("solver", 0) > 0  # the compiled solver ran, not only the first tries
+
+
+def test_shapes_with_their_own_kernel_are_batched_in_env_and_shield():
+    """surveillance_rect: the rectangles' point rows (a kernel of their own) step in the
+    batched env and in the compiled shield (fill, QP, crossed check), with
+    ShieldWrapper's results and info."""
+    paths = _compare("surveillance_rect", B=4, T=340, steps=400, toward=(0.1, 0.0))
+    assert paths.get("solver", 0) > 50 and paths["pre"] > 5
+    assert paths["point_rows_binding"] > 50  # (O's rows: (0.1, 0) is its centre)
+
+
+def test_batched_env_with_rows_off_the_compiled_shield_is_shielded_env_by_env():
+    """A cubic class-K function is off the compiled shield's tables: the env steps
+    batched and each env's action goes through the single shield (path "single"), with
+    ShieldWrapper's results and info."""
+    sc = load_scenario("surveillance")
+    sc = dataclasses.replace(sc, cbf=dataclasses.replace(sc.cbf, alpha_kind="cubic"))
+    paths = _compare(sc, B=3, T=40, mode="per_env")
+    assert set(paths) == {"single", "pre"} and paths["single"] > 60
 
 
 def test_failing_env_goes_through_the_single_ladder(monkeypatch):
