@@ -11,7 +11,7 @@ import pytest
 
 import cbf_envs
 from cbf_envs.env import LassoEnv
-from cbf_envs.scenario import load_scenario
+from cbf_envs.scenario import load_scenario, scenario_from_dict
 from cbf_envs.vector import LassoVectorEnv
 from shields import ShieldWrapper, VectorShieldWrapper
 from shields import batch as sb
@@ -159,11 +159,24 @@ def test_batched_shield_matches_shield_wrapper(scenario):
     assert paths.get("solver", 0) > 0  # the compiled solver ran, not only the first tries
 
 
-def test_shapes_with_their_own_kernel_are_batched_in_env_and_shield():
+def _rect_single_integrator():
+    """surveillance_rect (rectangles as goals and as the obstacle) on the single
+    integrator with ideal limits."""
+    d = load_scenario("surveillance_rect").to_dict()
+    d["dynamics"], d["limits"] = "single_integrator", "ideal"
+    d.pop("projection_distance", None)
+    for r in d["robots"]:
+        r["start"] = r["start"][:2]
+    return scenario_from_dict(d)
+
+
+@pytest.mark.parametrize("which", ["unicycle", "single_integrator"])
+def test_shapes_with_their_own_kernel_are_batched_in_env_and_shield(which):
     """surveillance_rect: the rectangles' point rows (a kernel of their own) step in the
     batched env and in the compiled shield (fill, QP, crossed check), with
-    ShieldWrapper's results and info."""
-    paths = _compare("surveillance_rect", B=4, T=340, steps=400, toward=(0.1, 0.0))
+    ShieldWrapper's results and info, on both dynamics."""
+    sc = "surveillance_rect" if which == "unicycle" else _rect_single_integrator()
+    paths = _compare(sc, B=4, T=340, steps=400, toward=(0.1, 0.0))
     assert paths.get("solver", 0) > 50 and paths["pre"] > 5
     assert paths["point_rows_binding"] > 50  # (O's rows: (0.1, 0) is its centre)
 
