@@ -85,6 +85,19 @@ class LassoVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
 
+    # -- pickling: the compiled tables hold the point rows' kernel codes, addresses of this
+    # process's compiled kernels; they are rebuilt from the (rebuilt) template where it loads
+    def __getstate__(self):
+        d = self.__dict__.copy()
+        if d.get("mode") == "batched":
+            d["_tables"] = None
+        return d
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        if self.mode == "batched":
+            self._tables = compile_tables(self._template, self.max_episode_steps)
+
     # -- construction ------------------------------------------------------------------
     def _setup(self) -> None:
         t = self._template

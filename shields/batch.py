@@ -122,6 +122,20 @@ class VectorShieldWrapper(gym.vector.VectorWrapper):
             self._cores = [_Core(e.unwrapped, False, self.correction_penalty) for e in envs]
             self.mode = "loop"
 
+    # (pickling: the tables hold the point rows' kernel codes, this process's addresses;
+    # rebuilt where it loads, from the env's rebuilt shield problem)
+    def __getstate__(self):
+        d = self.__dict__.copy()
+        if d.get("mode") == "batched":
+            d["_tables"] = None
+        return d
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        if self.mode == "batched":
+            x = self._base.shield_batch_state()[0]
+            self._tables = compile_shield(self._qp, x[0], self._objectives, self._scale)
+
     def step(self, actions):
         A = np.asarray(actions, dtype=float).reshape(self.num_envs, -1)
         if self.mode == "loop":

@@ -227,3 +227,30 @@ def test_loop_mode_vector_env_is_shielded_env_by_env():
     _, _, _, _, binfo = bat.step(np.ones(bat.action_space.shape, np.float32))
     assert set(info["shield"]) == set(binfo["shield"])
     assert list(info["shield"]["path"]) == ["single", "single"]
+
+
+def test_a_pickled_batched_rect_env_steps_in_a_fresh_process(tmp_path):
+    """The point rows' codes in the compiled tables are addresses of this process's
+    kernels: a pickled batched env and shield rebuild their tables where they load (a
+    fresh interpreter here), and step as the original does."""
+    import pickle
+    import subprocess
+    import sys
+
+    vec = VectorShieldWrapper(LassoVectorEnv(2, "surveillance_rect"))
+    vec.reset(seed=0)
+    A = np.tile(np.array([1.0, 0.2, 1.0, -0.2, 0.8, -0.9], np.float32), (2, 1))
+    (tmp_path / "env.pkl").write_bytes(pickle.dumps(vec))
+    code = (
+        "import pickle, sys, numpy as np; import cbf_envs, shields\n"
+        f"vec = pickle.loads(open({str(tmp_path / 'env.pkl')!r}, 'rb').read())\n"
+        f"A = np.array({A.tolist()!r}, np.float32)\n"
+        "for _ in range(40):\n"
+        "    obs, *_ = vec.step(A)\n"
+        f"np.save({str(tmp_path / 'obs.npy')!r}, obs)\n"
+    )
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    for _ in range(40):
+        obs, *_ = vec.step(A)
+    np.testing.assert_array_equal(np.load(tmp_path / "obs.npy"), obs)
