@@ -17,6 +17,7 @@ from cbf_envs.env import LassoEnv
 from cbf_envs.task_kernels import GAM
 from cbf_envs.vector_kernels import BatchState, default_chunks, info_arrays, step_batch
 from cbf_envs.vector_tables import compile_tables
+from shields.batch_tables import TablesPickle
 from shields.threads import Watch
 
 __all__ = ["LassoVectorEnv"]
@@ -38,7 +39,7 @@ def _violation_table(sigma_names: list, width: int) -> tuple:
     return table, L
 
 
-class LassoVectorEnv(VectorEnv):
+class LassoVectorEnv(TablesPickle, VectorEnv):
     """``B`` :class:`LassoEnv` stepped together (see :mod:`cbf_envs.vector`).
 
     Parameters
@@ -85,18 +86,8 @@ class LassoVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
 
-    # -- pickling: the compiled tables hold the point rows' kernel codes, addresses of this
-    # process's compiled kernels; they are rebuilt from the (rebuilt) template where it loads
-    def __getstate__(self):
-        d = self.__dict__.copy()
-        if d.get("mode") == "batched":
-            d["_tables"] = None
-        return d
-
-    def __setstate__(self, state: dict) -> None:
-        self.__dict__.update(state)
-        if self.mode == "batched":
-            self._tables = compile_tables(self._template, self.max_episode_steps)
+    def _rebuild_tables(self):  # (TablesPickle: where a pickle loads)
+        return compile_tables(self._template, self.max_episode_steps)
 
     # -- construction ------------------------------------------------------------------
     def _setup(self) -> None:

@@ -46,6 +46,7 @@ from shields.batch_kernel import (
     shield_range,
 )
 from shields.batch_qp import csr_prefilter, csr_residual, dual_qp, solve_dense, to_csr
+from shields.batch_tables import TablesPickle
 from shields.shield import InfoDict
 from shields.threads import Watch, default_chunks
 from shields.wrappers import _Core
@@ -62,7 +63,7 @@ _EMPTY = np.array([""], dtype=object)
 _SLACKS = np.array([None, MappingProxyType({})], dtype=object)
 
 
-class VectorShieldWrapper(gym.vector.VectorWrapper):
+class VectorShieldWrapper(TablesPickle, gym.vector.VectorWrapper):
     """Batched ``ShieldWrapper``: ``step(actions)`` applies to every env the CBF-QP
     projection of its action, all envs in one compiled call (:func:`shield_batch`), the
     envs whose compiled solve fails through the single shield's ladder.
@@ -122,19 +123,9 @@ class VectorShieldWrapper(gym.vector.VectorWrapper):
             self._cores = [_Core(e.unwrapped, False, self.correction_penalty) for e in envs]
             self.mode = "loop"
 
-    # (pickling: the tables hold the point rows' kernel codes, this process's addresses;
-    # rebuilt where it loads, from the env's rebuilt shield problem)
-    def __getstate__(self):
-        d = self.__dict__.copy()
-        if d.get("mode") == "batched":
-            d["_tables"] = None
-        return d
-
-    def __setstate__(self, state: dict) -> None:
-        self.__dict__.update(state)
-        if self.mode == "batched":
-            x = self._base.shield_batch_state()[0]
-            self._tables = compile_shield(self._qp, x[0], self._objectives, self._scale)
+    def _rebuild_tables(self):  # (TablesPickle: where a pickle loads)
+        x = self._base.shield_batch_state()[0]
+        return compile_shield(self._qp, x[0], self._objectives, self._scale)
 
     def step(self, actions):
         A = np.asarray(actions, dtype=float).reshape(self.num_envs, -1)

@@ -18,7 +18,27 @@ import numpy as np
 
 from shields import jit
 
-__all__ = ["ShieldTables", "ShieldBatch", "compile_shield", "new_batch", "dense_rows"]
+__all__ = ["ShieldTables", "ShieldBatch", "compile_shield", "new_batch", "dense_rows",
+           "TablesPickle"]
+
+
+class TablesPickle:
+    """Pickling of an object whose compiled tables (``_tables``, in ``mode ==
+    "batched"``) hold point rows' kernel codes, which are addresses in the process that
+    built them: the tables are dropped when pickled and rebuilt where it loads by the
+    class's ``_rebuild_tables()`` (from its rebuilt template or shield problem).
+    """
+
+    def __getstate__(self):
+        d = self.__dict__.copy()
+        if d.get("mode") == "batched":
+            d["_tables"] = None
+        return d
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        if self.mode == "batched":
+            self._tables = self._rebuild_tables()
 
 
 class ShieldTables(NamedTuple):
