@@ -231,7 +231,8 @@ def shield_range(tb, sb, X, Pts, stage, A, skip, b0, b1):  # pragma: no cover - 
             sb.last[b], sb.nact[b] = i, 0
         C, bz, sidx, kc = (tb.C[i, : tb.nC[i], : ns + 1], tb.bz[i, : nq * ns],
                            tb.sidx[i, : nq * ns], tb.kc[i, :nq])
-        ks, npf, ri = tb.ks[i], tb.npf[i], tb.ri[i, : tb.nri[i]]
+        npf = tb.npf[i]
+        ks, ri = nq + npf, tb.ri[i, : nq + 3 * npf if npf else 0]  # (ZCBF rows, row table)
         jit.shield_fill_table(P, x, tb.uni, tb.com[i], tb.prm, tb.box_hi, tb.box_lo, tb.walls,
                               tb.alpha, C, bz, sidx, kc, ns, tb.cidx[i, : tb.nidx[i]],
                               tb.margin[i, :ks], cv, hx, K, tb.k0[i], Pz, ri, tb.pf[i, :npf],
@@ -267,8 +268,8 @@ def shield_range_flat(  # pragma: no cover - compiled
         tb_ns, tb_sidx, tb_cidx, tb_nidx, tb_margin, tb_uni, tb_com, tb_prm, tb_box_hi,
         tb_box_lo, tb_walls, tb_alpha, tb_bI, tb_bJ, tb_b_beta, tb_b_ratio, tb_b_dist,
         tb_b_margin, tb_bmap, tb_inv_a, tb_hinv, tb_scale, tb_dt, tb_arena, tb_accept,
-        tb_itol, tb_max_iter, tb_warm, tb_rp, tb_ci, tb_cq, tb_ks, tb_ri, tb_nri, tb_pf,
-        tb_npf, sb_cv, sb_hx, sb_u, sb_u_nom, sb_path,
+        tb_itol, tb_max_iter, tb_warm, tb_rp, tb_ci, tb_cq, tb_ri, tb_pf, tb_npf, sb_cv, sb_hx,
+        sb_u, sb_u_nom, sb_path,
         sb_corr, sb_pre, sb_res, sb_action, sb_last, sb_act, sb_nact, sb_iters, sb_warm_try, X,
         Pts, stage, A, skip, b0, b1, n=1,
 ):
@@ -281,7 +282,7 @@ def shield_range_flat(  # pragma: no cover - compiled
                       tb_prm, tb_box_hi, tb_box_lo, tb_walls, tb_alpha, tb_bI, tb_bJ,
                       tb_b_beta, tb_b_ratio, tb_b_dist, tb_b_margin, tb_bmap, tb_inv_a,
                       tb_hinv, tb_scale, tb_dt, tb_arena, tb_accept, tb_itol, tb_max_iter,
-                      tb_warm, tb_rp, tb_ci, tb_cq, tb_ks, tb_ri, tb_nri, tb_pf, tb_npf)
+                      tb_warm, tb_rp, tb_ci, tb_cq, tb_ri, tb_pf, tb_npf)
     sb = ShieldBatch(sb_cv, sb_hx, sb_u, sb_u_nom, sb_path, sb_corr, sb_pre, sb_res, sb_action,
                      sb_last, sb_act, sb_nact, sb_iters, sb_warm_try)
     if n <= 1:

@@ -48,7 +48,7 @@ class ShieldTables(NamedTuple):
     ``ci``; the constant ones as built, ``+-I`` and limit rows) and right-hand sides;
     ``K``, ``k0``: its general rows and the first ZCBF row; the ZCBF rows' row table:
     the quadratic rows' compact form ``C, bz, sidx, kc`` (``ns`` columns, ``nq`` rows) and
-    the point rows of shapes with a kernel of their own (``ri, pf``: ``ks`` rows in all),
+    the point rows of shapes with a kernel of their own (``ri, pf``: ``nq + npf`` rows),
     where their gradient entries go in ``cv`` (``cidx``, a dump slot for the unused ones)
     and ``margin``; the heading rows' positions ``com``; the body-collision rows and their
     positions ``bmap``.
@@ -97,11 +97,10 @@ class ShieldTables(NamedTuple):
     ci: np.ndarray     # (Kobj, max nnz) column of each structural nonzero
     cq: np.ndarray     # (Kobj, nq) ZCBF row r: its curvature bound ||C_r||_F times its robot
     #                    slots (-1: not a quadratic with gradient g, always evaluated)
-    ks: np.ndarray     # (Kobj,) ZCBF rows: the nq quadratic ones and the point rows
-    ri: np.ndarray     # (Kobj, max nri) the row table's positions and point rows (ri[i, :nri[i]];
-    nri: np.ndarray    #   none: every row quadratic, in order; shields.rowkernels)
+    ri: np.ndarray     # (Kobj, max nq + 3 kp) the row table's positions and point rows
+    #                    (shields.rowkernels: ri[i, :nq + 3 npf]; none where npf[i] = 0)
     pf: np.ndarray     # (Kobj, max kp, width) the point rows' sign and parameters
-    npf: np.ndarray    # (Kobj,) point rows
+    npf: np.ndarray    # (Kobj,) point rows (the ZCBF rows: nq + npf)
 
 
 class ShieldBatch(NamedTuple):
@@ -213,14 +212,13 @@ def _zcbf_tables(probs: list, maps: list) -> dict:
                     Cs, [j[8] for j in jf], [j[9] for j in jf],
                     [len(j[10]) for j in jf], [j[11] for j in jf],
                     strict=True)])[0]
-    ri, nri = _pad2([p.point_rows[0] for p in probs], np.int64)
+    ri, _ = _pad2([p.point_rows[0] for p in probs], np.int64)
     pfs = [np.asarray(p.point_rows[1], dtype=float) for p in probs]
     pf = _pad3(pfs, max(a.shape[1] for a in pfs))
     return dict(C=_pad3(Cs, 5), nC=np.array([c.shape[0] for c in Cs], np.int64), bz=bz, kc=kc,
                 nq=nq, ns=np.array([j[11] for j in jf], np.int64), sidx=sidx, cidx=cidx,
                 nidx=nidx, margin=margin, com=com, cq=cq,
-                ks=np.array([p.ks for p in probs], np.int64), ri=ri, nri=nri, pf=pf,
-                npf=np.array([a.shape[0] for a in pfs], np.int64))
+                ri=ri, pf=pf, npf=np.array([a.shape[0] for a in pfs], np.int64))
 
 
 def _body_tables(probs: list, maps: list) -> dict:

@@ -64,7 +64,7 @@ def zcbf_rows(
 
     This is the statement of the shield's ZCBF rows: :meth:`shields.problem.Problem.fill`
     writes ``-Lg`` in place (``Lg = dh/dP`` for point velocities, ``Lf = 0``) and the
-    right-hand side with :func:`zcbf_rhs` (its kernel, :func:`shields.jit.shield_fill`,
+    right-hand side with :func:`zcbf_rhs` (its kernel, :func:`shields.jit.shield_fill_table`,
     computes the same; ``tests/test_cbf.py`` checks the filled rows against this).
     """
     rhs = zcbf_rhs(h, alpha, kind, margin)

@@ -1,7 +1,7 @@
 """Compiled kernels of the shield's QP fill (re-exported by :mod:`shields.jit`).
 
-:func:`shield_fill_table` / :func:`shield_fill` (bundle kernel :func:`fill_shield`,
-inputs :class:`FillTables`) write the rows and bounds of
+:func:`shield_fill_table` (bundle kernel :func:`_fill_shield`, inputs :class:`FillTables`
+and the row table's point rows) writes the rows and bounds of
 :meth:`shields.problem.Problem.fill`; :func:`body_fill` (:func:`fill_body`,
 :class:`BodyRows`) the body-collision rows; :func:`zcbf_rhs` the right-hand sides of the
 ZCBF rows; :func:`head_fill` the heading-dependent limit rows of every robot. See
@@ -19,16 +19,12 @@ from shields.dynkernels import head_write
 from shields.jit import kernel
 from shields.rowkernels import _fill
 
-__all__ = ["FillTables", "fill_shield", "shield_fill", "shield_fill_table", "zcbf_rhs",
-           "BodyRows", "fill_body", "body_fill", "head_fill"]
-
-
-_NO_RI = np.zeros(0, dtype=np.int64)
-_NO_PF = np.zeros((0, 1))
+__all__ = ["FillTables", "shield_fill_table", "zcbf_rhs", "BodyRows", "fill_body",
+           "body_fill", "head_fill"]
 
 
 class FillTables(NamedTuple):
-    """The constant inputs of :func:`fill_shield` (one :class:`shields.problem.Problem`;
+    """The constant inputs of :func:`_fill_shield` (one :class:`shields.problem.Problem`;
     built by ``Problem._fill_tables``): the heading-dependent limit rows (``uni``: one
     per robot at the flat indices ``om_idx`` of ``buf``, parameters ``prm``, see
     :func:`head_write`); the speed box ``box_hi``/``box_lo`` (2N,); the walls
@@ -39,7 +35,7 @@ class FillTables(NamedTuple):
     general rows ``K`` and the first ZCBF row ``k0``; scratch ``Pz`` (2N + 2); the
     class-K kind (``cubic``: ``alpha h^3``, else ``alpha h``).
 
-    The field order is the flat argument list of :func:`shield_fill` (the call boundary:
+    The field order is the flat argument list of :func:`shield_fill_table` (the call boundary:
     numba types a tuple argument at each call, about twice the cost of its fields).
     """
 
@@ -71,13 +67,7 @@ def _class_k(h, alpha, cubic):  # pragma: no cover - compiled
     return alpha * h**3 if cubic else alpha * h
 
 
-@kernel
-def fill_shield(P, x, t, h0, lo, hi):  # pragma: no cover - compiled
-    """:func:`_fill_shield` of the compact form alone (``t``: a :class:`FillTables`)."""
-    _fill_shield(P, x, t, _NO_RI, _NO_PF, h0, lo, hi)
-
-
-@kernel(inline="always")  # (each caller gets its copy, fill_shield one without point rows)
+@kernel(inline="always")
 def _fill_shield(P, x, t, ri, pf, h0, lo, hi):  # pragma: no cover - compiled
     """The rows and bounds of :meth:`shields.problem.Problem.fill` (``t``: its
     :class:`FillTables`): ``t.Pz = (P, 0, 1)``; for a unicycle (``t.uni``) the
@@ -128,16 +118,6 @@ def _fill_shield(P, x, t, ri, pf, h0, lo, hi):  # pragma: no cover - compiled
         _fill(t.C, t.bz, t.sidx, t.kc, t.ns, ri, pf, Pz, t.idx, t.buf, -1.0, False, t.kc, h0)
         for r in range(nr):
             t.hx[t.k0 + r] = _class_k(h0[r], alpha, cubic) - t.margin[r]
-
-
-@kernel
-def shield_fill(P, x, uni, om_idx, prm, box_hi, box_lo, walls, alpha, C, bz, sidx, kc, ns,
-                idx, margin, buf, hx, K, k0, Pz, h0, lo, hi, cubic=False):  # pragma: no cover
-    """:func:`fill_shield` with its :class:`FillTables` passed as fields (in the tuple's
-    order; the batched shield calls it inside its compiled loop).
-    """
-    fill_shield(P, x, FillTables(uni, om_idx, prm, box_hi, box_lo, walls, alpha, C, bz, sidx,
-                                 kc, ns, idx, margin, buf, hx, K, k0, Pz, cubic), h0, lo, hi)
 
 
 @kernel

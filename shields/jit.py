@@ -9,7 +9,7 @@ costs forty calls. The kernels here do one such stage in one call of compiled co
   in the same call; :mod:`shields.rowkernels`), writing the gradients into the QP's
   matrix in place (:func:`rows_eval` / :func:`rows_fill` / :func:`rows_fill_metric`:
   the compact form alone);
-* :func:`shield_fill_table` (:func:`shield_fill`: the compact form alone) -- the rows
+* :func:`shield_fill_table` -- the rows
   and bounds of :meth:`shields.problem.Problem.fill` (its inputs: a :class:`FillTables`
   bundle and the row table's point rows), :func:`body_fill` (a :class:`BodyRows`
   bundle), :func:`zcbf_rhs`, :func:`goal_reach`;
@@ -36,8 +36,8 @@ observation, say).
 
 **Named bundles.** A kernel with many constant inputs reads them from a ``NamedTuple``
 of arrays (:class:`FillTables`, :class:`BodyRows`; ``cbf_envs.kernels.ObsPlan``): the
-bundle kernel (:func:`fill_shield`, :func:`fill_body`) is the implementation, and a thin
-compiled wrapper (:func:`shield_fill`, :func:`body_fill`) takes the bundle's fields
+bundle kernel (:func:`_fill_shield`, :func:`fill_body`) is the implementation, and a thin
+compiled wrapper (:func:`shield_fill_table`, :func:`body_fill`) takes the bundle's fields
 flat, in its field order, so that Python calls it as ``f(..., *bundle, ...)``: numba
 types a tuple argument at every call (1.7 us for a bundle of 13 fields against 1.0 us
 for the same fields flat, measured), and the batched kernels call the wrappers with
@@ -68,11 +68,11 @@ import os
 import warnings
 
 __all__ = ["ENABLED", "kernel", "rows_eval", "rows_fill", "rows_fill_metric",
-           "rows_values_metric", "shield_fill", "residual", "prefilter", "dense_pattern",
+           "rows_values_metric", "residual", "prefilter", "dense_pattern",
            "crossed",
            "all_finite", "clip_saturate", "gauges", "unicycle_advance", "nid_points",
            "head_write", "head_gauge", "body_fill", "head_fill", "goal_reach", "zcbf_rhs",
-           "FillTables", "fill_shield", "BodyRows", "fill_body", "table_fill",
+           "FillTables", "BodyRows", "fill_body", "table_fill",
            "table_values_metric", "table_crossed", "shield_fill_table"]
 
 
@@ -138,17 +138,13 @@ from shields.dynkernels import (  # noqa: E402  (input limits, saturation, the u
     unicycle_advance,
 )
 from shields.fillkernels import (  # noqa: E402  (the shield's QP fill)
-    _NO_PF,  # noqa: F401
-    _NO_RI,  # noqa: F401
     BodyRows,
     FillTables,
     _class_k,  # noqa: F401
     _fill_shield,  # noqa: F401
     body_fill,
     fill_body,
-    fill_shield,
     head_fill,
-    shield_fill,
     shield_fill_table,
     zcbf_rhs,
 )

@@ -299,7 +299,7 @@ def test_cbfqp_without_discrete_margin_dips_below_zero_on_concave_set(kind):
 @pytest.mark.parametrize("kind", ["linear", "cubic"])
 def test_zcbf_rows_state_the_rows_the_shield_fills(kind, kernels):
     """shields.cbf.zcbf_rows is the statement of production's ZCBF rows: the compiled
-    problem's filled rows (shields.jit.shield_fill; the RowSet's compact rows or its
+    problem's filled rows (shields.jit.shield_fill_table; the RowSet's compact rows or its
     own, ``kernels``) equal it at random states, for both class-K functions."""
     from cbf_envs.scenario import load_scenario
     from cbf_envs.sim import Simulation

@@ -565,7 +565,7 @@ def test_kernel_inputs_are_named_bundles():
     prob.h[kl:k] += 1.0
     prob.hx[prob.K:] += 1.0
     h0, lo, hi = np.empty(prob.ks), np.empty(6), np.empty(6)
-    J.fill_shield(P, x, t, h0, lo, hi)
+    J._fill_shield(P, x, t, *prob.point_rows, h0, lo, hi)  # (the bundle kernel itself)
     J.fill_body(x, P, prob.body, t.alpha, prob.G, prob.h, prob.kl + prob.ks, t.cubic)
     assert isinstance(prob.body, J.BodyRows) and len(prob.body.I) == prob.kb == 6
     np.testing.assert_array_equal(prob.G, G)

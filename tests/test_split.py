@@ -20,9 +20,8 @@ MOVED = {
         "head_write", "head_gauge", "_gauge", "gauges", "clip_saturate", "nid_points",
         "unicycle_advance", "goal_reach"]),
     "shields.fillkernels": ("shields.jit", [
-        "FillTables", "fill_shield", "_fill_shield", "shield_fill", "shield_fill_table",
-        "zcbf_rhs", "BodyRows", "fill_body", "body_fill", "head_fill", "_class_k",
-        "_NO_RI", "_NO_PF"]),
+        "FillTables", "_fill_shield", "shield_fill_table", "zcbf_rhs", "BodyRows",
+        "fill_body", "body_fill", "head_fill", "_class_k"]),
     "shields.qpkernels": ("shields.jit", ["residual", "prefilter", "all_finite"]),
     "shields.regionbarriers": ("shields.barriers", ["Disc", "Ellipse", "Halfplane", "Arena"]),
     "shields.pairbarriers": ("shields.barriers", ["Connectivity", "PairDistance"]),

@@ -324,7 +324,9 @@ def test_pre_filter_cost_skips_only_rows_that_cannot_cross(scenario):
             ns, nq, R = int(tb.ns[i]), int(tb.nq[i]), int(tb.rows[i])
             C, bz = tb.C[i, : tb.nC[i], : ns + 1].copy(), tb.bz[i, : nq * ns].copy()
             sidx, kc = tb.sidx[i, : nq * ns].copy(), tb.kc[i, :nq].copy()
-            ri, pf, ks = tb.ri[i, : tb.nri[i]].copy(), tb.pf[i, : tb.npf[i]].copy(), tb.ks[i]
+            npf = int(tb.npf[i])
+            ri, pf = tb.ri[i, : nq + 3 * npf if npf else 0].copy(), tb.pf[i, :npf].copy()
+            ks = nq + npf
             m = bt.u.shape[1]
             Pz, hq, g = np.empty(m + 2), np.empty(max(ks, 1)), np.empty(nq * ns + 2 * len(pf))
             h0 = np.empty(ks)

@@ -88,7 +88,7 @@ def _binding(vec) -> int:
     tb, bt, n = vec._tables, vec._sb, 0
     for b in np.flatnonzero(bt.path == 2):
         i = stage[b]
-        ri = tb.ri[i, : tb.nri[i]]
+        ri = tb.ri[i, : tb.nq[i] + 3 * tb.npf[i]]
         for j in range(tb.npf[i]):
             row = tb.k0[i] + ri[tb.nq[i] + 3 * j + 2]
             lo, hi = tb.rp[i][row], tb.rp[i][row + 1]
