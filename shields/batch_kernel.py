@@ -38,7 +38,7 @@ import math
 import numpy as np
 
 from shields import jit
-from shields.batch_qp import cand_residual, csr_prefilter, dual_qp, row_l1
+from shields.batch_qp import QPScratch, cand_residual, csr_prefilter, dual_qp, row_l1
 from shields.batch_tables import (
     ShieldBatch,
     ShieldTables,
@@ -73,7 +73,8 @@ def _body_rows(x, P, bI, bJ, beta, ratio, dist, margin, alpha, Gb, hx, K, bm,
 
 
 @kernel(inline="always")
-def _qp(rp, ci, cv, hx, K, un, u, warm, act_b, nact, qs, max_iter, accept):  # pragma: no cover
+def _qp(rp, ci, cv, cols, hx, K, un, u, warm, act_b, nact, qs, max_iter,
+        accept):  # pragma: no cover - compiled
     """:func:`shields.batch_qp.dual_qp` (warm-started from ``act_b[:nact]`` when ``warm``)
     and the single shield's acceptance check: ``(ok, residual, iterations, active rows
     kept, the last active set held)``. The last: every row of ``act_b[:nact]`` is in the
@@ -82,13 +83,13 @@ def _qp(rp, ci, cv, hx, K, un, u, warm, act_b, nact, qs, max_iter, accept):  # p
     93 % of swarm20's solves and kept in none; with a policy's correlated actions the
     active set holds and the warm start pays, ``docs/notes/vecqp.md``).
     """
-    act, lam, Qt, Rm, z, w, gp, rw, s0, l1, rows = qs
-    row_l1(rp, cv, l1[: hx.shape[0]])
+    act, rows = qs.act, qs.cand
+    row_l1(rp, cv, qs.l1[: hx.shape[0]])
     q0 = nact if warm else 0
     for k in range(q0):
         act[k] = act_b[k]
-    st, it, q, nc = dual_qp(rp, ci, cv, hx, un, u, act, lam, Qt, Rm, z, w, gp, rw, s0, l1,
-                            rows, q0, max_iter)
+    st, it, q, nc = dual_qp(rp, ci, cv, cols[0], cols[1], cols[2], hx, un, u, qs, q0,
+                            max_iter)
     hmax = 1.0
     for k in range(K):
         if abs(hx[k]) > hmax:
@@ -194,9 +195,11 @@ def _scratch(tb, m):  # pragma: no cover - compiled
     """
     L = max(tb.kc.shape[1], 1)
     Rx = tb.hx0.shape[1]
-    qs = (np.empty(m + 1, np.intp), np.empty(m + 1), np.empty((m + 1, m)),
-          np.empty((m + 1, m + 1)), np.empty(m), np.empty(m + 1), np.empty(m), np.empty(m + 1),
-          np.empty(Rx), np.empty(Rx), np.empty(Rx, np.intp))
+    qs = QPScratch(np.zeros(m + 1, np.intp), np.empty(m + 1), np.empty((m + 1, m)),
+                   np.empty((m + 1, m + 1)), np.empty(m), np.empty(m + 1), np.empty(m),
+                   np.empty(m + 1), np.empty(Rx), np.empty(Rx), np.empty(Rx, np.intp),
+                   np.empty(Rx), np.empty(Rx), np.zeros(Rx, np.bool_), np.empty(m),
+                   np.empty(m, np.intp), np.zeros(m, np.bool_))
     return (np.empty(m + 2), np.empty(m), np.empty(m), np.empty(m),
             np.empty(max(tb.margin.shape[1], 1)), np.empty(L), np.empty(max(tb.bz.shape[1], 1)),
             qs, np.zeros((max(tb.K.max(), 1), m)))
@@ -210,7 +213,7 @@ def shield_range(tb, sb, X, Pts, stage, A, skip, b0, b1):  # pragma: no cover - 
     m = A.shape[1]
     n = m // 2
     Pz, lo, hi, cand, h0, hq, g, qs, Gb = _scratch(tb, m)
-    s0 = qs[8]
+    s0 = qs.s0
     inv = 1.0 / tb.scale
     for b in range(b0, b1):
         sb.path[b], sb.iters[b] = 0, 0
@@ -244,7 +247,7 @@ def shield_range(tb, sb, X, Pts, stage, A, skip, b0, b1):  # pragma: no cover - 
         path, res = csr_prefilter(rp, ci, cv, hx, K, un, _CLOSED_FORM_TOL, cand, s0)
         if path == 2:
             ok, res, sb.iters[b], sb.nact[b], sb.warm_try[b] = _qp(
-                rp, ci, cv, hx, K, un, u, tb.warm and sb.warm_try[b], sb.act[b], sb.nact[b],
+                rp, ci, cv, (tb.cp[i], tb.cr[i], tb.ck[i]), hx, K, un, u, tb.warm and sb.warm_try[b], sb.act[b], sb.nact[b],
                 qs, tb.max_iter, tb.accept)
             if not ok:
                 sb.path[b] = -1
@@ -268,7 +271,8 @@ def shield_range_flat(  # pragma: no cover - compiled
         tb_ns, tb_sidx, tb_cidx, tb_nidx, tb_margin, tb_uni, tb_com, tb_prm, tb_box_hi,
         tb_box_lo, tb_walls, tb_alpha, tb_bI, tb_bJ, tb_b_beta, tb_b_ratio, tb_b_dist,
         tb_b_margin, tb_bmap, tb_inv_a, tb_hinv, tb_scale, tb_dt, tb_arena, tb_accept,
-        tb_itol, tb_max_iter, tb_warm, tb_rp, tb_ci, tb_cq, tb_ri, tb_pf, tb_npf, sb_cv, sb_hx,
+        tb_itol, tb_max_iter, tb_warm, tb_rp, tb_ci, tb_cq, tb_ri, tb_pf, tb_npf, tb_cp, tb_cr,
+        tb_ck, sb_cv, sb_hx,
         sb_u, sb_u_nom, sb_path,
         sb_corr, sb_pre, sb_res, sb_action, sb_last, sb_act, sb_nact, sb_iters, sb_warm_try, X,
         Pts, stage, A, skip, b0, b1, n=1,
@@ -282,7 +286,8 @@ def shield_range_flat(  # pragma: no cover - compiled
                       tb_prm, tb_box_hi, tb_box_lo, tb_walls, tb_alpha, tb_bI, tb_bJ,
                       tb_b_beta, tb_b_ratio, tb_b_dist, tb_b_margin, tb_bmap, tb_inv_a,
                       tb_hinv, tb_scale, tb_dt, tb_arena, tb_accept, tb_itol, tb_max_iter,
-                      tb_warm, tb_rp, tb_ci, tb_cq, tb_ri, tb_pf, tb_npf)
+                      tb_warm, tb_rp, tb_ci, tb_cq, tb_ri, tb_pf, tb_npf, tb_cp, tb_cr,
+                      tb_ck)
     sb = ShieldBatch(sb_cv, sb_hx, sb_u, sb_u_nom, sb_path, sb_corr, sb_pre, sb_res, sb_action,
                      sb_last, sb_act, sb_nact, sb_iters, sb_warm_try)
     if n <= 1:

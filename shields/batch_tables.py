@@ -17,6 +17,7 @@ from typing import NamedTuple
 import numpy as np
 
 from shields import jit
+from shields.batch_csr import column_index
 
 __all__ = ["ShieldTables", "ShieldBatch", "compile_shield", "new_batch", "dense_rows",
            "TablesPickle"]
@@ -101,6 +102,9 @@ class ShieldTables(NamedTuple):
     #                    (shields.rowkernels: ri[i, :nq + 3 npf]; none where npf[i] = 0)
     pf: np.ndarray     # (Kobj, max kp, width) the point rows' sign and parameters
     npf: np.ndarray    # (Kobj,) point rows (the ZCBF rows: nq + npf)
+    cp: np.ndarray     # (Kobj, m + 1) the pattern by column (shields.batch_csr.column_index):
+    cr: np.ndarray     # (Kobj, max nnz) the rows of column j at cr[i, cp[i, j]:cp[i, j + 1]]
+    ck: np.ndarray     # (Kobj, max nnz) and their places in ci / cv
 
 
 class ShieldBatch(NamedTuple):
@@ -188,8 +192,11 @@ def _layout_tables(probs: list, pats: list) -> dict:
     hx0, rows = _pad2([p.hx for p in probs])
     rp, _ = _pad2([a for a, _, _ in pats], np.intp)
     ci, _ = _pad2([c for _, c, _ in pats], np.intp)
+    cols = [column_index(a, c, p.m) for p, (a, c, _) in zip(probs, pats, strict=True)]
+    cp, cr, ck = (_pad2([c[k] for c in cols], np.intp)[0] for k in range(3))
     return dict(cv0=cv0, nnz=nnz, hx0=hx0, rows=rows, K=np.array([p.K for p in probs], np.int64),
-                k0=np.array([p.kg + p.kl for p in probs], np.int64), rp=rp, ci=ci)
+                k0=np.array([p.kg + p.kl for p in probs], np.int64), rp=rp, ci=ci, cp=cp,
+                cr=cr, ck=ck)
 
 
 def _zcbf_tables(probs: list, maps: list) -> dict:

@@ -28,13 +28,13 @@ def _run(G, h, r, l1, warm):
     R, m = G.shape
     rp, ci, cv = np.empty(R + 1, np.intp), np.empty(R * m, np.intp), np.empty(R * m)
     batch_qp.to_csr(G, rp, ci, cv)
-    s = batch_qp.QPScratch(m, R)
+    s = batch_qp.QPScratch.alloc(m, R)
     s.s0[:] = G @ r - h
     s.l1[:] = l1
     s.act[: len(warm)] = warm
     u = np.empty(m)
-    st_, it, q, nc = batch_qp.dual_qp(rp, ci, cv, h, r, u, s.act, s.lam, s.Qt, s.Rm, s.z,
-                                      s.w, s.gp, s.rw, s.s0, s.l1, s.cand, len(warm), 500)
+    st_, it, q, nc = batch_qp.dual_qp(rp, ci, cv, *batch_qp.column_index(rp, ci, m), h, r, u,
+                                      s, len(warm), 500)
     full = batch_qp.csr_residual(rp, ci, cv, h, u)
     part = batch_qp.cand_residual(rp, ci, cv, h, u, s.cand, nc)
     return u, st_, it, s.act[:q].tolist(), full, part

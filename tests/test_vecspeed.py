@@ -82,12 +82,12 @@ def test_row_skipping_is_a_full_scan(scenario):
         batch_qp.to_csr(G, rp, ci, cv)
         res = []
         for l1 in (np.abs(G).sum(axis=1), np.full(R, np.inf)):
-            s = batch_qp.QPScratch(m, R)
+            s = batch_qp.QPScratch.alloc(m, R)
             s.s0[:] = G @ r - h
             s.l1[:] = l1
             u = np.empty(m)
-            st, it, q, nc = batch_qp.dual_qp(rp, ci, cv, h, r, u, s.act, s.lam, s.Qt, s.Rm,
-                                             s.z, s.w, s.gp, s.rw, s.s0, s.l1, s.cand, 0, 500)
+            st, it, q, nc = batch_qp.dual_qp(rp, ci, cv, *batch_qp.column_index(rp, ci, m), h,
+                                             r, u, s, 0, 500)
             res.append((u, st, it, s.act[:q].tolist()))
             full = batch_qp.csr_residual(rp, ci, cv, h, u)  # the skipped rows are slack
             assert max(batch_qp.cand_residual(rp, ci, cv, h, u, s.cand, nc), 0.0) == \
