@@ -247,8 +247,8 @@ def shield_range(tb, sb, X, Pts, stage, A, skip, b0, b1):  # pragma: no cover - 
         path, res = csr_prefilter(rp, ci, cv, hx, K, un, _CLOSED_FORM_TOL, cand, s0)
         if path == 2:
             ok, res, sb.iters[b], sb.nact[b], sb.warm_try[b] = _qp(
-                rp, ci, cv, (tb.cp[i], tb.cr[i], tb.ck[i]), hx, K, un, u, tb.warm and sb.warm_try[b], sb.act[b], sb.nact[b],
-                qs, tb.max_iter, tb.accept)
+                rp, ci, cv, (tb.cp[i], tb.cr[i], tb.ck[i]), hx, K, un, u,
+                tb.warm and sb.warm_try[b], sb.act[b], sb.nact[b], qs, tb.max_iter, tb.accept)
             if not ok:
                 sb.path[b] = -1
                 continue

@@ -90,7 +90,7 @@ class QPScratch(NamedTuple):
     ins: np.ndarray   # (m,) bool: in sc
 
     @staticmethod
-    def alloc(m: int, R: int) -> "QPScratch":
+    def alloc(m: int, R: int) -> QPScratch:
         """Fresh scratch for ``m`` variables and ``R`` rows."""
         return QPScratch(np.zeros(m + 1, np.intp), np.empty(m + 1), np.empty((m + 1, m)),
                          np.empty((m + 1, m + 1)), np.empty(m), np.empty(m + 1), np.empty(m),
@@ -102,7 +102,8 @@ class QPScratch(NamedTuple):
 @kernel(inline="always")
 def _thresholds(h, l1, unorm, bnd, thr, inc, cand):  # pragma: no cover - compiled
     """Every row's skipping threshold for ``|u| <= unorm``; the candidate list anew
-    (ascending) and its length."""
+    (ascending) and its length.
+    """
     nc = 0
     for i in range(h.shape[0]):
         t = -_MARGIN * (1.0 + abs(h[i]) + l1[i] * unorm)
@@ -118,7 +119,8 @@ def _thresholds(h, l1, unorm, bnd, thr, inc, cand):  # pragma: no cover - compil
 @kernel(inline="always")
 def _radii(u, r, rc, dr, cap):  # pragma: no cover - compiled
     """Grow the radius of every column that ``u`` left (``dr``: by how much, else 0):
-    ``(grown, past cap, NaN)``."""
+    ``(grown, past cap, NaN)``.
+    """
     grown = past = False
     for j in range(u.shape[0]):
         d = abs(u[j] - r[j])
@@ -138,7 +140,8 @@ def _radii(u, r, rc, dr, cap):  # pragma: no cover - compiled
 @kernel(inline="always")
 def _widen(cp, cr, ck, cv, dr, bnd, thr, inc, cand, nc, test):  # pragma: no cover
     """Raise the bounds of the rows of every column whose radius grew by ``dr``; with
-    ``test``, rows that may now be violated join ``cand``. The list's new length."""
+    ``test``, rows that may now be violated join ``cand``. The list's new length.
+    """
     for j in range(dr.shape[0]):
         dj = dr[j]
         if dj > 0.0:
@@ -156,7 +159,8 @@ def _widen(cp, cr, ck, cv, dr, bnd, thr, inc, cand, nc, test):  # pragma: no cov
 @kernel(inline="always")
 def _most_violated(rp, ci, cv, h, u, cand, nc):  # pragma: no cover - compiled
     """``(row, nan)``: the most violated candidate row (-1: none; the lowest index of
-    equals, as a scan in row order)."""
+    equals, as a scan in row order).
+    """
     p = -1
     vmax = 0.0
     for c in range(nc):

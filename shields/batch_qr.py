@@ -19,10 +19,8 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
-from shields.qpkernels import _row_dot
 from shields.jit import kernel
+from shields.qpkernels import _row_dot
 
 __all__ = ["add_cols", "project", "back_solve", "rebuild_qr", "warm_start"]
 
@@ -49,7 +47,8 @@ def add_cols(rp, ci, p, sc, ns, ins, Qt, q):  # pragma: no cover - compiled
 @kernel(inline="always")
 def project(Qt, q, gp, z, w, sc, ns):  # pragma: no cover - compiled
     """``w = Q^T g``, ``z = g - Q w`` on the columns ``sc[:ns]`` (``g`` zero elsewhere;
-    modified Gram-Schmidt, twice); returns ``|z|^2``."""
+    modified Gram-Schmidt, twice); returns ``|z|^2``.
+    """
     for jj in range(ns):
         j = sc[jj]
         z[j] = gp[j]
@@ -85,7 +84,8 @@ def back_solve(Rm, w, q):  # pragma: no cover - compiled
 @kernel(inline="always")
 def rebuild_qr(rp, ci, cv, act, q, Qt, Rm, z, sc, ns):  # pragma: no cover - compiled
     """The QR of the active rows ``act[:q]`` (whose columns are in ``sc[:ns]``); False if
-    they are dependent."""
+    they are dependent.
+    """
     for k in range(q):
         a = act[k]
         for jj in range(ns):
