@@ -369,9 +369,12 @@ class _LocalMap:
                     -LOCAL_CLIP, LOCAL_CLIP) for u in unsafe])  # (N, ny, nx)
 
     def encode(self, P: np.ndarray) -> np.ndarray:
-        """(N, L*L) clearances at the points round each robot."""
-        n = P.shape[0]
-        Q = P[:, None, :] + self.offsets[None]  # (N, L*L, 2)
+        """(..., N, L*L) clearances at the points round each robot of ``P`` (..., N, 2):
+        one team (N, 2), or a batch of teams (B, N, 2) (:class:`cbf_envs.vector.
+        LassoVectorEnv`), entry by entry the same numbers.
+        """
+        n = P.shape[-2]
+        Q = P[..., :, None, :] + self.offsets  # (..., N, L*L, 2)
         fx = (Q[..., 0] - self.x0) / self.res
         fy = (Q[..., 1] - self.y0) / self.res
         c0 = np.clip(np.floor(fx).astype(np.intp), 0, self.nx - 2)

@@ -18,10 +18,13 @@ with reward 0 and no termination); ``reset(seed=int)`` seeds env ``i`` with
 as the single env, ``options={"reset_mask": mask}`` resets only the masked envs;
 ``info`` as Gymnasium's vector envs build it (one array per key, ``info["_key"]`` the
 mask of the envs that have it); ``render()`` (``render_mode="rgb_array"``) draws env 0.
+With ``local_map=L`` the observation's ``local`` block (its tail) is written after the
+compiled step by the single env's sampler over the whole batch.
 
-The compiled step needs the default reward, every proposition on the compact row form
-(discs, ellipses, the collision rows; connectivity's metric is computed in the
-kernel) and the kernels of :mod:`shields.jit` enabled. Anything else -- another reward,
+The compiled step needs the default reward, every proposition on the row table
+(discs, ellipses, the collision rows, shapes with a point kernel such as the rounded
+rectangle; connectivity's metric is computed in the kernel) and the kernels of
+:mod:`shields.jit` enabled. Anything else -- another reward,
 other shapes, ``NUMBA_DISABLE_JIT=1``, ``RandomLasso-v0`` and ``TrapLasso-v0`` whose maps
 differ per env -- runs the same class over a loop of single envs (``mode == "loop"``,
 a :class:`gymnasium.vector.SyncVectorEnv` inside), with the same API.

@@ -105,7 +105,7 @@ class LassoVectorEnv(TablesPickle, VectorEnv):
             np.zeros(B, np.int64), np.zeros(B, np.int64), np.zeros(B, bool), np.ones(B, bool),
             np.full(B, -np.inf), np.zeros(B, np.int64), np.zeros(B), np.zeros(B),
             np.zeros(B, np.int64), np.zeros((B, wr.n_props)), np.zeros((B, wr.k)),
-            np.zeros((B, ot.tmpl.shape[1]), np.float32), np.zeros(B), np.zeros(B, bool),
+            np.zeros((B, t.obs_builder.size), np.float32), np.zeros(B), np.zeros(B, bool),
             np.zeros(B, bool), np.zeros(B), np.zeros(B), np.zeros(B, bool),
             np.zeros((B, tt.sel_idx.shape[2]), bool), np.zeros(B, bool), np.zeros((B, n, 2)),
         )
@@ -251,6 +251,20 @@ class LassoVectorEnv(TablesPickle, VectorEnv):
             st.index[b], st.cycles[b] = snap["index"], snap["cycles"]
             st.prefix[b], st.armed[b] = snap["prefix_done"], snap["armed"]
         step_batch(*self._tables, st, self._zero_actions, mask, self._chunks)
+        self._local_maps(mask)
+
+    def _local_maps(self, mask: np.ndarray | None) -> None:
+        """The observation's ``local`` block (its tail, after the compiled part) of the
+        envs of ``mask`` (None: all), by the single env's sampler over the batch.
+        """
+        ob = self._template.obs_builder
+        if not ob.local_size:
+            return
+        st, base = self._st, ob.base_size
+        if mask is None:
+            st.obs[:, base:] = ob._local.encode(st.P).reshape(self.num_envs, -1)
+        elif mask.any():
+            st.obs[mask, base:] = ob._local.encode(st.P[mask]).reshape(int(mask.sum()), -1)
 
     def step(self, actions):
         if self.mode == "loop":
@@ -277,6 +291,7 @@ class LassoVectorEnv(TablesPickle, VectorEnv):
         t0 = time.perf_counter()
         step_batch(*self._tables, st, A, reset, n)
         self._watch.record(time.perf_counter() - t0, n)
+        self._local_maps(None)
         if self.render_mode is not None:
             if reset[0]:
                 self._history = []

@@ -264,7 +264,7 @@ def step_range(wr, dp, tt, rp, ot, st, A, reset, b0, b1):  # pragma: no cover - 
             st.trunc[b] = rp.max_steps > 0 and st.elapsed[b] >= rp.max_steps
         _observe(ot.tmpl, ot.aff_col, ot.aff_val, ot.aff_c, ot.aff_idx, ot.aff_n, ot.met_idx,
                  ot.cs_idx, ot.lo, ot.hi, i, P, met, x, dp.uni, prog, st.prefix[b], lp, rp.D,
-                 phi, st.obs[b])
+                 phi, st.obs[b, : ot.tmpl.shape[1]])  # (a local map: the tail, after)
 
 
 @kernel(parallel=True)

@@ -41,8 +41,6 @@ def compile_tables(env: LassoEnv, max_steps: int) -> tuple | None:
     """
     if not jit.ENABLED or type(env.reward_fn) is not LassoReward:
         return None
-    if env.obs_builder.local_size:  # (the local map is not in the compiled observation)
-        return None
     sim, task, ob = env.sim, env.sim.task, env.obs_builder
     dyn = sim.dynamics
     if not dyn.batched or not ob.jit:  # (a model the batch kernel covers)

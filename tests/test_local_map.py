@@ -73,21 +73,37 @@ def test_bad_local_map_is_refused_by_name():
             LassoEnv("corridor", local_map=bad)
 
 
-def test_vector_env_loops_with_a_local_map_and_matches_single_envs():
+def test_vector_env_batches_a_local_map_and_matches_single_envs():
+    """A fixed map with a local map is batched (the compiled step, then the local block
+    by the single env's sampler over the batch), a map family loops; both equal single
+    envs, the batched one also under the batched shield (against ShieldWrapper)."""
+    from shields import ShieldWrapper, VectorShieldWrapper
+
+    fam = gym.make_vec("cbf_envs/TrapLasso-v0", num_envs=2,
+                       vectorization_mode="vector_entry_point", local_map=5)
+    assert fam.unwrapped.mode == "loop"
     vec = gym.make_vec("cbf_envs/Corridor-v0", num_envs=2,
                        vectorization_mode="vector_entry_point", local_map=5)
-    assert vec.unwrapped.mode == "loop"
-    singles = [gym.make("cbf_envs/Corridor-v0", local_map=5) for _ in range(2)]
-    obs, _ = vec.reset(seed=3)
+    assert vec.unwrapped.mode == "batched"
+    sh = VectorShieldWrapper(vec.unwrapped)
+    assert sh.mode == "batched"
+    singles = [ShieldWrapper(gym.make("cbf_envs/Corridor-v0", local_map=5)) for _ in range(2)]
+    obs, _ = sh.reset(seed=3)
     for i, e in enumerate(singles):
         o, _ = e.reset(seed=3 + i)
         assert np.array_equal(obs[i], o)
-    a = np.zeros(vec.action_space.shape, dtype=np.float32)
-    a[:, 0] = 0.7
-    obs, *_ = vec.step(a)
-    for i, e in enumerate(singles):
-        o, *_ = e.step(a[i])
-        assert np.array_equal(obs[i], o)
+    lay = singles[0].unwrapped.obs_builder.layout()["local"]
+    moved = False
+    for t in range(40):
+        a = np.zeros(sh.action_space.shape, dtype=np.float32)
+        a[:, 0], a[:, 1] = 0.9, 0.4 * np.sin(t / 5)
+        before = obs[:, lay].copy()
+        obs, *_ = sh.step(a)
+        moved |= not np.array_equal(before, obs[:, lay])
+        for i, e in enumerate(singles):
+            o, *_ = e.step(a[i])
+            np.testing.assert_allclose(obs[i], o, rtol=0, atol=1e-6)
+    assert moved  # (the local block follows the robots)
 
 
 def test_checkers_pass_with_a_local_map():

@@ -29,18 +29,21 @@ def _same_info(single: dict, vec: dict, k: int, where):
             assert a == b, (where, key, a, b)
 
 
-@pytest.mark.parametrize("scenario", ["surveillance", "corridor", "priority", "swarm10",
-                                      "surveillance_rect"])
-def test_batch_follows_single_envs(scenario):
+@pytest.mark.parametrize("scenario, kw", [
+    ("surveillance", {}), ("corridor", {}), ("priority", {}), ("swarm10", {}),
+    ("surveillance_rect", {}), ("corridor", {"local_map": 5}),
+    ("surveillance_rect", {"local_map": 3})])
+def test_batch_follows_single_envs(scenario, kw):
     """Positions, observations, rewards, terminations, truncations and infos of a batch
     equal B single envs made by gym.make and seeded alike, across truncation at
-    max_episode_steps and the next-step autoreset."""
+    max_episode_steps and the next-step autoreset (with a local map too: its block is
+    the single env's sampler over the batch)."""
     B, T, steps = 3, 75, 30
     vec = gym.make_vec(cbf_envs.env_id(scenario), num_envs=B,
-                       vectorization_mode="vector_entry_point", max_episode_steps=steps)
+                       vectorization_mode="vector_entry_point", max_episode_steps=steps, **kw)
     assert vec.unwrapped.mode == "batched"
     obs, info = vec.reset(seed=5)
-    envs, first = _singles(scenario, B, 5, steps)
+    envs, first = _singles(scenario, B, 5, steps, **kw)
     for k in range(B):
         np.testing.assert_array_equal(obs[k], first[k][0])
         _same_info(first[k][1], info, k, "reset")
