@@ -26,6 +26,9 @@ batched figure over its own budget (``shielded_env_steps_per_s``, the throughput
 targets) and its ratio to ``SyncVectorEnv`` (``shielded_speedup_vs_sync_unmatched``) are
 reported as before.
 
+:func:`parallel_figures` adds the batched PettingZoo-style API against a loop of
+``ParallelShieldWrapper`` parallel envs (surveillance, ``B = 64``, shielded).
+
 ``python -m agents.bench_vector --ppo [--n-envs 16] [--steps 20000] [--repeat 3]`` times
 shielded PPO on surveillance with ``--vec dummy`` and ``--vec batched`` (each in a fresh
 process, so both pay their imports alike; alternated ``--repeat`` times, the lowest
@@ -44,7 +47,7 @@ import warnings
 
 import numpy as np
 
-__all__ = ["batched_figures", "ppo_wall_clock", "targets", "TARGETS"]
+__all__ = ["batched_figures", "parallel_figures", "ppo_wall_clock", "targets", "TARGETS"]
 
 SIZES = (1, 64, 1024)
 SCENARIOS = ("surveillance", "swarm20")
@@ -174,8 +177,49 @@ def batched_figures(out: dict, quick: bool = False, progress=None) -> dict:
             out[f"{pre}.shielded_speedup_vs_sync"] = (
                 out[f"{pre}.shielded_same_steps_env_steps_per_s"]
                 / out[f"{pre}.sync_shielded_env_steps_per_s"])
+    parallel_figures(out, budget)
     out["batched.load_average_1min_end"] = os.getloadavg()[0]
     out.update(targets(out))
+    return out
+
+
+def parallel_figures(out: dict, budget: float, scenario: str = "surveillance",
+                     B: int = 64) -> dict:
+    """Add ``parallel.<s>.B<B>.*``: shielded env-steps/s of the batched PettingZoo-style
+    API (:class:`cbf_envs.parallel_vector.LassoParallelVectorEnv` round
+    ``VectorShieldWrapper``) and of a loop over ``B`` ``ParallelShieldWrapper`` parallel
+    envs (what a multi-agent user would write without it), the same random actions.
+    """
+    import cbf_envs
+    from cbf_envs.parallel_vector import LassoParallelVectorEnv
+    from cbf_envs.vector import LassoVectorEnv
+    from shields import ParallelShieldWrapper, VectorShieldWrapper
+
+    pv = LassoParallelVectorEnv(VectorShieldWrapper(LassoVectorEnv(B, scenario)))
+    loop = [ParallelShieldWrapper(cbf_envs.parallel_env(scenario)) for _ in range(B)]
+    pv.reset(seed=0)
+    for b, e in enumerate(loop):
+        e.reset(seed=b)
+    rng = np.random.default_rng(0)
+    agents = pv.possible_agents
+    acts = [{a: rng.uniform(-1, 1, (B, 2)).astype(np.float32) for a in agents}
+            for _ in range(20)]
+
+    def step_loop(a):
+        for b, e in enumerate(loop):
+            if not e.agents:  # (an episode ended: a parallel env needs a reset)
+                e.reset()
+            e.step({k: a[k][b] for k in agents})
+
+    pv.step(acts[0])
+    step_loop(acts[0])
+    pre = f"parallel.{scenario}.B{B}"
+    t, _ = _median_step(pv.step, acts, budget, 5)
+    out[f"{pre}.shielded_env_steps_per_s"] = B / t
+    t, _ = _median_step(step_loop, acts, budget, 5)
+    out[f"{pre}.loop_shielded_env_steps_per_s"] = B / t
+    out[f"{pre}.speedup_vs_loop"] = (out[f"{pre}.shielded_env_steps_per_s"]
+                                     / out[f"{pre}.loop_shielded_env_steps_per_s"])
     return out
 
 

@@ -9,6 +9,7 @@ from cbf_envs import corridor_v0, priority_v0, surveillance_v0
 from cbf_envs.lasso import Lasso, Objective, lasso_sequence
 from cbf_envs.monitor import MonitorReport, monitor, trace
 from cbf_envs.parallel import parallel_env
+from cbf_envs.parallel_vector import parallel_vector_env
 from cbf_envs.rewards import register_reward
 from cbf_envs.scenario import (
     Scenario,
@@ -35,6 +36,7 @@ __all__ = [
     "load_scenario",
     "monitor",
     "parallel_env",
+    "parallel_vector_env",
     "parse_spec",
     "priority_v0",
     "register_envs",

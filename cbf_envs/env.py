@@ -321,13 +321,12 @@ class LassoEnv(gym.Env):
         trained with parameter sharing (``cbf-envs train --mode shared``) acts on the
         joint env through it (:class:`agents.shared.SharedPolicy`).
         """
-        b, x = self.obs_builder, self.sim.x
+        b = self.obs_builder
         P = self.sim.points()
         if full is None:
             full = self._obs(P)
         lo, hi = self._agent_bounds()
-        return np.stack([np.clip(b.encode_agent(i, x, P, full), lo, hi)
-                         for i in range(self.scenario.n)])
+        return np.clip(b.agent_views(full, P), lo, hi)
 
     def _agent_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         if self._agent_lohi is None:

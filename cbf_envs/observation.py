@@ -104,6 +104,7 @@ class ObservationBuilder:
         self.size = self.base_size + self.n * self.local_size
         self._layout = self._make_layout()
         self._mine = [self._agent_props(i) for i in range(self.n)]
+        self._others = None
         lo, hi = self.bounds()
         self._lo, self._hi = lo[: self.base_size], hi[: self.base_size]
         self._compile()
@@ -269,16 +270,36 @@ class ObservationBuilder:
         """
         if full is None:
             full = self.encode(x, P)
-        lay = self._layout
-        own = full[lay["robots"]].reshape(self.n, self.s)[i]
-        reg = full[lay["regions"]].reshape(self.n, -1)[i]
-        others = (np.delete(P, i, axis=0) - P[i]).reshape(-1)
+        return self.agent_views(full, P)[i]
+
+    def agent_views(self, full: np.ndarray, P: np.ndarray) -> np.ndarray:
+        """Every agent's view (:meth:`encode_agent`'s layout), ``(..., N, D_agent)``
+        float32 (not clipped), from joint observations ``full`` (..., D) and the points
+        ``P`` (..., N, 2) of the same states: one team, or a batch of teams
+        (:class:`cbf_envs.parallel_vector.LassoParallelVectorEnv`).
+        """
+        lay, n = self._layout, self.n
+        full = np.asarray(full)
+        P = np.asarray(P, dtype=float)
+        lead = full.shape[:-1]
+
+        def per(block, w):  # (..., N, w): agent i's row of a per-robot block
+            return full[..., lay[block]].reshape(lead + (n, w))
+
+        def shared(block):  # (..., N, w): the same entries for every agent
+            v = full[..., lay[block]]
+            return np.broadcast_to(v[..., None, :], lead + (n, v.shape[-1]))
+
+        if self._others is None:  # (agent i's others: every j != i, in order)
+            self._others = np.array([[j for j in range(n) if j != i] for i in range(n)],
+                                    dtype=np.intp).reshape(n, n - 1)
+        rel = P[..., self._others, :] - P[..., :, None, :]  # (..., N, N-1, 2): p_j - p_i
+        mine = np.broadcast_to(np.asarray(self._mine, dtype=float), lead + (n, len(self.props)))
         return np.concatenate(
-            [own, reg, others, full[lay["named"]], full[lay["goal"]], full[lay["safety"]],
-             self._mine[i], full[lay["stage"]], full[lay["targets"]][6 * i: 6 * i + 6],
-             full[lay["progress"]],
-             full[lay["local"]][self.local_size * i: self.local_size * (i + 1)]]
-        ).astype(np.float32)
+            [per("robots", self.s), per("regions", 3 * len(self.regions)),
+             rel.reshape(lead + (n, 2 * (n - 1))), shared("named"), shared("goal"),
+             shared("safety"), mine, shared("stage"), per("targets", 6), shared("progress"),
+             per("local", self.local_size)], axis=-1).astype(np.float32)
 
     def mirror_agents(self, views: np.ndarray, sx: float, sy: float) -> np.ndarray:
         """Agent views ``(..., D)`` of the state mirrored in the world axes (``x -> sx x``,
