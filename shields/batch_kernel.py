@@ -232,7 +232,7 @@ def shield_range(tb, sb, X, Pts, stage, A, skip, b0, b1):  # pragma: no cover - 
         if sb.last[b] != i:  # the objective's constant entries (its layout) once
             cv[:nz], hx[:] = tb.cv0[i, :nz], tb.hx0[i, :R]
             sb.last[b], sb.nact[b] = i, 0
-        C, bz, sidx, kc = (tb.C[i, : tb.nC[i], : ns + 1], tb.bz[i, : nq * ns],
+        C, bz, sidx, kc = (tb.C[i, : tb.nC[i], : ns + 2], tb.bz[i, : nq * ns],
                            tb.sidx[i, : nq * ns], tb.kc[i, :nq])
         npf = tb.npf[i]
         ks, ri = nq + npf, tb.ri[i, : nq + 3 * npf if npf else 0]  # (ZCBF rows, row table)

@@ -61,7 +61,7 @@ class ShieldTables(NamedTuple):
     rows: np.ndarray
     K: np.ndarray
     k0: np.ndarray
-    C: np.ndarray      # (Kobj, L, 5)
+    C: np.ndarray      # (Kobj, L, 6): the compact form, with each row's kind (shields.quadform)
     nC: np.ndarray
     bz: np.ndarray
     kc: np.ndarray
@@ -222,7 +222,7 @@ def _zcbf_tables(probs: list, maps: list) -> dict:
     ri, _ = _pad2([p.point_rows[0] for p in probs], np.int64)
     pfs = [np.asarray(p.point_rows[1], dtype=float) for p in probs]
     pf = _pad3(pfs, max(a.shape[1] for a in pfs))
-    return dict(C=_pad3(Cs, 5), nC=np.array([c.shape[0] for c in Cs], np.int64), bz=bz, kc=kc,
+    return dict(C=_pad3(Cs, 6), nC=np.array([c.shape[0] for c in Cs], np.int64), bz=bz, kc=kc,
                 nq=nq, ns=np.array([j[11] for j in jf], np.int64), sidx=sidx, cidx=cidx,
                 nidx=nidx, margin=margin, com=com, cq=cq,
                 ri=ri, pf=pf, npf=np.array([a.shape[0] for a in pfs], np.int64))

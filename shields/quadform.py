@@ -26,9 +26,15 @@ Each term states its own parameters ``(a, b, w, cx, cy, m00, m01, m11, c0, e, d1
 ``z = (p_a, p_b)``: ``h = k + b^T z + z^T Q z``, so its gradient ``2 Q z + b`` is
 *linear* in the padded points ``Pz = (P.ravel(), 0, 1)`` and ``h = k + (grad + b)^T z
 / 2``. Each gradient entry is stored as its at most four slot coefficients and a
-constant (``C``, ``(rows x slots, slots + 1)``, slot indices ``sidx``), so a compiled
+constant (``C``, ``(rows x slots, slots + 2)``, slot indices ``sidx``), so a compiled
 loop evaluates every row and writes its gradient into the QP's matrix
-(:func:`shields.rowkernels.table_fill`), with no size cap.
+(:func:`shields.rowkernels.table_fill`), with no size cap. The last column is the row's
+**kind**: ``+-1`` where its coefficients are exactly ``+-`` those of a plain pair distance
+(``C = +-2 [[I, -I], [-I, I]]``, no constant; the collision rows, 190 of swarm20's 210
+ZCBF rows), 0 otherwise. The row kernels evaluate a row of kind ``k != 0`` by its closed
+form ``g = k 2 (p_a - p_b, p_b - p_a)``, which gives the generic loop's numbers (the
+same operations on the nonzero coefficients; the value sums the same products in the same
+order) with a quarter of its work (:func:`shields.rowkernels._row`).
 """
 
 from __future__ import annotations
@@ -42,11 +48,12 @@ def compact_form(q: np.ndarray, metric: bool, size: int) -> tuple:
     """``(C, bz, sidx, kc, half, ns)`` of the rows ``q`` (kq, 12) for padded points of
     length ``size`` (module docstring): gradient entry ``(r, t)`` is
     ``C[r ns + t, :ns] . Pz[sidx[r ns : r ns + ns]] + C[r ns + t, ns]``, the value
-    ``(g + bz) . Pz[sidx] / 2 + kc[r]``; ``half = (0.5,) * ns``.
+    ``(g + bz) . Pz[sidx] / 2 + kc[r]``, ``C[r ns + t, ns + 1]`` the row's kind;
+    ``half = (0.5,) * ns``.
     """
     kq = len(q)
     ns = 4 if np.any(q[:, 2] != 0) else 2
-    C = np.zeros((kq, ns, ns + 1))
+    C = np.zeros((kq, ns, ns + 2))
     bz = np.zeros((kq, ns))
     kc = np.zeros(kq)
     sidx = np.full((kq, ns), size - 2, dtype=np.intp)  # unused slots read the 0
@@ -70,9 +77,25 @@ def compact_form(q: np.ndarray, metric: bool, size: int) -> tuple:
         kc[r] = sg * (cst + e * d1 * d1 - c @ M @ c)
         C[r, :, :ns] = 2.0 * Qr
         C[r, :, ns] = br
+        C[r, :, ns + 1] = _kind(C[r, :, : ns + 1], ns) if w != 0 else 0.0
         bz[r] = br
-    return (C.reshape(kq * ns, ns + 1), bz.reshape(-1), sidx.reshape(-1), kc,
+    return (C.reshape(kq * ns, ns + 2), bz.reshape(-1), sidx.reshape(-1), kc,
             np.full(ns, 0.5), ns)
+
+
+_PAIR = 2.0 * np.block([[np.eye(2), -np.eye(2)], [-np.eye(2), np.eye(2)]])
+
+
+def _kind(blk: np.ndarray, ns: int) -> float:
+    """A row's kind (module docstring): +-1 for +-the pair-distance coefficients and no
+    constant (``blk[:, ns]``, which is also the row's ``bz``).
+    """
+    if ns != 4 or blk[:, ns].any():
+        return 0.0
+    for k in (1.0, -1.0):
+        if np.array_equal(blk[:, :ns], k * _PAIR):
+            return k
+    return 0.0
 
 
 def check_robots(used: np.ndarray, row_of: np.ndarray, names: tuple, n: int) -> None:

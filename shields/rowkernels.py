@@ -5,7 +5,8 @@ A set's rows are given to the kernels as its **row table**
 ``(C, bz, sidx, kc, ns, ri, pf)``:
 
 * the *quadratic rows* (discs, ellipses, connectivity, pair distances, their
-  negations) on the compact form of :mod:`shields.fast`: ``C`` (kq * ns, ns + 1),
+  negations) on the compact form of :mod:`shields.fast`: ``C`` (kq * ns, ns + 2: the
+  last column each row's kind, :mod:`shields.quadform`; without it every row is generic),
   ``bz`` (kq * ns), ``sidx`` (kq * ns), ``kc`` (kq), ``ns`` -- gradient entry
   ``i = r ns + t`` of row ``r`` is ``C[i, :ns] . Pz[sidx[r ns : r ns + ns]] + C[i, ns]``
   (:func:`_row`);
@@ -133,14 +134,55 @@ if _njit is not None:
     _bind_compiled()
 
 
+@kernel(inline="always")
+def _pair(k, Pz, sidx, b):  # pragma: no cover - compiled
+    """A pair-distance row's slot coordinates and gradient ``k 2 (p_a - p_b)``, whose
+    other half is its negation: the numbers of :func:`_row`'s loop on its coefficients
+    ``k 2 [[I, -I], [-I, I]]`` (the loop's other terms add exact zeros).
+    """
+    p0 = Pz[sidx[b]]
+    p1 = Pz[sidx[b + 1]]
+    p2 = Pz[sidx[b + 2]]
+    p3 = Pz[sidx[b + 3]]
+    return p0, p1, p2, p3, k * (2.0 * (p0 - p2)), k * (2.0 * (p1 - p3))
+
+
+@kernel(inline="always")
+def _pair_value(p0, p1, p2, p3, g0, g1, bz, b, c):  # pragma: no cover - compiled
+    """Its value, ``(g + bz) . z / 2 + c``, summed in :func:`_row`'s order."""
+    acc = (g0 + bz[b]) * p0
+    acc += (g1 + bz[b + 1]) * p1
+    acc += (-g0 + bz[b + 2]) * p2
+    acc += (-g1 + bz[b + 3]) * p3
+    return 0.5 * acc + c
+
+
 @kernel(inline="always")  # (a call per row would cost more than the row)
 def _row(C, bz, sidx, kc, ns, Pz, r, out, idx, sign):  # pragma: no cover - compiled
     """Row ``r`` of the compact form: ``sign * g[i]`` into ``out[idx[i]]`` (``out[i]``
     for an empty ``idx``) for its entries ``i = r*ns + t``, where
     ``g[i] = C[i, :ns] . Pz[sidx[r*ns : r*ns+ns]] + C[i, ns]``; returns its polynomial
-    value ``(g + bz)[r*ns : r*ns+ns] . Pz[sidx[...]] / 2 + kc[r]``.
+    value ``(g + bz)[r*ns : r*ns+ns] . Pz[sidx[...]] / 2 + kc[r]``. A row of kind
+    ``k != 0`` (a pair distance, :mod:`shields.quadform`) by its closed form, with the
+    same numbers and a quarter of the work.
     """
     b = r * ns
+    # a pair-distance row (its kind C[b, ns + 1] = k != 0, shields.quadform) by its closed
+    # form; (two branches: with a branch on idx inside one, the whole fill ran 10x slower)
+    if ns == 4 and idx.shape[0] > 0 and C.shape[1] > 5 and C[b, 5] != 0.0:
+        p0, p1, p2, p3, g0, g1 = _pair(C[b, 5], Pz, sidx, b)
+        out[idx[b]] = sign * g0
+        out[idx[b + 1]] = sign * g1
+        out[idx[b + 2]] = sign * -g0
+        out[idx[b + 3]] = sign * -g1
+        return _pair_value(p0, p1, p2, p3, g0, g1, bz, b, kc[r])
+    if ns == 4 and idx.shape[0] == 0 and C.shape[1] > 5 and C[b, 5] != 0.0:
+        p0, p1, p2, p3, g0, g1 = _pair(C[b, 5], Pz, sidx, b)
+        out[b] = sign * g0
+        out[b + 1] = sign * g1
+        out[b + 2] = sign * -g0
+        out[b + 3] = sign * -g1
+        return _pair_value(p0, p1, p2, p3, g0, g1, bz, b, kc[r])
     acc = 0.0
     for t in range(ns):
         i = b + t

@@ -284,3 +284,50 @@ def test_a_point_row_out_of_the_team_is_a_clear_error():
     rows = RowSet([RoundedRectangle(3, (0, 0), (0.4, 0.4))])
     with pytest.raises(ValueError, match=r"refers to robot 3, but the team has 2 robots"):
         rows.values(np.zeros((2, 2)))
+
+
+def test_pair_distance_rows_take_their_closed_form_with_the_loops_numbers():
+    """Rows whose coefficients are +- a plain pair distance's carry the kind +-1 in the
+    compact form's last column (others 0: connectivity, a scaled metric, discs) and are
+    evaluated by the closed form (shields.rowkernels._row): the same values and gradient
+    entries as the generic loop on the same rows (the table without that column), with
+    and without a placement index, robots apart and on top of each other."""
+    from shields.barriers import Connectivity
+
+    n = 5
+    bars = [PairDistance.all_pairs(n, 0.2), PairDistance.all_pairs(3, 0.1).negated(),
+            Connectivity(0, 2, 0.3, 0.05), Connectivity(1, 3, -0.2, 0.1).negated(),
+            Disc(1, [0.3, -0.2], 0.25), Ellipse(4, [0.1, 0.4], [0.3, 0.2], 0.4).negated()]
+    rs = RowSet(bars)
+    C, bz, sidx, kc, ns, ri, pf = rs.table(2 * n + 2)
+    kinds = C[::ns, ns + 1]
+    n_pairs = n * (n - 1) // 2
+    assert C.shape[1] == ns + 2
+    assert (kinds[:n_pairs] == 1.0).all() and (kinds[n_pairs: n_pairs + 3] == -1.0).all()
+    assert (kinds[n_pairs + 3:] == 0.0).all()  # connectivity and the regions: generic
+    rng = np.random.default_rng(4)
+    m = len(kc) * ns
+    for trial in range(30):
+        P = rng.uniform(-1.5, 1.5, (n, 2))
+        if trial % 5 == 0:
+            P[1] = P[0]  # two robots on top of each other
+        Pz = RowSet.padded(P)
+        for idx in (np.zeros(0, np.intp), rng.permutation(m + 7)[:m].astype(np.intp)):
+            out = []
+            for table in (C, np.ascontiguousarray(C[:, : ns + 1])):
+                g, h = np.full(m + 7, 9.0), np.empty(len(kc))
+                jit.table_fill(table, bz, sidx, kc, ns, ri, pf, Pz, idx, g, -1.0, False, kc, h)
+                out.append((g, h))
+            (g1, h1), (g2, h2) = out
+            np.testing.assert_array_equal(g1, g2)
+            np.testing.assert_array_equal(h1, h2)
+    from shields.quadform import _PAIR, _kind  # the rule itself: a constant makes it generic
+
+    blk = np.zeros((4, 5))
+    blk[:, :4] = _PAIR
+    assert _kind(blk, 4) == 1.0 and _kind(-blk, 4) == -1.0 and _kind(2 * blk, 4) == 0.0
+    blk[2, 4] = 1e-3
+    assert _kind(blk, 4) == 0.0
+    want = np.array([b.evaluate(P)[0] for b in bars], dtype=object)
+    h_ref = np.concatenate([np.atleast_1d(w) for w in want])
+    np.testing.assert_allclose(h1[: len(h_ref)], h_ref, rtol=1e-12, atol=1e-12)
