@@ -38,7 +38,7 @@ import math
 import numpy as np
 
 from shields import jit
-from shields.batch_qp import QPScratch, cand_residual, csr_prefilter, dual_qp, row_l1
+from shields.batch_qp import QPScratch, cand_residual, csr_prefilter, dual_qp
 from shields.batch_tables import (
     ShieldBatch,
     ShieldTables,
@@ -81,10 +81,10 @@ def _qp(rp, ci, cv, cols, hx, K, un, u, warm, act_b, nact, qs, max_iter,
     new active set, so a warm start from it would likely have been kept; the caller
     tries the next warm start only then (with i.i.d. actions a warm start was tried in
     93 % of swarm20's solves and kept in none; with a policy's correlated actions the
-    active set holds and the warm start pays, ``docs/notes/vecqp.md``).
+    active set holds and the warm start pays, ``docs/notes/vecqp.md``). ``qs.s0``,
+    ``qs.l1``: the rows' residuals and 1-norms, from the pre-filter's pass.
     """
     act, rows = qs.act, qs.cand
-    row_l1(rp, cv, qs.l1[: hx.shape[0]])
     q0 = nact if warm else 0
     for k in range(q0):
         act[k] = act_b[k]
@@ -244,7 +244,8 @@ def shield_range(tb, sb, X, Pts, stage, A, skip, b0, b1):  # pragma: no cover - 
             _body_rows(x, P, tb.bI, tb.bJ, tb.b_beta, tb.b_ratio, tb.b_dist, tb.b_margin,
                        tb.alpha, Gb, hx, K, tb.bmap[i], cv)
         rp, ci = tb.rp[i], tb.ci[i]
-        path, res = csr_prefilter(rp, ci, cv, hx, K, un, _CLOSED_FORM_TOL, cand, s0)
+        path, res = csr_prefilter(rp, ci, cv, hx, K, un, _CLOSED_FORM_TOL, cand, s0,
+                                  qs.l1[: hx.shape[0]])  # (and the rows' 1-norms)
         if path == 2:
             ok, res, sb.iters[b], sb.nact[b], sb.warm_try[b] = _qp(
                 rp, ci, cv, (tb.cp[i], tb.cr[i], tb.ck[i]), hx, K, un, u,

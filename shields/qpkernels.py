@@ -86,6 +86,24 @@ def _row_res(rp, ci, cv, h, i, u):  # pragma: no cover - compiled
 
 
 @kernel(inline="always")
+def _row_res_l1(rp, ci, cv, h, i, u):  # pragma: no cover - compiled
+    """``(G[i] . u - h[i], |G[i]|_1)``: :func:`_row_res` and the row's 1-norm."""
+    s = -h[i]
+    a = 0.0
+    if ci.shape[0] == 0:
+        m = u.shape[0]
+        for j in range(m):
+            c = cv[i * m + j]
+            s += c * u[j]
+            a += abs(c)
+    else:
+        for k in range(rp[i], rp[i + 1]):
+            s += cv[k] * u[ci[k]]
+            a += abs(cv[k])
+    return s, a
+
+
+@kernel(inline="always")
 def _row_sq(rp, ci, cv, i, m):  # pragma: no cover - compiled
     """``|G[i]|^2`` (``m`` columns; empty ``ci``: dense rows)."""
     k0, k1 = (i * m, i * m + m) if ci.shape[0] == 0 else (rp[i], rp[i + 1])
@@ -161,7 +179,7 @@ def residual(rp, ci, cv, h, u):  # pragma: no cover - compiled
 
 
 @kernel
-def prefilter(rp, ci, cv, h, K, u_ref, tol, out, s0):  # pragma: no cover - compiled
+def prefilter(rp, ci, cv, h, K, u_ref, tol, out, s0, l1):  # pragma: no cover - compiled
     """``(path, residual)`` of the first tries for ``min ||u - u_ref||^2`` s.t.
     ``G u <= h``, whose first ``K`` rows are general rows and the last ``2m`` the bounds
     ``u <= ub``, ``-u <= -lb`` (``+I``, ``-I``: ``ub = h[K:K+m]``, ``lb = -h[K+m:]``):
@@ -169,7 +187,8 @@ def prefilter(rp, ci, cv, h, K, u_ref, tol, out, s0):  # pragma: no cover - comp
     projection onto the one violated row, or with only bound rows violated the box
     clip ``min(max(u_ref, lb), ub)`` -- meets them to ``tol``; 2 = neither (call the
     solver). A NaN row counts as violated. Also each row's residual at ``u_ref``
-    (``s0``, for ``dual_qp``).
+    (``s0``) and its 1-norm (``l1``, :func:`row_l1`'s, in the same pass): what
+    ``dual_qp`` needs.
     """
     R = h.shape[0]
     m = u_ref.shape[0]
@@ -178,8 +197,9 @@ def prefilter(rp, ci, cv, h, K, u_ref, tol, out, s0):  # pragma: no cover - comp
     nv = 0
     kv = 0
     for i in range(R):
-        s = _row_res(rp, ci, cv, h, i, u_ref)
+        s, a = _row_res_l1(rp, ci, cv, h, i, u_ref)
         s0[i] = s
+        l1[i] = a
         if not (s <= 0.0):
             nv += 1
             if i < K:

@@ -119,9 +119,10 @@ def test_prefilter_is_the_closed_form_minimiser(shape):
     s = G @ u - h
     outs = []
     for rows in _both_forms(G):
-        out, s0 = np.empty(m), np.empty(len(h))
-        path, res = J.prefilter(*rows, h, K, u, TOL, out, s0)
+        out, s0, l1 = np.empty(m), np.empty(len(h)), np.empty(len(h))
+        path, res = J.prefilter(*rows, h, K, u, TOL, out, s0, l1)
         np.testing.assert_allclose(s0, s, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(l1, np.abs(G).sum(axis=1), rtol=1e-12, atol=0)  # row_l1's
         outs.append((path, res, out.copy()))
     (path, res, out), (path2, res2, out2) = outs
     assert (path, res) == (path2, res2)  # bit for bit
@@ -160,7 +161,7 @@ def test_prefilter_nan_row_counts_as_violated():
     h = np.array([np.nan, 1, 1, 1, 1])
     out, s0 = np.empty(2), np.empty(5)
     path, _ = J.prefilter(*J.dense_pattern(5, 2), G.reshape(-1), h, 1, np.zeros(2), TOL,
-                          out, s0)
+                          out, s0, np.empty(5))
     assert path == 2
     assert np.isnan(J.residual(*J.dense_pattern(5, 2), G.reshape(-1), h, np.zeros(2)))
 
