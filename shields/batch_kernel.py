@@ -14,7 +14,7 @@ inlined steps:
    into the problem's compressed rows (the fixed sparsity pattern: the kernels' flat
    placements are mapped to positions in ``cv``, so no dense matrix is written);
 3. :func:`_solve` -- the first tries of :meth:`Problem.solve`
-   (:func:`shields.batch_qp.csr_prefilter`: ``u_nom`` itself, the one-row or box
+   (:func:`shields.qpkernels.prefilter_norms`: ``u_nom`` itself, the one-row or box
    projection) and, where rows bind, :func:`shields.batch_qp.dual_qp` (warm-started
    from the env's active set of the previous step when its objective is the same),
    with the single shield's acceptance check (``QPSolver.accept_tol`` on the
@@ -38,7 +38,7 @@ import math
 import numpy as np
 
 from shields import jit
-from shields.batch_qp import QPScratch, cand_residual, csr_prefilter, dual_qp
+from shields.batch_qp import QPScratch, cand_residual, dual_qp
 from shields.batch_tables import (
     ShieldBatch,
     ShieldTables,
@@ -47,6 +47,7 @@ from shields.batch_tables import (
     new_batch,
 )
 from shields.jit import kernel
+from shields.qpkernels import prefilter_norms
 from shields.rowkernels import call_point
 from shields.threads import pieces
 
@@ -244,8 +245,8 @@ def shield_range(tb, sb, X, Pts, stage, A, skip, b0, b1):  # pragma: no cover - 
             _body_rows(x, P, tb.bI, tb.bJ, tb.b_beta, tb.b_ratio, tb.b_dist, tb.b_margin,
                        tb.alpha, Gb, hx, K, tb.bmap[i], cv)
         rp, ci = tb.rp[i], tb.ci[i]
-        path, res = csr_prefilter(rp, ci, cv, hx, K, un, _CLOSED_FORM_TOL, cand, s0,
-                                  qs.l1[: hx.shape[0]])  # (and the rows' 1-norms)
+        path, res = prefilter_norms(rp, ci, cv, hx, K, un, _CLOSED_FORM_TOL, cand, s0,
+                                    qs.l1[: hx.shape[0]])  # (and the rows' 1-norms)
         if path == 2:
             ok, res, sb.iters[b], sb.nact[b], sb.warm_try[b] = _qp(
                 rp, ci, cv, (tb.cp[i], tb.cr[i], tb.ck[i]), hx, K, un, u,

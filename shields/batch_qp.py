@@ -5,7 +5,7 @@ compressed rows, and the first tries of :meth:`shields.problem.Problem.solve` on
 (:func:`to_csr`) and the same rows by column ``cp, cr, ck`` (:func:`column_index`).
 :func:`csr_prefilter` is :func:`shields.jit.prefilter` on compressed rows (``u = r``
 itself, the one-row or box projection), and it leaves behind each row's residual at
-``r`` (``s0``); with the 1-norm of each row (``l1``, :func:`row_l1`) that is what
+``r`` (``s0``) and the 1-norm of each row (``l1``, as :func:`row_l1`): what
 :func:`dual_qp` needs to skip rows.
 
 **Row skipping.** Row ``i``'s residual at ``u`` is ``s0_i + sum_k G_ik (u_k - r_k)``, so

@@ -239,7 +239,7 @@ class Problem(ProblemSetup):
         hx, K = self.hx, self.K
         cand = np.empty(self.m)
         path, res = jit.prefilter(self.rp, self.ci, self.cv, hx, K, u_ref, _CLOSED_FORM_TOL,
-                                  cand, self.s0, self.l1)  # (the box: hx's +-I rows)
+                                  cand, self.s0)  # (the box: hx's +-I rows, = lb, ub)
         if path == 0:
             return self._result(cand, t0, "skip", 0.0)
         if path == 1:  # the half-space (box) projection, feasible: the minimiser

@@ -101,7 +101,6 @@ class ProblemSetup:
         self.rp, self.ci = jit.dense_pattern(rows_all, m)
         self.cv = self.buf[: rows_all * m]
         self.s0 = np.empty(rows_all)
-        self.l1 = np.empty(rows_all)  # (the pre-filter's row 1-norms: for the dual QP)
 
     def _limits_setup(self, A, b) -> None:
         """The input-limit rows (rows ``4:`` of :meth:`Dynamics.limit_rows`; the axis

@@ -27,8 +27,8 @@ from shields.jit import kernel
 #: (``residual`` scans rows 0..R-1 directly: no candidate list)
 _NO_CAND = np.zeros(0, dtype=np.intp)
 
-__all__ = ["residual", "prefilter", "all_finite", "cand_residual", "to_csr", "row_l1",
-           "dense_pattern"]
+__all__ = ["residual", "prefilter", "prefilter_norms", "all_finite", "cand_residual",
+           "to_csr", "row_l1", "dense_pattern"]
 
 
 def dense_pattern(R: int, m: int) -> tuple[np.ndarray, np.ndarray]:
@@ -178,8 +178,8 @@ def residual(rp, ci, cv, h, u):  # pragma: no cover - compiled
     return _max_res(rp, ci, cv, h, u, _NO_CAND, h.shape[0], True)
 
 
-@kernel
-def prefilter(rp, ci, cv, h, K, u_ref, tol, out, s0, l1):  # pragma: no cover - compiled
+@kernel(inline="always")
+def _prefilter(rp, ci, cv, h, K, u_ref, tol, out, s0, l1, norms):  # pragma: no cover
     """``(path, residual)`` of the first tries for ``min ||u - u_ref||^2`` s.t.
     ``G u <= h``, whose first ``K`` rows are general rows and the last ``2m`` the bounds
     ``u <= ub``, ``-u <= -lb`` (``+I``, ``-I``: ``ub = h[K:K+m]``, ``lb = -h[K+m:]``):
@@ -187,8 +187,8 @@ def prefilter(rp, ci, cv, h, K, u_ref, tol, out, s0, l1):  # pragma: no cover - 
     projection onto the one violated row, or with only bound rows violated the box
     clip ``min(max(u_ref, lb), ub)`` -- meets them to ``tol``; 2 = neither (call the
     solver). A NaN row counts as violated. Also each row's residual at ``u_ref``
-    (``s0``) and its 1-norm (``l1``, :func:`row_l1`'s, in the same pass): what
-    ``dual_qp`` needs.
+    (``s0``) and, with ``norms`` (a constant of each caller: the branch compiles away),
+    its 1-norm (``l1``, :func:`row_l1`'s, in the same pass): what ``dual_qp`` needs.
     """
     R = h.shape[0]
     m = u_ref.shape[0]
@@ -197,9 +197,12 @@ def prefilter(rp, ci, cv, h, K, u_ref, tol, out, s0, l1):  # pragma: no cover - 
     nv = 0
     kv = 0
     for i in range(R):
-        s, a = _row_res_l1(rp, ci, cv, h, i, u_ref)
+        if norms:
+            s, a = _row_res_l1(rp, ci, cv, h, i, u_ref)
+            l1[i] = a
+        else:
+            s = _row_res(rp, ci, cv, h, i, u_ref)
         s0[i] = s
-        l1[i] = a
         if not (s <= 0.0):
             nv += 1
             if i < K:
@@ -228,6 +231,18 @@ def prefilter(rp, ci, cv, h, K, u_ref, tol, out, s0, l1):  # pragma: no cover - 
     if res <= tol:
         return 1, max(res, 0.0)
     return 2, 0.0
+
+
+@kernel
+def prefilter(rp, ci, cv, h, K, u_ref, tol, out, s0):  # pragma: no cover - compiled
+    """:func:`_prefilter` (the single shield's: no row norms)."""
+    return _prefilter(rp, ci, cv, h, K, u_ref, tol, out, s0, s0, False)
+
+
+@kernel
+def prefilter_norms(rp, ci, cv, h, K, u_ref, tol, out, s0, l1):  # pragma: no cover - compiled
+    """:func:`_prefilter` with each row's 1-norm into ``l1`` (the batched QP's)."""
+    return _prefilter(rp, ci, cv, h, K, u_ref, tol, out, s0, l1, True)
 
 
 @kernel

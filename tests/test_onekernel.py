@@ -22,7 +22,7 @@ from hypothesis import strategies as st  # noqa: E402
 
 import cbf_envs  # noqa: E402
 import shields.jit as J  # noqa: E402
-from shields import ShieldWrapper, batch_csr, batch_kernel, batch_qp, problem  # noqa: E402
+from shields import ShieldWrapper, batch_csr, batch_kernel, batch_qp, problem, qpkernels  # noqa: E402
 from shields.batch_qp import solve_dense  # noqa: E402
 from shields.qpkernels import to_csr  # noqa: E402
 
@@ -31,7 +31,9 @@ TOL = 1e-12
 
 def test_single_and_batched_shield_share_the_kernels():
     assert J.prefilter is batch_csr.csr_prefilter is batch_qp.csr_prefilter
-    assert batch_kernel.csr_prefilter is J.prefilter  # what shield_range calls
+    # what shield_range calls: the same body (qpkernels._prefilter) with the rows' norms
+    assert batch_kernel.prefilter_norms is qpkernels.prefilter_norms
+    assert qpkernels.prefilter_norms.__module__ == J.prefilter.__module__
     assert J.residual is batch_csr.csr_residual is batch_qp.csr_residual
     assert batch_kernel.cand_residual is batch_csr.cand_residual
     assert J.prefilter.__module__ == J.residual.__module__ == "shields.qpkernels"
@@ -120,7 +122,8 @@ def test_prefilter_is_the_closed_form_minimiser(shape):
     outs = []
     for rows in _both_forms(G):
         out, s0, l1 = np.empty(m), np.empty(len(h)), np.empty(len(h))
-        path, res = J.prefilter(*rows, h, K, u, TOL, out, s0, l1)
+        path, res = J.prefilter(*rows, h, K, u, TOL, out, s0)
+        assert (path, res) == qpkernels.prefilter_norms(*rows, h, K, u, TOL, out, s0, l1)
         np.testing.assert_allclose(s0, s, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(l1, np.abs(G).sum(axis=1), rtol=1e-12, atol=0)  # row_l1's
         outs.append((path, res, out.copy()))
@@ -161,7 +164,7 @@ def test_prefilter_nan_row_counts_as_violated():
     h = np.array([np.nan, 1, 1, 1, 1])
     out, s0 = np.empty(2), np.empty(5)
     path, _ = J.prefilter(*J.dense_pattern(5, 2), G.reshape(-1), h, 1, np.zeros(2), TOL,
-                          out, s0, np.empty(5))
+                          out, s0)
     assert path == 2
     assert np.isnan(J.residual(*J.dense_pattern(5, 2), G.reshape(-1), h, np.zeros(2)))
 

@@ -336,7 +336,7 @@ def test_pre_filter_cost_skips_only_rows_that_cannot_cross(scenario):
                 u = rng.normal(size=(m // 2, 2)) * scale
                 s0 = np.empty(R)
                 csr_prefilter(tb.rp[i], tb.ci[i], bt.cv[b], bt.hx[b, :R], int(tb.K[i]),
-                              u.ravel(), 1e-12, np.empty(m), s0, np.empty(R))
+                              u.ravel(), 1e-12, np.empty(m), s0)
                 want = jit.table_crossed(C, bz, sidx, kc, ns, ri, pf, P[b], u, tb.dt, h0,
                                          tb.arena, Pz, hq, g)
                 cross = _crossed_points if len(pf) else _crossed  # (as shield_range)
