@@ -38,7 +38,7 @@ import math
 import numpy as np
 
 from shields import jit
-from shields.batch_qp import QPScratch, cand_residual, dual_qp
+from shields.batch_qp import cand_residual, dual_qp, qp_scratch
 from shields.batch_tables import (
     ShieldBatch,
     ShieldTables,
@@ -196,11 +196,7 @@ def _scratch(tb, m):  # pragma: no cover - compiled
     """
     L = max(tb.kc.shape[1], 1)
     Rx = tb.hx0.shape[1]
-    qs = QPScratch(np.zeros(m + 1, np.intp), np.empty(m + 1), np.empty((m + 1, m)),
-                   np.empty((m + 1, m + 1)), np.empty(m), np.empty(m + 1), np.empty(m),
-                   np.empty(m + 1), np.empty(Rx), np.empty(Rx), np.empty(Rx, np.intp),
-                   np.empty(Rx), np.empty(Rx), np.zeros(Rx, np.bool_), np.empty(m),
-                   np.empty(m, np.intp), np.zeros(m, np.bool_))
+    qs = qp_scratch(m, Rx)
     return (np.empty(m + 2), np.empty(m), np.empty(m), np.empty(m),
             np.empty(max(tb.margin.shape[1], 1)), np.empty(L), np.empty(max(tb.bz.shape[1], 1)),
             qs, np.zeros((max(tb.K.max(), 1), m)))

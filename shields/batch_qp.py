@@ -91,12 +91,20 @@ class QPScratch(NamedTuple):
 
     @staticmethod
     def alloc(m: int, R: int) -> QPScratch:
-        """Fresh scratch for ``m`` variables and ``R`` rows."""
-        return QPScratch(np.zeros(m + 1, np.intp), np.empty(m + 1), np.empty((m + 1, m)),
-                         np.empty((m + 1, m + 1)), np.empty(m), np.empty(m + 1), np.empty(m),
-                         np.empty(m + 1), np.empty(R), np.empty(R), np.empty(R, np.intp),
-                         np.empty(R), np.empty(R), np.zeros(R, np.bool_), np.empty(m),
-                         np.empty(m, np.intp), np.zeros(m, np.bool_))
+        """Fresh scratch for ``m`` variables and ``R`` rows (:func:`qp_scratch`)."""
+        return qp_scratch(m, R)
+
+
+@kernel(inline="always")
+def qp_scratch(m, R):  # pragma: no cover - compiled
+    """A fresh :class:`QPScratch` for ``m`` variables and ``R`` rows (also inside the
+    compiled shield, one per range of envs).
+    """
+    return QPScratch(np.zeros(m + 1, np.intp), np.empty(m + 1), np.empty((m + 1, m)),
+                     np.empty((m + 1, m + 1)), np.empty(m), np.empty(m + 1), np.empty(m),
+                     np.empty(m + 1), np.empty(R), np.empty(R), np.empty(R, np.intp),
+                     np.empty(R), np.empty(R), np.zeros(R, np.bool_), np.empty(m),
+                     np.empty(m, np.intp), np.zeros(m, np.bool_))
 
 
 @kernel(inline="always")
