@@ -260,7 +260,7 @@ def _add_row(rp, ci, cv, h, u, p, qs, q, ns, it, max_iter):  # pragma: no cover 
             act[k] = act[k + 1]
             lam[k] = lam[k + 1]
         q -= 1
-        if not rebuild_qr(rp, ci, cv, act, q, Qt, Rm, z, sc, ns):
+        if not rebuild_qr(rp, ci, cv, act, q, Qt, Rm, z, w, sc, ns):
             return 1, q, ns, it
         it += 1
         if it >= max_iter:

@@ -47,7 +47,7 @@ def add_cols(rp, ci, p, sc, ns, ins, Qt, q):  # pragma: no cover - compiled
 @kernel(inline="always")
 def project(Qt, q, gp, z, w, sc, ns):  # pragma: no cover - compiled
     """``w = Q^T g``, ``z = g - Q w`` on the columns ``sc[:ns]`` (``g`` zero elsewhere;
-    modified Gram-Schmidt, twice); returns ``|z|^2``.
+    modified Gram-Schmidt, twice; ``gp`` may be ``z`` itself); returns ``|z|^2``.
     """
     for jj in range(ns):
         j = sc[jj]
@@ -82,9 +82,10 @@ def back_solve(Rm, w, q):  # pragma: no cover - compiled
 
 
 @kernel(inline="always")
-def rebuild_qr(rp, ci, cv, act, q, Qt, Rm, z, sc, ns):  # pragma: no cover - compiled
-    """The QR of the active rows ``act[:q]`` (whose columns are in ``sc[:ns]``); False if
-    they are dependent.
+def rebuild_qr(rp, ci, cv, act, q, Qt, Rm, z, w, sc, ns):  # pragma: no cover - compiled
+    """The QR of the active rows ``act[:q]`` (whose columns are in ``sc[:ns]``), row by
+    row: each one's component off the rows before it (:func:`project`, scratch ``w``);
+    False if they are dependent.
     """
     for k in range(q):
         a = act[k]
@@ -92,27 +93,12 @@ def rebuild_qr(rp, ci, cv, act, q, Qt, Rm, z, sc, ns):  # pragma: no cover - com
             z[sc[jj]] = 0.0
         for kk in range(rp[a], rp[a + 1]):
             z[ci[kk]] = cv[kk]
-        for kk in range(k + 1):
-            Rm[k, kk] = 0.0
-        for kk in range(k):
-            Rm[kk, k] = 0.0
-        for _rep in range(2):
-            for kk in range(k):
-                d = 0.0
-                for jj in range(ns):
-                    j = sc[jj]
-                    d += Qt[kk, j] * z[j]
-                Rm[kk, k] += d
-                for jj in range(ns):
-                    j = sc[jj]
-                    z[j] -= d * Qt[kk, j]
-        nz = 0.0
-        for jj in range(ns):
-            j = sc[jj]
-            nz += z[j] * z[j]
-        nz = math.sqrt(nz)
+        nz = math.sqrt(project(Qt, k, z, z, w, sc, ns))
         if not nz > 1e-300:
             return False
+        for kk in range(k):
+            Rm[kk, k] = w[kk]
+            Rm[k, kk] = 0.0
         Rm[k, k] = nz
         for jj in range(ns):
             j = sc[jj]
@@ -136,7 +122,7 @@ def warm_start(rp, ci, cv, h, r, u, act, q0, lam, Qt, Rm, z, w, sc, ins):  # pra
     ns = 0
     for k in range(q0):
         ns = add_cols(rp, ci, act[k], sc, ns, ins, Qt, 0)
-    ok = rebuild_qr(rp, ci, cv, act, q0, Qt, Rm, z, sc, ns)
+    ok = rebuild_qr(rp, ci, cv, act, q0, Qt, Rm, z, w, sc, ns)
     if ok:
         for k in range(q0):  # Rm^T y = G_A r - h_A (forward), then Rm lam = y (back)
             a = act[k]
