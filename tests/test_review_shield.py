@@ -44,6 +44,7 @@ def _run(G, h, r, l1, warm):
 @given(seed=st.integers(0, 2**31 - 1), m=st.integers(2, 10), hscale=st.sampled_from(
     [1e-3, 1.0, 1e3, 1e6]), rscale=st.sampled_from([1e-2, 1.0, 1e2]))
 @example(seed=5480, m=2, hscale=1e-3, rscale=1e-2)  # rows of norm 4e-4 (DAQP's tolerance)
+@example(seed=953602557, m=8, hscale=1.0, rscale=1e-2)  # DAQP's point 3.7e-5 outside
 def test_dual_qp_on_sparse_mixed_scale_rows_with_any_warm_start(seed, m, hscale, rscale):
     """Rows touching <= 4 columns (the shield's), right-hand sides and references over
     many scales, near-parallel rows, a random (maybe stale, repeated) warm start: the
@@ -67,7 +68,16 @@ def test_dual_qp_on_sparse_mixed_scale_rows_with_any_warm_start(seed, m, hscale,
     assert st_ == 0
     assert max(full, 0.0) == max(part, 0.0)
     assert full <= 1e-9 * (1 + np.abs(h).max())
-    np.testing.assert_allclose(u, want, atol=1e-7 * (1 + np.abs(want).max()))
+    if (G @ want - h).max() <= 1e-9 * (1 + np.abs(h).max()):
+        np.testing.assert_allclose(u, want, atol=1e-7 * (1 + np.abs(want).max()))
+    else:  # DAQP stopped at its own tolerance, outside the set (seed 953602557: 3.7e-5
+        # over a row): our point instead by its KKT certificate on the active rows
+        GA = G[act]
+        lam = np.linalg.lstsq(GA.T, -2.0 * (u - r), rcond=None)[0]
+        scale = 1 + np.abs(u - r).max()
+        assert np.abs(GA.T @ lam + 2.0 * (u - r)).max() <= 1e-8 * scale
+        assert lam.min() >= -1e-8 * scale * (1 + np.abs(lam).max())  # (feasible + KKT:
+        # the minimiser of this convex QP)
     cold = _run(G, h, r, np.abs(G).sum(axis=1), [])
     scan = _run(G, h, r, np.full(R, np.inf), [])
     np.testing.assert_array_equal(cold[0], scan[0])
