@@ -104,7 +104,9 @@ class ObservationBuilder:
         self.size = self.base_size + self.n * self.local_size
         self._layout = self._make_layout()
         self._mine = [self._agent_props(i) for i in range(self.n)]
-        self._others = None
+        n = self.n  # agent i's others: every j != i, in order (agent_views)
+        self._others = np.array([[j for j in range(n) if j != i] for i in range(n)],
+                                dtype=np.intp).reshape(n, n - 1)
         lo, hi = self.bounds()
         self._lo, self._hi = lo[: self.base_size], hi[: self.base_size]
         self._compile()
@@ -290,9 +292,6 @@ class ObservationBuilder:
             v = full[..., lay[block]]
             return np.broadcast_to(v[..., None, :], lead + (n, v.shape[-1]))
 
-        if self._others is None:  # (agent i's others: every j != i, in order)
-            self._others = np.array([[j for j in range(n) if j != i] for i in range(n)],
-                                    dtype=np.intp).reshape(n, n - 1)
         rel = P[..., self._others, :] - P[..., :, None, :]  # (..., N, N-1, 2): p_j - p_i
         mine = np.broadcast_to(np.asarray(self._mine, dtype=float), lead + (n, len(self.props)))
         return np.concatenate(

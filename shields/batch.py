@@ -74,9 +74,9 @@ class VectorShieldWrapper(TablesPickle, gym.vector.VectorWrapper):
     ``"single"``: how the QP was solved). Same options as ``ShieldWrapper``.
 
     ``mode``: ``"batched"`` (every env's QP in the compiled call); ``"per_env"`` (a batched
-    env whose shield rows are not all on the compiled tables, a shape with a kernel of
-    its own say: the env steps batched, each env's action goes through the single
-    shield, path ``"single"``); ``"loop"`` (a vector env over single envs).
+    env whose shield rows are not all on the compiled tables, a cubic class-K say: the
+    env steps batched, each env's action goes through the single shield, path
+    ``"single"``); ``"loop"`` (a vector env over single envs).
     """
 
     def __init__(self, env: gym.vector.VectorEnv, include_reach: bool = False,
@@ -112,7 +112,7 @@ class VectorShieldWrapper(TablesPickle, gym.vector.VectorWrapper):
             self._chunks = default_chunks(B, rows=int(self._tables.rows.max()))
             self._watch = Watch()
             self.mode = "batched"
-        elif batched:  # rows off the compiled shield (a shape's own kernel): env by env
+        elif batched:  # rows off the compiled shield (a cubic class-K, ...): env by env
             self.mode = "per_env"
         else:
             envs = getattr(base, "envs", None)

@@ -183,6 +183,7 @@ def _most_violated(rp, ci, cv, h, u, cand, nc):  # pragma: no cover - compiled
             return p, True
     return p, False
 
+
 @kernel(inline="always")
 def _axis_rows(rp, ci, s0, act, z, m):  # pragma: no cover - compiled
     """The rows of one entry (a bound, an axis limit) that ``r`` violates
