@@ -27,11 +27,13 @@ active rows' QR runs on the columns they touch (:mod:`shields.batch_qr`).
 the previous step's): it rebuilds their QR, solves the equality-constrained problem on
 them and keeps the start only if every multiplier is positive (a dual-feasible start,
 from which the method is exact as from the empty set). Otherwise it starts from the
-one-entry rows (the speed box, axis limits) that ``r`` violates, one per column
-(:func:`_axis_rows`: always dual feasible, and the answer for those coordinates unless
-a general row moves them: on swarm20 with random actions half of the final active
-rows, 6.5 iterations down to 3.7), and without any from ``u = r``. The result is the
-same unique minimiser either way (to rounding).
+rows that ``r`` violates on pairwise disjoint columns, the most violated first
+(:func:`_disjoint_rows`: on disjoint columns each row's projection is independent of
+the others, with multiplier ``s0 / |g|^2 > 0``, so the start is always dual feasible;
+it holds the violated speed-box and axis-limit rows and the pair rows of robots no
+other chosen row touches: on swarm20 B = 64 with random actions 5.2 rows, and 4.0
+iterations per solve down to 1.7, against the one-entry rows alone), and without any
+from ``u = r``. The result is the same unique minimiser either way (to rounding).
 
 All kernels are :func:`shields.jit.kernel`; :func:`solve_dense` runs :func:`dual_qp`
 on a dense ``G`` (the tests compare it with DAQP). The compressed-row helpers
@@ -185,21 +187,44 @@ def _most_violated(rp, ci, cv, h, u, cand, nc):  # pragma: no cover - compiled
 
 
 @kernel(inline="always")
-def _axis_rows(rp, ci, s0, act, z, m):  # pragma: no cover - compiled
-    """The rows of one entry (a bound, an axis limit) that ``r`` violates
-    (``s0 > 0``), the first per column, into ``act``; their count.
+def _disjoint_rows(rp, ci, cv, h, s0, act, cand, used, m):  # pragma: no cover - compiled
+    """The rows that ``r`` violates (``s0 > 1e-12 (1 + |h|)``, the violation test of
+    :func:`_most_violated`) on pairwise disjoint columns, into ``act``: the most violated
+    first (the lowest index among equals), each kept if it touches no column of the rows
+    kept before it and is not all zero; their count. ``cand``: scratch; ``used``: the
+    columns' flags (scratch, float).
 
-    On distinct columns their equality-constrained minimiser is ``r`` moved onto each
-    row, with multipliers ``s0 / c^2 > 0``: always a dual-feasible start. ``z``: scratch.
+    On disjoint columns the rows' equality-constrained minimiser is ``r`` moved onto each
+    row on its own, with multipliers ``s0 / |g|^2 > 0``: always a dual-feasible start.
     """
-    for j in range(m):
-        z[j] = 0.0
-    q = 0
+    nv = 0
     for i in range(s0.shape[0]):
-        if rp[i + 1] - rp[i] == 1 and s0[i] > 0.0 and z[ci[rp[i]]] == 0.0:
-            z[ci[rp[i]]] = 1.0
-            act[q] = i
-            q += 1
+        si = s0[i]
+        if si > 1e-12 * (1.0 + abs(h[i])):
+            pos = nv  # (insertion by s0, descending; rows come in ascending order)
+            while pos > 0 and s0[cand[pos - 1]] < si:
+                cand[pos] = cand[pos - 1]
+                pos -= 1
+            cand[pos] = i
+            nv += 1
+    for j in range(m):
+        used[j] = 0.0
+    q = 0
+    for c in range(nv):
+        i = cand[c]
+        free = True
+        gg = 0.0
+        for k in range(rp[i], rp[i + 1]):
+            gg += cv[k] * cv[k]
+            if used[ci[k]] != 0.0:
+                free = False
+                break
+        if not (free and gg > 1e-200):
+            continue
+        for k in range(rp[i], rp[i + 1]):
+            used[ci[k]] = 1.0
+        act[q] = i
+        q += 1
     return q
 
 
@@ -289,9 +314,10 @@ def dual_qp(rp, ci, cv, cp, cr, ck, h, r, u, qs, q0, max_iter):  # pragma: no co
     act, rc, dr = qs.act, qs.rc, qs.z
     q, ns = warm_start(rp, ci, cv, h, r, u, act, q0, qs.lam, qs.Qt, qs.Rm, qs.z, qs.w,
                        qs.sc, qs.ins)
-    if q == 0:  # else: the axis rows violated at r (always a dual-feasible start)
-        q, ns = warm_start(rp, ci, cv, h, r, u, act, _axis_rows(rp, ci, qs.s0, act, qs.z, m),
-                           qs.lam, qs.Qt, qs.Rm, qs.z, qs.w, qs.sc, qs.ins)
+    if q == 0:  # else: the rows violated at r on disjoint columns (dual feasible)
+        q0 = _disjoint_rows(rp, ci, cv, h, qs.s0, act, qs.cand, qs.z, m)
+        q, ns = warm_start(rp, ci, cv, h, r, u, act, q0, qs.lam, qs.Qt, qs.Rm, qs.z, qs.w,
+                           qs.sc, qs.ins)
     rnorm = 0.0
     for j in range(m):
         rnorm = max(rnorm, abs(r[j]))

@@ -1,6 +1,7 @@
-"""The batched shield's dual QP starts from the one-entry rows (speed box, axis limits)
-that the reference violates (``shields.batch_qp._axis_rows``): a dual-feasible start,
-so the same minimiser as DAQP, in fewer iterations.
+"""The batched shield's dual QP starts from the rows that the reference violates on
+pairwise disjoint columns (``shields.batch_qp._disjoint_rows``: the speed box, axis
+limits, and general rows no other chosen row touches): a dual-feasible start, so the
+same minimiser as DAQP, in fewer iterations.
 """
 
 from __future__ import annotations
@@ -29,6 +30,53 @@ def test_a_box_violation_alone_is_solved_by_the_start():
     np.testing.assert_allclose(u, np.clip(r, -0.2, 0.2), rtol=0, atol=1e-15)
     assert sorted(act.tolist()) == [1 + 0, 1 + 3, 1 + m + 1]  # the violated box rows
     assert it == 1  # (from u = r: one iteration per violated row, 3)
+
+
+def test_violated_rows_on_disjoint_columns_are_solved_by_the_start():
+    """Two pair-like rows on columns {0, 1, 2, 3} and {4, 5, 6, 7}, and a box row on
+    column 8, all violated at r: each row's own projection is the minimiser, found by
+    the start with no iteration of the method (only the final check). The one-entry
+    start alone took one iteration per general row (3 here).
+    """
+    m = 10
+    g1 = np.array([1.0, -2.0, -1.0, 2.0, 0, 0, 0, 0, 0, 0])
+    g2 = np.array([0, 0, 0, 0, 0.5, 0.5, -0.5, -0.5, 0, 0])
+    G = np.vstack([g1, g2, np.eye(m), -np.eye(m)])
+    h = np.concatenate([[-0.1, -0.2], np.full(m, 1.0), np.full(m, 1.0)])
+    r = np.zeros(m)
+    r[8] = 1.5
+    u, status, it, act = solve_dense(G, h, r, full=True)
+    want = r.copy()
+    want[8] = 1.0
+    for g, hh in ((g1, -0.1), (g2, -0.2)):
+        want -= (g @ r - hh) / (g @ g) * g
+    assert status == 0 and it == 1
+    np.testing.assert_allclose(u, want, rtol=0, atol=1e-15)
+    assert sorted(act.tolist()) == [0, 1, 2 + 8]
+    np.testing.assert_allclose(G @ u - h, np.minimum(G @ u - h, 1e-15))
+
+
+def test_overlapping_violated_rows_start_from_the_most_violated():
+    """Two violated rows share column 1: the start keeps the more violated one, the
+    method adds the other; the result is still DAQP's minimiser."""
+    G = np.array([[1.0, 1.0, 0.0], [0.0, 1.0, 1.0]])
+    h = np.array([-1.0, -3.0])  # at r = 0: residuals 1 and 3
+    r = np.zeros(3)
+    u, status, it, act = solve_dense(G, h, r, full=True)
+    want, flag = _daqp(G, h, r)
+    assert status == 0 and flag == 1
+    np.testing.assert_allclose(u, want, atol=1e-12)
+    assert act[0] == 1  # (the start: the more violated row)
+
+
+def test_a_violated_zero_row_is_left_out_of_the_start_and_found_infeasible():
+    """A row whose stored entries are all zero with h < 0 (robots on top of each other,
+    say) cannot be met: the start skips it (its projection does not exist) and the
+    method reports the problem infeasible, not a wrong point."""
+    G = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    h = np.array([-1.0, 0.5, 0.5])
+    u, status = solve_dense(G, h, np.array([1.0, 1.0]))
+    assert status == 1
 
 
 @settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
