@@ -32,7 +32,8 @@ rows that ``r`` violates on pairwise disjoint columns, the most violated first
 the others, with multiplier ``s0 / |g|^2 > 0``, so the start is always dual feasible;
 it holds the violated speed-box and axis-limit rows and the pair rows of robots no
 other chosen row touches: on swarm20 B = 64 with random actions 5.2 rows, and 4.0
-iterations per solve down to 1.7, against the one-entry rows alone), and without any
+iterations per solve down to 1.7, against the one-entry rows alone; its QR, multipliers
+and point in closed form, :func:`shields.batch_qr.disjoint_start`), and without any
 from ``u = r``. The result is the same unique minimiser either way (to rounding).
 
 All kernels are :func:`shields.jit.kernel`; :func:`solve_dense` runs :func:`dual_qp`
@@ -57,7 +58,14 @@ from shields.batch_csr import (  # noqa: F401 (_row_dot: importable from here as
     row_l1,
     to_csr,
 )
-from shields.batch_qr import add_cols, back_solve, project, rebuild_qr, warm_start
+from shields.batch_qr import (
+    add_cols,
+    back_solve,
+    disjoint_start,
+    project,
+    rebuild_qr,
+    warm_start,
+)
 from shields.jit import kernel
 
 __all__ = ["to_csr", "dual_qp", "csr_residual", "cand_residual", "csr_prefilter", "row_l1",
@@ -315,9 +323,9 @@ def dual_qp(rp, ci, cv, cp, cr, ck, h, r, u, qs, q0, max_iter):  # pragma: no co
     q, ns = warm_start(rp, ci, cv, h, r, u, act, q0, qs.lam, qs.Qt, qs.Rm, qs.z, qs.w,
                        qs.sc, qs.ins)
     if q == 0:  # else: the rows violated at r on disjoint columns (dual feasible)
-        q0 = _disjoint_rows(rp, ci, cv, h, qs.s0, act, qs.cand, qs.z, m)
-        q, ns = warm_start(rp, ci, cv, h, r, u, act, q0, qs.lam, qs.Qt, qs.Rm, qs.z, qs.w,
-                           qs.sc, qs.ins)
+        q, ns = disjoint_start(rp, ci, cv, r, qs.s0, u, act,
+                               _disjoint_rows(rp, ci, cv, h, qs.s0, act, qs.cand, qs.z, m),
+                               qs.lam, qs.Qt, qs.Rm, qs.sc, qs.ins)
     rnorm = 0.0
     for j in range(m):
         rnorm = max(rnorm, abs(r[j]))

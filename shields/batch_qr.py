@@ -12,7 +12,8 @@ so every sum is the full loop's, bit for bit.
 :func:`add_cols` puts a row's columns into the set (zeroing the existing ``Q`` rows
 there: the scratch may hold an earlier solve's values); :func:`project` is ``g``'s
 component off the active rows; :func:`rebuild_qr` the whole QR (a drop);
-:func:`warm_start` the equality-constrained minimiser of a guessed active set.
+:func:`warm_start` the equality-constrained minimiser of a guessed active set;
+:func:`disjoint_start` the same in closed form for rows on pairwise disjoint columns.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import math
 from shields.jit import kernel
 from shields.qpkernels import _row_dot
 
-__all__ = ["add_cols", "project", "back_solve", "rebuild_qr", "warm_start"]
+__all__ = ["add_cols", "project", "back_solve", "rebuild_qr", "warm_start", "disjoint_start"]
 
 
 @kernel(inline="always")
@@ -146,4 +147,39 @@ def warm_start(rp, ci, cv, h, r, u, act, q0, lam, Qt, Rm, z, w, sc, ins):  # pra
         for k in range(q0):
             s -= Qt[k, j] * w[k]
         u[j] = s
+    return q0, ns
+
+
+@kernel(inline="always")
+def disjoint_start(rp, ci, cv, r, s0, u, act, q0, lam, Qt, Rm, sc, ins):  # pragma: no cover
+    """:func:`warm_start` on rows ``act[:q0]`` with pairwise disjoint columns, each
+    nonzero and violated at ``r`` (residual ``s0 > 0``), in closed form: their ``Q`` rows
+    are the rows scaled to unit length (already orthogonal), ``Rm`` is diagonal (their
+    norms), each multiplier ``s0 / |g|^2 > 0`` and ``u`` is ``r`` with each row's own
+    projection. Always kept: returns ``(q0, ns)``.
+    """
+    m = u.shape[0]
+    for j in range(m):
+        ins[j] = False
+        u[j] = r[j]
+    ns = 0
+    for k in range(q0):
+        ns = add_cols(rp, ci, act[k], sc, ns, ins, Qt, 0)
+    for k in range(q0):
+        a = act[k]
+        for jj in range(ns):
+            Qt[k, sc[jj]] = 0.0
+        gg = 0.0
+        for kk in range(rp[a], rp[a + 1]):
+            gg += cv[kk] * cv[kk]
+        nz = math.sqrt(gg)
+        f = s0[a] / gg
+        for kk in range(rp[a], rp[a + 1]):
+            j = ci[kk]
+            Qt[k, j] = cv[kk] / nz
+            u[j] -= f * cv[kk]
+        for kk in range(q0):
+            Rm[k, kk] = 0.0
+        Rm[k, k] = nz
+        lam[k] = f
     return q0, ns

@@ -108,3 +108,53 @@ def test_dual_qp_with_the_axis_start_is_daqps_minimiser(seed, m, rscale):
     u, status = solve_dense(G, h, r)
     assert status == 0
     np.testing.assert_allclose(u, want, atol=1e-8 * (1 + np.abs(want).max()))
+
+
+@settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**31 - 1))
+def test_the_disjoint_start_is_the_warm_start_in_closed_form(seed):
+    """``batch_qr.disjoint_start`` on violated rows with disjoint columns gives the
+    generic ``warm_start``'s multipliers, point and QR (``G_A^T = Q Rm``)."""
+    from shields.batch_qp import QPScratch, _disjoint_rows, to_csr
+    from shields.batch_qr import disjoint_start, warm_start
+
+    rng = np.random.default_rng(seed)
+    m = int(rng.integers(2, 12))
+    R = int(rng.integers(1, 10))
+    G = np.zeros((R, m))
+    for i in range(R):
+        cols = rng.choice(m, size=min(m, int(rng.integers(1, 5))), replace=False)
+        G[i, cols] = rng.normal(size=len(cols)) * rng.choice([0.01, 1.0, 100.0])
+    r = rng.normal(size=m)
+    h = G @ r - rng.uniform(-1, 1, R)  # about half violated at r
+    rp, ci, cv = np.empty(R + 1, np.intp), np.empty(R * m, np.intp), np.empty(R * m)
+    to_csr(G, rp, ci, cv)
+    s = QPScratch.alloc(m, R)
+    s.s0[:] = G @ r - h
+    q0 = _disjoint_rows(rp, ci, cv, h, s.s0, s.act, s.cand, s.z, m)
+    rows = s.act[:q0].copy()
+    for a in range(len(rows)):  # (the chosen rows: violated, on disjoint columns)
+        assert s.s0[rows[a]] > 0
+        for b in range(a):
+            assert not ((G[rows[a]] != 0) & (G[rows[b]] != 0)).any()
+    out = []
+    for fn in ("closed", "generic"):
+        t = QPScratch.alloc(m, R)
+        t.act[:q0] = rows
+        u = np.empty(m)
+        if fn == "closed":
+            q, ns = disjoint_start(rp, ci, cv, r, s.s0, u, t.act, q0, t.lam, t.Qt, t.Rm, t.sc,
+                                   t.ins)
+        else:
+            q, ns = warm_start(rp, ci, cv, h, r, u, t.act, q0, t.lam, t.Qt, t.Rm, t.z, t.w,
+                               t.sc, t.ins)
+        assert (q, ns) == (q0, int((G[rows] != 0).any(axis=0).sum()))
+        cols = np.sort(t.sc[:ns])
+        np.testing.assert_array_equal(t.sc[:ns], cols)
+        Q = np.zeros((q, m))
+        Q[:, cols] = t.Qt[:q][:, cols]
+        np.testing.assert_allclose(Q.T @ np.triu(t.Rm[:q, :q]), G[rows].T, atol=1e-12 * (
+            1 + np.abs(G).max()))
+        out.append((u, t.lam[:q].copy()))
+    np.testing.assert_allclose(out[0][0], out[1][0], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(out[0][1], out[1][1], rtol=1e-9, atol=1e-300)
