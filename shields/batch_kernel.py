@@ -74,6 +74,16 @@ def _body_rows(x, P, bI, bJ, beta, ratio, dist, margin, alpha, Gb, hx, K, bm,
 
 
 @kernel(inline="always")
+def _hmax(hx, K):  # pragma: no cover - compiled
+    """``max(1, |hx[:K]|)``: the scale of the acceptance check (as ``QPSolver``'s)."""
+    hmax = 1.0
+    for k in range(K):
+        if abs(hx[k]) > hmax:
+            hmax = abs(hx[k])
+    return hmax
+
+
+@kernel(inline="always")
 def _qp(rp, ci, cv, cols, hx, K, un, u, warm, act_b, nact, qs, max_iter,
         accept):  # pragma: no cover - compiled
     """:func:`shields.batch_qp.dual_qp` (warm-started from ``act_b[:nact]`` when ``warm``)
@@ -91,12 +101,8 @@ def _qp(rp, ci, cv, cols, hx, K, un, u, warm, act_b, nact, qs, max_iter,
         act[k] = act_b[k]
     st, it, q, nc = dual_qp(rp, ci, cv, cols[0], cols[1], cols[2], hx, un, u, qs, q0,
                             max_iter)
-    hmax = 1.0
-    for k in range(K):
-        if abs(hx[k]) > hmax:
-            hmax = abs(hx[k])
     res = cand_residual(rp, ci, cv, hx, u, rows, nc)  # (= csr_residual's, clipped at 0)
-    if st != 0 or not (res <= accept * hmax):
+    if st != 0 or not (res <= accept or res <= accept * _hmax(hx, K)):  # (_hmax >= 1)
         return False, 0.0, it, 0, True
     held = True
     for k in range(nact):

@@ -221,6 +221,10 @@ class QPSolver:
         self._setup(name, float(tol), None)
 
     def _setup(self, name: str, tol: float, user: Callable | None) -> None:
+        if not 0.0 < tol < float("inf"):
+            raise ValueError(f"QPSolver: tol must be a positive finite number (the accepted "
+                             f"residual, scaled by max(1, |h|)), got {tol!r}; the default "
+                             f"is 1e-8")
         if user is not None:
             entry = _Backend(name, _user_factory(user), True, user)
         else:

@@ -245,6 +245,14 @@ def test_register_solver_refuses_bad_names(bad):
         register_solver(bad, _daqp_rows)
 
 
+@pytest.mark.parametrize("tol", [0.0, -1e-8, float("nan"), float("inf")])
+def test_qp_solver_refuses_a_tolerance_that_is_not_positive_and_finite(tol):
+    """The accepted residual is ``tol * max(1, |h|)``: zero, negative or NaN would refuse
+    every solve (or, compiled, accept by another rule); a clear error instead."""
+    with pytest.raises(ValueError, match="tol must be a positive finite number"):
+        QPSolver("daqp", tol=tol)
+
+
 def test_register_solver_refuses_non_callables():
     with pytest.raises(TypeError, match=r"solve must be callable solve\(P, q, G, h\)"):
         register_solver("test-not-callable", 3)
