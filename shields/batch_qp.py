@@ -321,7 +321,7 @@ def dual_qp(rp, ci, cv, cp, cr, ck, h, r, u, qs, q0, max_iter):  # pragma: no co
     m = u.shape[0]
     act, rc, dr = qs.act, qs.rc, qs.z
     q, ns = warm_start(rp, ci, cv, h, r, u, act, q0, qs.lam, qs.Qt, qs.Rm, qs.z, qs.w,
-                       qs.sc, qs.ins)
+                       qs.sc, qs.ins) if q0 > 0 else (0, 0)
     if q == 0:  # else: the rows violated at r on disjoint columns (dual feasible)
         q, ns = disjoint_start(rp, ci, cv, r, qs.s0, u, act,
                                _disjoint_rows(rp, ci, cv, h, qs.s0, act, qs.cand, qs.z, m),

@@ -108,21 +108,31 @@ def rebuild_qr(rp, ci, cv, act, q, Qt, Rm, z, w, sc, ns):  # pragma: no cover - 
 
 
 @kernel(inline="always")
+def _start_cols(rp, ci, r, u, act, q0, sc, ins, Qt):  # pragma: no cover - compiled
+    """A start's prologue: ``u = r``, the column set emptied, then the columns of the
+    rows ``act[:q0]`` into ``sc`` (ascending); their count ``ns``.
+    """
+    for j in range(u.shape[0]):
+        ins[j] = False
+        u[j] = r[j]
+    ns = 0
+    for k in range(q0):
+        ns = add_cols(rp, ci, act[k], sc, ns, ins, Qt, 0)
+    return ns
+
+
+@kernel(inline="always")
 def warm_start(rp, ci, cv, h, r, u, act, q0, lam, Qt, Rm, z, w, sc, ins):  # pragma: no cover
     """``u``, ``lam`` of the equality-constrained problem on ``act[:q0]``
     (``u = r - G_A^T lam``, ``G_A G_A^T lam = G_A r - h_A``); ``(q, ns)``: the size of
     the active set kept (0: the start is not dual feasible, ``u = r``) and of the
     column set it leaves (empty when it is not kept).
     """
-    m = u.shape[0]
-    for j in range(m):
-        ins[j] = False
-        u[j] = r[j]
-    if q0 <= 0 or q0 > m:
+    if q0 > u.shape[0]:
+        q0 = 0
+    ns = _start_cols(rp, ci, r, u, act, max(q0, 0), sc, ins, Qt)
+    if q0 <= 0:
         return 0, 0
-    ns = 0
-    for k in range(q0):
-        ns = add_cols(rp, ci, act[k], sc, ns, ins, Qt, 0)
     ok = rebuild_qr(rp, ci, cv, act, q0, Qt, Rm, z, w, sc, ns)
     if ok:
         for k in range(q0):  # Rm^T y = G_A r - h_A (forward), then Rm lam = y (back)
@@ -158,13 +168,7 @@ def disjoint_start(rp, ci, cv, r, s0, u, act, q0, lam, Qt, Rm, sc, ins):  # prag
     norms), each multiplier ``s0 / |g|^2 > 0`` and ``u`` is ``r`` with each row's own
     projection. Always kept: returns ``(q0, ns)``.
     """
-    m = u.shape[0]
-    for j in range(m):
-        ins[j] = False
-        u[j] = r[j]
-    ns = 0
-    for k in range(q0):
-        ns = add_cols(rp, ci, act[k], sc, ns, ins, Qt, 0)
+    ns = _start_cols(rp, ci, r, u, act, q0, sc, ins, Qt)
     for k in range(q0):
         a = act[k]
         for jj in range(ns):
