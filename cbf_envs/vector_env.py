@@ -250,7 +250,7 @@ class LassoVectorEnv(TablesPickle, VectorEnv):
             st.x[b] = x0
             st.index[b], st.cycles[b] = snap["index"], snap["cycles"]
             st.prefix[b], st.armed[b] = snap["prefix_done"], snap["armed"]
-        step_batch(*self._tables, st, self._zero_actions, mask, self._chunks)
+        step_batch(*self._tables, st, self._zero_actions, mask, self._chunks, only_reset=True)
         self._local_maps(mask)
 
     def _local_maps(self, mask: np.ndarray | None) -> None:

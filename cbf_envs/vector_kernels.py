@@ -209,27 +209,33 @@ def _observe(ot_tmpl, ot_aff_col, ot_aff_val, ot_aff_c, ot_aff_idx, ot_aff_n, ot
                    prog, out)
 
 
-def step_batch(wr, dp, tt, rp, ot, st, A, reset, chunks=1):
+def step_batch(wr, dp, tt, rp, ot, st, A, reset, chunks=1, only_reset=False):
     """Step every env ``b`` with the flat action ``A[b]`` (2N,), or reset it where
     ``reset[b]`` (``st.x[b]`` and the task fields already hold the start: the kernel
     computes the points, potentials and observation; reward 0, no termination).
+    ``only_reset``: the envs not flagged are left as they are (``reset(options=
+    {"reset_mask": mask})``), not stepped.
     ``chunks > 1`` cuts the batch into that many contiguous ranges stepped on numba's
     threads in the same compiled call (:func:`shields.threads.pieces`; each env is
     independent, the result does not depend on ``chunks``); 1 steps them serially. The
     kernel is called with the bundles' fields flattened (numba types a tuple of arrays
     slowly, an array fast).
     """
-    step_range_flat(*wr, *dp, *tt, *rp, *ot, *st, A, reset, 0, A.shape[0], pieces(chunks))
+    step_range_flat(*wr, *dp, *tt, *rp, *ot, *st, A, reset, 0, A.shape[0], pieces(chunks),
+                    only_reset)
 
 
 @kernel
-def step_range(wr, dp, tt, rp, ot, st, A, reset, b0, b1):  # pragma: no cover - compiled
+def step_range(wr, dp, tt, rp, ot, st, A, reset, b0, b1,
+               only_reset=False):  # pragma: no cover - compiled
     """:func:`step_batch` of the envs ``b0 <= b < b1`` (serial)."""
     n = st.x.shape[1]
     Pz, prog = np.empty(2 * n + 2), np.empty(3)
     g = np.empty(max(wr.bz.shape[0] + 2 * wr.pf.shape[0], 1))  # (gradient entries)
     x1, P1 = np.empty((n, 3)), np.empty((n, 2))
     for b in range(b0, b1):
+        if only_reset and not reset[b]:
+            continue
         x, P, u, met, h = st.x[b], st.P[b], st.u[b], st.met[b], st.h[b]
         st.reached[b], st.term[b], st.trunc[b], st.bad[b] = False, False, False, False
         if reset[b]:
@@ -278,11 +284,12 @@ def step_range_flat(  # pragma: no cover - compiled
         ot_aff_idx, ot_aff_n, ot_met_idx, ot_cs_idx, ot_lo, ot_hi, st_x, st_P, st_index,
         st_cycles, st_prefix, st_armed, st_best, st_since, st_phi, st_rphi, st_elapsed, st_met,
         st_h, st_obs, st_reward, st_term, st_trunc, st_cost_lit, st_cost_col, st_reached,
-        st_viol, st_bad, st_u, A, reset, b0, b1, n=1,
+        st_viol, st_bad, st_u, A, reset, b0, b1, n=1, only_reset=False,
 ):
     """step_range with the bundles' fields as arguments (see step_batch: a numba call types
     arrays fast, a tuple of arrays slowly); the bundles are rebuilt inside. ``n > 1``:
-    ``n`` contiguous pieces of ``[b0, b1)`` on numba's threads.
+    ``n`` contiguous pieces of ``[b0, b1)`` on numba's threads; ``only_reset`` as
+    step_batch's.
     """
     w = WorldRows(wr_C, wr_bz, wr_sidx, wr_kc, wr_ns, wr_midx, wr_inv, wr_sc, wr_conn,
                   wr_n_props, wr_k, wr_ri, wr_pf)
@@ -297,11 +304,11 @@ def step_range_flat(  # pragma: no cover - compiled
                    st_phi, st_rphi, st_elapsed, st_met, st_h, st_obs, st_reward, st_term,
                    st_trunc, st_cost_lit, st_cost_col, st_reached, st_viol, st_bad, st_u)
     if n <= 1:
-        step_range(w, d, t, r, o, s, A, reset, b0, b1)
+        step_range(w, d, t, r, o, s, A, reset, b0, b1, only_reset)
         return
     for c in jit.prange(n):  # (each piece: its own scratch, its own envs)
         step_range(w, d, t, r, o, s, A, reset, b0 + c * (b1 - b0) // n,
-                   b0 + (c + 1) * (b1 - b0) // n)
+                   b0 + (c + 1) * (b1 - b0) // n, only_reset)
 
 
 @kernel

@@ -110,16 +110,50 @@ def test_seeds_and_random_stage():
         vec.reset(seed=[1, 2])
 
 
-def test_reset_mask_resets_only_masked_envs():
-    vec = LassoVectorEnv(3, "corridor")
-    vec.reset(seed=0)
-    for _ in range(5):
-        vec.step(np.ones(vec.action_space.shape, np.float32))
-    before = vec.points.copy()
-    _, info = vec.reset(options={"reset_mask": np.array([False, True, False])})
-    assert info["_stage"].tolist() == [False, True, False]
-    np.testing.assert_array_equal(vec.points[0], before[0])
-    assert not np.array_equal(vec.points[1], before[1])
+@pytest.mark.parametrize("scenario", ["surveillance", "corridor"])
+def test_reset_mask_resets_only_masked_envs(scenario):
+    """``reset(options={"reset_mask": m})`` resets the masked envs and leaves the others
+    exactly as they were (state, observation, step count, stall counter): a batch with
+    partial resets follows single envs of which only the masked ones were reset, across
+    truncation at max_episode_steps (a unicycle and a single integrator)."""
+    B, steps = 3, 12
+    vec = gym.make_vec(cbf_envs.env_id(scenario), num_envs=B,
+                       vectorization_mode="vector_entry_point", max_episode_steps=steps)
+    obs, _ = vec.reset(seed=2)
+    envs, _ = _singles(scenario, B, 2, steps)
+    rng = np.random.default_rng(3)
+    done = np.zeros(B, bool)
+    seen_trunc = False
+    for t in range(40):
+        prev = obs
+        if t % 7 == 6:
+            mask = np.array([t % 2 == 0, True, False])
+            state = vec.unwrapped.states.copy()
+            obs, info = vec.reset(options={"reset_mask": mask})
+            assert info["_stage"].tolist() == mask.tolist()
+            for k, e in enumerate(envs):
+                if mask[k]:
+                    ok, ik = e.reset()
+                    np.testing.assert_array_equal(obs[k], ok)
+                    _same_info(ik, info, k, ("reset", t))
+                    done[k] = False
+                else:  # untouched: the same bits
+                    np.testing.assert_array_equal(vec.unwrapped.states[k], state[k])
+                    np.testing.assert_array_equal(obs[k], prev[k])
+        A = rng.uniform(-1, 1, vec.action_space.shape).astype(np.float32)
+        obs, rew, term, trunc, info = vec.step(A)
+        for k, e in enumerate(envs):
+            if done[k]:
+                ok, ik = e.reset()
+                rk, tk, uk = 0.0, False, False
+            else:
+                ok, rk, tk, uk, ik = e.step(A[k])
+            np.testing.assert_array_equal(obs[k], ok)
+            assert abs(rew[k] - rk) <= 1e-9 and term[k] == tk and trunc[k] == uk, (t, k)
+            _same_info(ik, info, k, t)
+        seen_trunc |= bool(trunc[2])
+        done = term | trunc
+    assert seen_trunc  # (env 2, never reset by mask, reached its time limit)
 
 
 def test_non_finite_action_is_refused_and_nothing_moves():
@@ -186,6 +220,36 @@ def test_sb3_adapter_resets_done_envs_in_the_same_step():
     assert "terminal_observation" in infos[0] and infos[0]["episode"]["l"] == 3
     first = LassoVectorEnv(1, "corridor").reset(seed=0)[0][0]
     np.testing.assert_array_equal(obs[0], first)
+
+
+def test_sb3_adapter_on_the_batch_follows_it_on_single_envs():
+    """The SB3 adapter resets the envs that end with ``reset_mask`` (staggered first
+    episodes: at different steps); on the batched env it returns what it returns on a
+    loop of single envs (Gymnasium's SyncVectorEnv): the same observations, rewards,
+    dones and episode lengths, so the other envs' episodes are not cut short."""
+    B, steps = 3, 12
+    eid = cbf_envs.env_id("surveillance")
+    batched = LassoVectorEnv(B, "surveillance", max_episode_steps=steps)
+    loop = LassoVectorEnv(B, env_fn=lambda: gym.make(eid, max_episode_steps=steps),
+                          max_episode_steps=steps)
+    assert (batched.mode, loop.mode) == ("batched", "loop")
+    venvs = [to_sb3(v, first_lengths=[5, None, 9]) for v in (batched, loop)]
+    for v in venvs:
+        v.seed(4)
+    o = [v.reset() for v in venvs]
+    np.testing.assert_array_equal(o[0], o[1])
+    rng = np.random.default_rng(5)
+    lengths = [[], []]
+    for _ in range(40):
+        A = rng.uniform(-1, 1, (B, 6)).astype(np.float32)
+        out = [v.step(A) for v in venvs]
+        for j in range(3):
+            np.testing.assert_allclose(out[0][j], out[1][j], atol=1e-9, rtol=0)
+        for k, v in enumerate(out):
+            lengths[k] += [(b, i["episode"]["l"]) for b, i in enumerate(v[3]) if "episode" in i]
+    assert lengths[0] == lengths[1]
+    assert {b for b, _ in lengths[0]} == {0, 1, 2}
+    assert (2, steps) in lengths[0]  # (a whole episode next to the others' resets)
 
 
 def test_train_vec_batched(tmp_path):
