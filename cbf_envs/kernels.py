@@ -27,7 +27,7 @@ import numpy as np
 from shields.jit import kernel
 
 __all__ = ["signed_min", "neg_sum_min", "to_action", "outside", "encode", "encode_plan",
-           "ObsPlan"]
+           "ObsPlan", "NO_SC"]
 
 
 @kernel
@@ -106,12 +106,18 @@ class ObsPlan(NamedTuple):
     hi: np.ndarray
 
 
+#: ``sc`` of :func:`encode` when the caller has no sines and cosines of the headings.
+NO_SC = np.empty((0, 2))
+
+
 @kernel(inline="always")
-def encode_plan(p, P, met, x, prog, out):  # pragma: no cover - compiled
+def encode_plan(p, P, met, x, sc, prog, out):  # pragma: no cover - compiled
     """:meth:`cbf_envs.observation.ObservationBuilder.encode` into ``out`` (float32) by the
     :class:`ObsPlan` ``p``: the template; the affine entries; the metrics ``met``; the
-    headings' cos, sin; the three progress entries ``prog`` last; clipped to
-    ``[lo, hi]``.
+    headings' cos, sin (``sc[i] = sin, cos`` of ``x[i, 2]`` where the caller keeps
+    them, else an empty ``sc``: computed here); the three progress entries ``prog``
+    last; clipped to ``[lo, hi]`` (one pass over the whole, which the compiler
+    vectorises: measured no slower than a clip at each scattered write).
     """
     k = out.shape[0]
     for j in range(k):
@@ -123,8 +129,12 @@ def encode_plan(p, P, met, x, prog, out):  # pragma: no cover - compiled
         out[p.met_idx[r]] = met[r]
     if p.uni:
         for i in range(x.shape[0]):
-            out[p.cs_idx[2 * i]] = math.cos(x[i, 2])
-            out[p.cs_idx[2 * i + 1]] = math.sin(x[i, 2])
+            if sc.shape[0]:
+                out[p.cs_idx[2 * i]] = sc[i, 1]
+                out[p.cs_idx[2 * i + 1]] = sc[i, 0]
+            else:
+                out[p.cs_idx[2 * i]] = math.cos(x[i, 2])
+                out[p.cs_idx[2 * i + 1]] = math.sin(x[i, 2])
     for j in range(3):
         out[k - 3 + j] = prog[j]
     lo, hi = p.lo, p.hi
@@ -137,9 +147,9 @@ def encode_plan(p, P, met, x, prog, out):  # pragma: no cover - compiled
 
 @kernel(inline="always")
 def encode(tmpl, aff_col, aff_val, aff_c, aff_idx, met_idx, uni, cs_idx, lo, hi, P, met, x,
-           prog, out):  # pragma: no cover - compiled
+           sc, prog, out):  # pragma: no cover - compiled
     """:func:`encode_plan` with its :class:`ObsPlan` passed as fields (the call boundary:
-    ``encode(*plan, P, met, x, prog, out)``).
+    ``encode(*plan, P, met, x, sc, prog, out)``).
     """
     encode_plan(ObsPlan(tmpl, aff_col, aff_val, aff_c, aff_idx, met_idx, uni, cs_idx, lo, hi),
-                P, met, x, prog, out)
+                P, met, x, sc, prog, out)

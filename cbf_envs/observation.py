@@ -250,9 +250,10 @@ class ObservationBuilder:
                 1.0 + t.lasso_potential(P) / D if D > 0 else 1.0, t.phi)
         o = np.empty(self.size, dtype=np.float32)
         if self._local is None:
-            kernels.encode(*self._obs_plans[t.index], P, t.world(P)[0], x, prog, o)
+            kernels.encode(*self._obs_plans[t.index], P, t.world(P)[0], x, kernels.NO_SC, prog,
+                           o)
             return o
-        kernels.encode(*self._obs_plans[t.index], P, t.world(P)[0], x, prog,
+        kernels.encode(*self._obs_plans[t.index], P, t.world(P)[0], x, kernels.NO_SC, prog,
                        o[: self.base_size])
         o[self.base_size:] = self._local.encode(P).reshape(-1)
         return o

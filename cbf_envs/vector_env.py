@@ -108,6 +108,7 @@ class LassoVectorEnv(TablesPickle, VectorEnv):
             np.zeros((B, t.obs_builder.size), np.float32), np.zeros(B), np.zeros(B, bool),
             np.zeros(B, bool), np.zeros(B), np.zeros(B), np.zeros(B, bool),
             np.zeros((B, tt.sel_idx.shape[2]), bool), np.zeros(B, bool), np.zeros((B, n, 2)),
+            np.zeros((B, n, 2)),
         )
         task = t.sim.task
         # (object, as Gymnasium's vector info of str values: a take copies B references,

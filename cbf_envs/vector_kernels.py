@@ -1,9 +1,10 @@
 """Compiled kernels of the batched env (:mod:`cbf_envs.vector`): B envs x N robots.
 
 One call of :func:`step_batch` does the whole step of every env of the batch: the
-action's clip and scaling into the input limits (:func:`shields.jit.clip_saturate`),
-the dynamics (the unicycle's exact step, :func:`shields.jit.unicycle_advance`, or
-``p + u dt``), the arena wall, the evaluation of every proposition
+action's clip and scaling into the input limits (:func:`shields.jit.clip_saturate`'s
+robot body :func:`shields.dynkernels.clip_one`), the dynamics (the unicycle's exact step,
+:func:`shields.jit.unicycle_advance`'s robot body :func:`shields.dynkernels.advance_one`,
+or ``p + u dt``), the arena wall, the evaluation of every proposition
 (:func:`shields.rowkernels.table_values_metric` on the :class:`shields.fast.RowSet`
 row table of :class:`cbf_envs.task.Task`: the quadratic rows' compact form and the
 point rows of shapes with a kernel of their own, a rectangle's say), the task's cost,
@@ -17,6 +18,11 @@ formula is the single env's own kernel: the task, reward and wall are
 source, same arithmetic), so a batch of B envs follows B single envs to the last bit
 (``tests/test_vector.py``, ``tests/test_task_kernels.py``).
 
+A unicycle's heading enters the input limits, the dynamics and the observation as its
+sine and cosine: the batch keeps them (``BatchState.sc``, computed once when the heading
+changes, at a reset or a step) instead of computing them three times a step, the same
+``math.sin`` / ``math.cos`` values the single env computes at each use, so the same bits.
+
 Inputs are grouped in named bundles (``NamedTuple`` of arrays, which numba takes as
 typed tuples): :class:`WorldRows` (the propositions' rows), :class:`DynParams`,
 :class:`~cbf_envs.task_kernels.TaskTables` (the task's own: per objective the
@@ -29,6 +35,7 @@ tables of different lengths are padded to the longest, with a count per objectiv
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -36,6 +43,7 @@ import numpy as np
 from cbf_envs import kernels, task_kernels
 from cbf_envs.task_kernels import TaskTables
 from shields import jit, rowkernels
+from shields.dynkernels import advance_one, clip_one
 from shields.jit import kernel
 from shields.threads import default_chunks, pieces
 
@@ -133,6 +141,7 @@ class BatchState(NamedTuple):
     viol: np.ndarray    # (B, max sigma) bool: literal j of Sigma_i violated
     bad: np.ndarray     # (B,) bool: a non-finite action entry (state unchanged)
     u: np.ndarray       # (B, N, 2) applied velocities
+    sc: np.ndarray      # (B, N, 2) sin, cos of the headings x[..., 2] (a unicycle)
 
 
 def _inlined(f):
@@ -144,8 +153,6 @@ def _inlined(f):
     return kernel(inline="always")(getattr(f, "py_func", f))
 
 
-_clip_saturate = _inlined(jit.clip_saturate)
-_unicycle_advance = _inlined(jit.unicycle_advance)
 _values_metric = _inlined(rowkernels.table_values_metric)
 _rows_values_metric = _inlined(jit.rows_values_metric)
 _nid_points = _inlined(jit.nid_points)
@@ -168,24 +175,47 @@ def world_eval(C, bz, sidx, kc, ns, ri, pf, midx, inv, sc, conn, P, Pz, g, h,
 
 
 @kernel(inline="always")
-def _points(uni, x, l, P):  # pragma: no cover - compiled
-    """The labelled points of the state ``x`` (``Dynamics.point``)."""
+def _points(uni, x, l, P, sc):  # pragma: no cover - compiled
+    """The labelled points of the state ``x`` (``Dynamics.point``) and, for a unicycle,
+    the headings' sin, cos ``sc``.
+    """
     if uni:
         _nid_points(x, l, P)
+        for a in range(x.shape[0]):
+            sc[a, 0], sc[a, 1] = math.sin(x[a, 2]), math.cos(x[a, 2])
     else:
         for a in range(x.shape[0]):
             P[a, 0], P[a, 1] = x[a, 0], x[a, 1]
 
 
 @kernel(inline="always")
-def _advance(uni, x, u, dt, l, arena, x1, P1, P):  # pragma: no cover - compiled
-    """``Simulation.step``'s dynamics and wall, in place on ``x``, ``P``."""
+def _saturate(a, scale, uni, inv_a, prm, hinv, sc, u):  # pragma: no cover - compiled
+    """``Dynamics.clip_saturate`` of the flat action ``a`` into ``u`` (N, 2) at the
+    headings of ``sc`` (:func:`shields.jit.clip_saturate` robot by robot, on the sines
+    and cosines the step keeps); -1 where an entry is not finite.
+    """
+    code = 0
+    for r in range(u.shape[0]):
+        sn, cs = (sc[r, 0], sc[r, 1]) if uni else (0.0, 0.0)
+        u[r, 0], u[r, 1], c = clip_one(a[2 * r], a[2 * r + 1], 1.0, scale, sn, cs, uni,
+                                       inv_a, prm, hinv)
+        if c < 0:
+            code = -1
+    return code
+
+
+@kernel(inline="always")
+def _advance(uni, x, u, dt, l, arena, sc, P):  # pragma: no cover - compiled
+    """``Simulation.step``'s dynamics and wall, in place on ``x``, ``P`` and the headings'
+    sin, cos ``sc`` (:func:`shields.jit.unicycle_advance` robot by robot).
+    """
     n = x.shape[0]
     if uni:
-        _unicycle_advance(x, u, dt, l, x1, P1)
         for a in range(n):
-            x[a, 0], x[a, 1], x[a, 2] = x1[a, 0], x1[a, 1], x1[a, 2]
-            P[a, 0], P[a, 1] = P1[a, 0], P1[a, 1]
+            x[a, 0], x[a, 1], th, P[a, 0], P[a, 1] = advance_one(
+                x[a, 0], x[a, 1], x[a, 2], sc[a, 0], sc[a, 1], u[a, 0], u[a, 1], dt, l)
+            x[a, 2] = th
+            sc[a, 0], sc[a, 1] = math.sin(th), math.cos(th)
     else:
         for a in range(n):
             x[a, 0] = x[a, 0] + u[a, 0] * dt
@@ -197,7 +227,7 @@ def _advance(uni, x, u, dt, l, arena, x1, P1, P):  # pragma: no cover - compiled
 
 @kernel(inline="always")
 def _observe(ot_tmpl, ot_aff_col, ot_aff_val, ot_aff_c, ot_aff_idx, ot_aff_n, ot_met_idx,
-             ot_cs_idx, ot_lo, ot_hi, i, P, met, x, uni, prog, prefix, lp, D, phi,
+             ot_cs_idx, ot_lo, ot_hi, i, P, met, x, sc, uni, prog, prefix, lp, D, phi,
              out):  # pragma: no cover - compiled
     """:func:`cbf_envs.kernels.encode` of objective ``i`` with its progress entries."""
     prog[0] = 1.0 if prefix else 0.0
@@ -206,7 +236,7 @@ def _observe(ot_tmpl, ot_aff_col, ot_aff_val, ot_aff_c, ot_aff_idx, ot_aff_n, ot
     na = ot_aff_n[i]
     kernels.encode(ot_tmpl[i], ot_aff_col[i, :na], ot_aff_val[i, :na], ot_aff_c[i, :na],
                    ot_aff_idx[i, :na], ot_met_idx, uni, ot_cs_idx, ot_lo, ot_hi, P, met, x,
-                   prog, out)
+                   sc, prog, out)
 
 
 def step_batch(wr, dp, tt, rp, ot, st, A, reset, chunks=1, only_reset=False):
@@ -232,20 +262,18 @@ def step_range(wr, dp, tt, rp, ot, st, A, reset, b0, b1,
     n = st.x.shape[1]
     Pz, prog = np.empty(2 * n + 2), np.empty(3)
     g = np.empty(max(wr.bz.shape[0] + 2 * wr.pf.shape[0], 1))  # (gradient entries)
-    x1, P1 = np.empty((n, 3)), np.empty((n, 2))
     for b in range(b0, b1):
         if only_reset and not reset[b]:
             continue
-        x, P, u, met, h = st.x[b], st.P[b], st.u[b], st.met[b], st.h[b]
+        x, P, u, met, h, sc = st.x[b], st.P[b], st.u[b], st.met[b], st.h[b], st.sc[b]
         st.reached[b], st.term[b], st.trunc[b], st.bad[b] = False, False, False, False
         if reset[b]:
-            _points(dp.uni, x, dp.l, P)
-        elif _clip_saturate(A[b], 1.0, dp.scale, x, dp.uni, dp.inv_a, dp.prm, dp.hinv,
-                            u) < 0:
+            _points(dp.uni, x, dp.l, P, sc)
+        elif _saturate(A[b], dp.scale, dp.uni, dp.inv_a, dp.prm, dp.hinv, sc, u) < 0:
             st.bad[b] = True
             continue
         else:
-            _advance(dp.uni, x, u, dp.dt, dp.l, dp.arena, x1, P1, P)
+            _advance(dp.uni, x, u, dp.dt, dp.l, dp.arena, sc, P)
         world_eval(wr.C, wr.bz, wr.sidx, wr.kc, wr.ns, wr.ri, wr.pf, wr.midx, wr.inv, wr.sc,
                    wr.conn, P, Pz, g, h, met)
         i0 = st.index[b]  # -- Task.update, LassoReward (task_kernels: the single env's)
@@ -269,7 +297,7 @@ def step_range(wr, dp, tt, rp, ot, st, A, reset, b0, b1,
             st.elapsed[b] += 1
             st.trunc[b] = rp.max_steps > 0 and st.elapsed[b] >= rp.max_steps
         _observe(ot.tmpl, ot.aff_col, ot.aff_val, ot.aff_c, ot.aff_idx, ot.aff_n, ot.met_idx,
-                 ot.cs_idx, ot.lo, ot.hi, i, P, met, x, dp.uni, prog, st.prefix[b], lp, rp.D,
+                 ot.cs_idx, ot.lo, ot.hi, i, P, met, x, sc, dp.uni, prog, st.prefix[b], lp, rp.D,
                  phi, st.obs[b, : ot.tmpl.shape[1]])  # (a local map: the tail, after)
 
 
@@ -284,7 +312,7 @@ def step_range_flat(  # pragma: no cover - compiled
         ot_aff_idx, ot_aff_n, ot_met_idx, ot_cs_idx, ot_lo, ot_hi, st_x, st_P, st_index,
         st_cycles, st_prefix, st_armed, st_best, st_since, st_phi, st_rphi, st_elapsed, st_met,
         st_h, st_obs, st_reward, st_term, st_trunc, st_cost_lit, st_cost_col, st_reached,
-        st_viol, st_bad, st_u, A, reset, b0, b1, n=1, only_reset=False,
+        st_viol, st_bad, st_u, st_sc, A, reset, b0, b1, n=1, only_reset=False,
 ):
     """step_range with the bundles' fields as arguments (see step_batch: a numba call types
     arrays fast, a tuple of arrays slowly); the bundles are rebuilt inside. ``n > 1``:
@@ -302,7 +330,7 @@ def step_range_flat(  # pragma: no cover - compiled
                   ot_cs_idx, ot_lo, ot_hi)
     s = BatchState(st_x, st_P, st_index, st_cycles, st_prefix, st_armed, st_best, st_since,
                    st_phi, st_rphi, st_elapsed, st_met, st_h, st_obs, st_reward, st_term,
-                   st_trunc, st_cost_lit, st_cost_col, st_reached, st_viol, st_bad, st_u)
+                   st_trunc, st_cost_lit, st_cost_col, st_reached, st_viol, st_bad, st_u, st_sc)
     if n <= 1:
         step_range(w, d, t, r, o, s, A, reset, b0, b1, only_reset)
         return

@@ -45,7 +45,8 @@ from shields.fast import RowSet  # noqa: E402
 
 DT = 0.033
 ARENA = (-1.0, 1.0, -1.0, 1.0)
-KERNELS = [k for k in J.__all__ if k not in ("ENABLED", "kernel")] + list(EK.__all__)
+KERNELS = [k for k in J.__all__ if k not in ("ENABLED", "kernel")] + [
+    k for k in EK.__all__ if callable(getattr(EK, k))]  # (not the constant NO_SC)
 TIMING = {"solve_seconds", "build_seconds"}
 
 

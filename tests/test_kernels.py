@@ -582,5 +582,10 @@ def test_kernel_inputs_are_named_bundles():
     out = np.empty(ob.size, dtype=np.float32)
     D = task.lasso_bound
     prog = (float(task.prefix_done), 1.0 + task.lasso_potential(Ps) / D, task.phi)
-    EK.encode_plan(plan, Ps, task.world(Ps)[0], xs, prog, out)
+    EK.encode_plan(plan, Ps, task.world(Ps)[0], xs, EK.NO_SC, prog, out)
     np.testing.assert_array_equal(out, ob.encode(xs, Ps))
+    # the headings' sines and cosines as the batched env keeps them: the same entries
+    sc = np.array([[math.sin(th), math.cos(th)] for th in xs[:, 2]])
+    out2 = np.empty_like(out)
+    EK.encode_plan(plan, Ps, task.world(Ps)[0], xs, sc, prog, out2)
+    np.testing.assert_array_equal(out2, out)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -154,6 +156,29 @@ def test_reset_mask_resets_only_masked_envs(scenario):
         seen_trunc |= bool(trunc[2])
         done = term | trunc
     assert seen_trunc  # (env 2, never reset by mask, reached its time limit)
+
+
+def test_kept_sines_and_cosines_are_those_of_the_headings():
+    """The batched step keeps each unicycle's sin, cos of its heading from step to step
+    (the input limits, the dynamics and the observation read them): after resets,
+    steps, autoresets and partial resets they are ``math.sin``/``math.cos`` of the
+    heading, to the bit."""
+    vec = LassoVectorEnv(4, "surveillance", max_episode_steps=9)
+    vec.reset(seed=0)
+    rng = np.random.default_rng(0)
+
+    def check():
+        th = vec.states[..., 2]
+        want = np.stack([np.vectorize(math.sin)(th), np.vectorize(math.cos)(th)], axis=-1)
+        np.testing.assert_array_equal(vec._st.sc, want)
+
+    check()
+    for t in range(25):
+        vec.step(rng.uniform(-1, 1, vec.action_space.shape))
+        check()
+        if t == 12:
+            vec.reset(options={"reset_mask": np.array([True, False, True, False])})
+            check()
 
 
 def test_non_finite_action_is_refused_and_nothing_moves():
