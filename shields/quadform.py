@@ -31,10 +31,12 @@ loop evaluates every row and writes its gradient into the QP's matrix
 (:func:`shields.rowkernels.table_fill`), with no size cap. The last column is the row's
 **kind**: ``+-1`` where its coefficients are exactly ``+-`` those of a plain pair distance
 (``C = +-2 [[I, -I], [-I, I]]``, no constant; the collision rows, 190 of swarm20's 210
-ZCBF rows), 0 otherwise. The row kernels evaluate a row of kind ``k != 0`` by its closed
-form ``g = k 2 (p_a - p_b, p_b - p_a)``, which gives the generic loop's numbers (the
-same operations on the nonzero coefficients; the value sums the same products in the same
-order) with a quarter of its work (:func:`shields.rowkernels._row`).
+ZCBF rows), 2 where a four-slot table holds a one-point row (a disc's, an ellipse's: its
+slots 2, 3 are the zero pad), 0 otherwise. The row kernels evaluate a row of kind ``+-1``
+by its closed form ``g = k 2 (p_a - p_b, p_b - p_a)``, which gives the generic loop's
+numbers (the same operations on the nonzero coefficients; the value sums the same
+products in the same order) with a quarter of its work, and a row of kind 2 on its two
+slots with the loop's bits (:func:`shields.rowkernels._row`).
 """
 
 from __future__ import annotations
@@ -77,8 +79,10 @@ def compact_form(q: np.ndarray, metric: bool, size: int) -> tuple:
         kc[r] = sg * (cst + e * d1 * d1 - c @ M @ c)
         C[r, :, :ns] = 2.0 * Qr
         C[r, :, ns] = br
-        C[r, :, ns + 1] = _kind(C[r, :, : ns + 1], ns) if w != 0 else 0.0
+        C[r, :, ns + 1] = _kind(C[r, :, : ns + 1], ns, w != 0)
         bz[r] = br
+    C += 0.0  # (no -0.0 coefficient: a kind-2 row's pad then adds exactly +0.0)
+    bz += 0.0
     return (C.reshape(kq * ns, ns + 2), bz.reshape(-1), sidx.reshape(-1), kc,
             np.full(ns, 0.5), ns)
 
@@ -86,11 +90,17 @@ def compact_form(q: np.ndarray, metric: bool, size: int) -> tuple:
 _PAIR = 2.0 * np.block([[np.eye(2), -np.eye(2)], [-np.eye(2), np.eye(2)]])
 
 
-def _kind(blk: np.ndarray, ns: int) -> float:
+def _kind(blk: np.ndarray, ns: int, two_points: bool) -> float:
     """A row's kind (module docstring): +-1 for +-the pair-distance coefficients and no
-    constant (``blk[:, ns]``, which is also the row's ``bz``).
+    constant (``blk[:, ns]``, which is also the row's ``bz``); 2 for a one-point row in a
+    four-slot table (its slots 2, 3 the zero pad, every coefficient on them 0); else 0.
     """
-    if ns != 4 or blk[:, ns].any():
+    if ns != 4:
+        return 0.0
+    if not two_points:
+        pad_free = not blk[2:, : ns + 1].any() and not blk[:, 2:ns].any()
+        return 2.0 if pad_free else 0.0
+    if blk[:, ns].any():
         return 0.0
     for k in (1.0, -1.0):
         if np.array_equal(blk[:, :ns], k * _PAIR):

@@ -157,32 +157,73 @@ def _pair_value(p0, p1, p2, p3, g0, g1, bz, b, c):  # pragma: no cover - compile
     return 0.5 * acc + c
 
 
+@kernel(inline="always")
+def _point(C, Pz, sidx, b):  # pragma: no cover - compiled
+    """A one-point row's slot coordinates and its two gradient entries (kind 2: slots 2,
+    3 are the zero pad, with zero coefficients): :func:`_row`'s loop on its nonzero
+    coefficients, with the exact zeros the loop adds (``+ 0.0``: the sign of a zero sum
+    too).
+    """
+    p0 = Pz[sidx[b]]
+    p1 = Pz[sidx[b + 1]]
+    s0 = C[b, 4] + C[b, 0] * p0 + C[b, 1] * p1 + 0.0
+    s1 = C[b + 1, 4] + C[b + 1, 0] * p0 + C[b + 1, 1] * p1 + 0.0
+    return p0, p1, s0, s1
+
+
+@kernel(inline="always")
+def _point_value(p0, p1, s0, s1, bz, b, c):  # pragma: no cover - compiled
+    """Its value, ``(g + bz) . z / 2 + c``, summed in :func:`_row`'s order (the pad's
+    terms are ``+ 0.0``).
+    """
+    acc = 0.0 + (s0 + bz[b]) * p0
+    acc += (s1 + bz[b + 1]) * p1
+    acc += 0.0
+    return 0.5 * acc + c
+
+
 @kernel(inline="always")  # (a call per row would cost more than the row)
 def _row(C, bz, sidx, kc, ns, Pz, r, out, idx, sign):  # pragma: no cover - compiled
     """Row ``r`` of the compact form: ``sign * g[i]`` into ``out[idx[i]]`` (``out[i]``
     for an empty ``idx``) for its entries ``i = r*ns + t``, where
     ``g[i] = C[i, :ns] . Pz[sidx[r*ns : r*ns+ns]] + C[i, ns]``; returns its polynomial
     value ``(g + bz)[r*ns : r*ns+ns] . Pz[sidx[...]] / 2 + kc[r]``. A row of kind
-    ``k != 0`` (a pair distance, :mod:`shields.quadform`) by its closed form, with the
-    same numbers and a quarter of the work.
+    ``k = +-1`` (a pair distance, :mod:`shields.quadform`) by its closed form, with the
+    same numbers and a quarter of the work; a row of kind 2 (one point: a disc's, an
+    ellipse's) on its two slots, with the same bits.
     """
     b = r * ns
-    # a pair-distance row (its kind C[b, ns + 1] = k != 0, shields.quadform) by its closed
+    # a pair-distance row (its kind C[b, ns + 1] = k = +-1, shields.quadform) by its closed
     # form; (two branches: with a branch on idx inside one, the whole fill ran 10x slower)
-    if ns == 4 and idx.shape[0] > 0 and C.shape[1] > 5 and C[b, 5] != 0.0:
+    if ns == 4 and idx.shape[0] > 0 and C.shape[1] > 5 and abs(C[b, 5]) == 1.0:
         p0, p1, p2, p3, g0, g1 = _pair(C[b, 5], Pz, sidx, b)
         out[idx[b]] = sign * g0
         out[idx[b + 1]] = sign * g1
         out[idx[b + 2]] = sign * -g0
         out[idx[b + 3]] = sign * -g1
         return _pair_value(p0, p1, p2, p3, g0, g1, bz, b, kc[r])
-    if ns == 4 and idx.shape[0] == 0 and C.shape[1] > 5 and C[b, 5] != 0.0:
+    if ns == 4 and idx.shape[0] == 0 and C.shape[1] > 5 and abs(C[b, 5]) == 1.0:
         p0, p1, p2, p3, g0, g1 = _pair(C[b, 5], Pz, sidx, b)
         out[b] = sign * g0
         out[b + 1] = sign * g1
         out[b + 2] = sign * -g0
         out[b + 3] = sign * -g1
         return _pair_value(p0, p1, p2, p3, g0, g1, bz, b, kc[r])
+    # a one-point row of a four-slot table (kind 2, shields.quadform): its two slots
+    if ns == 4 and idx.shape[0] > 0 and C.shape[1] > 5 and C[b, 5] == 2.0:
+        p0, p1, s0, s1 = _point(C, Pz, sidx, b)
+        out[idx[b]] = sign * s0
+        out[idx[b + 1]] = sign * s1
+        out[idx[b + 2]] = sign * 0.0
+        out[idx[b + 3]] = sign * 0.0
+        return _point_value(p0, p1, s0, s1, bz, b, kc[r])
+    if ns == 4 and idx.shape[0] == 0 and C.shape[1] > 5 and C[b, 5] == 2.0:
+        p0, p1, s0, s1 = _point(C, Pz, sidx, b)
+        out[b] = sign * s0
+        out[b + 1] = sign * s1
+        out[b + 2] = sign * 0.0
+        out[b + 3] = sign * 0.0
+        return _point_value(p0, p1, s0, s1, bz, b, kc[r])
     acc = 0.0
     for t in range(ns):
         i = b + t

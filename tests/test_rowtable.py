@@ -288,10 +288,12 @@ def test_a_point_row_out_of_the_team_is_a_clear_error():
 
 def test_pair_distance_rows_take_their_closed_form_with_the_loops_numbers():
     """Rows whose coefficients are +- a plain pair distance's carry the kind +-1 in the
-    compact form's last column (others 0: connectivity, a scaled metric, discs) and are
-    evaluated by the closed form (shields.rowkernels._row): the same values and gradient
-    entries as the generic loop on the same rows (the table without that column), with
-    and without a placement index, robots apart and on top of each other."""
+    compact form's last column, one-point rows (discs, ellipses) the kind 2, others 0
+    (connectivity, a scaled metric); the first two are evaluated by their closed forms
+    (shields.rowkernels._row): the same values and gradient entries as the generic loop
+    on the same rows (the table without that column; kind 2 to the bit, the sign of a
+    zero too), with and without a placement index, robots apart, on top of each other and at
+    a region's centre."""
     from shields.barriers import Connectivity
 
     n = 5
@@ -304,13 +306,16 @@ def test_pair_distance_rows_take_their_closed_form_with_the_loops_numbers():
     n_pairs = n * (n - 1) // 2
     assert C.shape[1] == ns + 2
     assert (kinds[:n_pairs] == 1.0).all() and (kinds[n_pairs: n_pairs + 3] == -1.0).all()
-    assert (kinds[n_pairs + 3:] == 0.0).all()  # connectivity and the regions: generic
+    assert (kinds[n_pairs + 3: n_pairs + 5] == 0.0).all()  # connectivity: generic
+    assert (kinds[n_pairs + 5:] == 2.0).all()  # the disc and the ellipse: one point
     rng = np.random.default_rng(4)
     m = len(kc) * ns
     for trial in range(30):
         P = rng.uniform(-1.5, 1.5, (n, 2))
         if trial % 5 == 0:
             P[1] = P[0]  # two robots on top of each other
+        if trial % 3 == 0:
+            P[1], P[4] = (0.3, -0.2), (0.1, 0.4)  # at the centres: zero gradients
         Pz = RowSet.padded(P)
         for idx in (np.zeros(0, np.intp), rng.permutation(m + 7)[:m].astype(np.intp)):
             out = []
@@ -321,13 +326,24 @@ def test_pair_distance_rows_take_their_closed_form_with_the_loops_numbers():
             (g1, h1), (g2, h2) = out
             np.testing.assert_array_equal(g1, g2)
             np.testing.assert_array_equal(h1, h2)
+            one = np.flatnonzero(kinds == 2.0)  # (kind 2: the sign of a zero too)
+            at = (one[:, None] * ns + np.arange(ns)).ravel()
+            at = idx[at] if idx.size else at
+            np.testing.assert_array_equal(g1[at].view(np.int64), g2[at].view(np.int64))
+            np.testing.assert_array_equal(h1[one].view(np.int64), h2[one].view(np.int64))
     from shields.quadform import _PAIR, _kind  # the rule itself: a constant makes it generic
 
     blk = np.zeros((4, 5))
     blk[:, :4] = _PAIR
-    assert _kind(blk, 4) == 1.0 and _kind(-blk, 4) == -1.0 and _kind(2 * blk, 4) == 0.0
+    assert _kind(blk, 4, True) == 1.0 and _kind(-blk, 4, True) == -1.0
+    assert _kind(2 * blk, 4, True) == 0.0
     blk[2, 4] = 1e-3
-    assert _kind(blk, 4) == 0.0
+    assert _kind(blk, 4, True) == 0.0
+    one = np.zeros((4, 5))
+    one[:2, :2], one[:2, 4] = -2.0 * np.eye(2), (0.6, -0.4)
+    assert _kind(one, 4, False) == 2.0 and _kind(one[:2, [0, 1, 4]], 2, False) == 0.0
+    one[0, 2] = 1e-3  # a coefficient on the pad: generic
+    assert _kind(one, 4, False) == 0.0
     want = np.array([b.evaluate(P)[0] for b in bars], dtype=object)
     h_ref = np.concatenate([np.atleast_1d(w) for w in want])
     np.testing.assert_allclose(h1[: len(h_ref)], h_ref, rtol=1e-12, atol=1e-12)
