@@ -10,7 +10,11 @@ Each figure is ``B`` over the median step time (the lowest median of 5 consecuti
 chunks, as ``agents.bench._stats``). The batched figures use the default number of
 threads (``batched.<s>.B<B>.threads``: ``CBF_ENVS_THREADS``, else the cores the load
 leaves free, :func:`shields.threads.auto_threads`); at ``B >= 64`` the 1- and 2-thread
-figures are reported too (``raw_1thread_*``, ``raw_2threads_*``, ``shielded_*``).
+figures are reported too (``raw_1thread_*``, ``raw_2threads_*``, ``shielded_*``). The
+default mode steps serially for a while when its threads lose to a serial probe
+(:class:`shields.threads.Watch`); ``raw_serial_share`` is the share of the default
+figure's calls it ran serially and ``raw_serial_spells`` its spells so far, which tell a
+default figure near the one-thread one apart from a slow kernel.
 
 **The ratio compares the same steps.** A batched env and ``B`` single envs seeded alike go
 through the same states for the same actions (to 1e-9, the equality tests), but in the
@@ -157,8 +161,12 @@ def batched_figures(out: dict, quick: bool = False, progress=None) -> dict:
                                            else []):
                 if ch is not None:
                     raw._chunks = sh._chunks = sh.env.unwrapped._chunks = ch
+                s0 = raw._watch.serial
                 t, k = _median_step(raw.step, acts, budget, 5)
                 out[f"{pre}.raw{tag}_env_steps_per_s"] = B / t
+                if ch is None and raw._chunks > 1:  # (threads.Watch: serial spells, probes)
+                    out[f"{pre}.raw_serial_share"] = (raw._watch.serial - s0) / k
+                    out[f"{pre}.raw_serial_spells"] = raw._watch.trips
                 t, k = _median_step(sh.step, acts, budget, 5)
                 out[f"{pre}.shielded{tag}_env_steps_per_s"] = B / t
             raw._chunks, sh._chunks, sh.env.unwrapped._chunks = chunks0

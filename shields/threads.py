@@ -184,11 +184,13 @@ class Watch:
     interruption) the env steps serially for ``backoff``
     seconds (10 s, doubled at every trip in a row up to 5 min, back to 10 s after a
     window the threads win). The first 4 calls, which load the kernels, are not judged.
-    The result of a step does not depend on it.
+    ``trips`` counts the serial spells, ``serial`` the calls it made serial (a benchmark
+    reads them: a spell explains a figure near the one-thread one). The result of a step
+    does not depend on it.
     """
 
     EVERY = 64
-    __slots__ = ("times", "skip", "probing", "lost", "until", "backoff")
+    __slots__ = ("times", "skip", "probing", "lost", "until", "backoff", "trips", "serial")
 
     def __init__(self) -> None:
         self.times: list[float] = []
@@ -197,6 +199,8 @@ class Watch:
         self.lost = 0
         self.until = 0.0
         self.backoff = 10.0
+        self.trips = 0  # serial spells so far
+        self.serial = 0  # calls it made serial (probes and spells), so far
 
     def pieces(self, chunks: int) -> int:
         """The pieces for the next call (:func:`pieces`; 1 for a probe or a serial spell)."""
@@ -204,10 +208,12 @@ class Watch:
             return 1
         if self.until:
             if time.monotonic() < self.until:
+                self.serial += 1
                 return 1
             self.until = 0.0
         if len(self.times) >= self.EVERY:
             self.probing = True
+            self.serial += 1
             return 1
         return pieces(chunks)
 
@@ -229,6 +235,7 @@ class Watch:
         self.lost += 1
         if self.lost >= 2:
             self.lost = 0
+            self.trips += 1
             self.until = time.monotonic() + self.backoff
             self.backoff = min(2.0 * self.backoff, 300.0)
 

@@ -404,9 +404,11 @@ def test_watch_steps_serially_for_a_while_when_threads_lose(monkeypatch):
     window(1e-4)
     window(5e-3)  # (a win in between: still not)
     assert w.pieces(2) == 2
+    assert w.trips == 0 and w.serial == 4  # (the four probes)
     window(5e-3)  # two in a row: serial for 10 s
+    assert w.trips == 1
     clock[0] += 9.9
-    assert w.pieces(2) == 1
+    assert w.pieces(2) == 1 and w.serial == 6  # (a probe, a call of the spell)
     w.record(3e-4, 1)  # (serial calls outside a probe are not judged)
     clock[0] += 0.2
     window(5e-3)
