@@ -31,6 +31,19 @@ def _same_info(single: dict, vec: dict, k: int, where):
             assert a == b, (where, key, a, b)
 
 
+def _single_steps(envs, done, A):
+    """Each single env's ``(obs, reward, term, trunc, info)`` for the action row ``A[k]``,
+    as the batch's next-step autoreset gives them (an env that ended resets instead)."""
+    out = []
+    for k, e in enumerate(envs):
+        if done[k]:
+            ok, ik = e.reset()
+            out.append((ok, 0.0, False, False, ik))
+        else:
+            out.append(e.step(A[k]))
+    return out
+
+
 @pytest.mark.parametrize("scenario, kw", [
     ("surveillance", {}), ("corridor", {}), ("priority", {}), ("swarm10", {}),
     ("surveillance_rect", {}), ("corridor", {"local_map": 5}),
@@ -55,13 +68,9 @@ def test_batch_follows_single_envs(scenario, kw):
     for t in range(T):
         A = rng.uniform(-1.3, 1.3, vec.action_space.shape).astype(np.float32)
         obs, rew, term, trunc, info = vec.step(A)
-        for k, e in enumerate(envs):
-            if done[k]:
-                ok, ik = e.reset()
-                rk, tk, uk = 0.0, False, False
-                seen_auto = True
-            else:
-                ok, rk, tk, uk, ik = e.step(A[k])
+        seen_auto |= bool(done.any())
+        for k, (ok, rk, tk, uk, ik) in enumerate(_single_steps(envs, done, A)):
+            e = envs[k]
             np.testing.assert_allclose(vec.unwrapped.points[k], e.unwrapped.sim.points(),
                                        atol=1e-9, rtol=0)
             np.testing.assert_array_equal(obs[k], ok)
@@ -144,12 +153,7 @@ def test_reset_mask_resets_only_masked_envs(scenario):
                     np.testing.assert_array_equal(obs[k], prev[k])
         A = rng.uniform(-1, 1, vec.action_space.shape).astype(np.float32)
         obs, rew, term, trunc, info = vec.step(A)
-        for k, e in enumerate(envs):
-            if done[k]:
-                ok, ik = e.reset()
-                rk, tk, uk = 0.0, False, False
-            else:
-                ok, rk, tk, uk, ik = e.step(A[k])
+        for k, (ok, rk, tk, uk, ik) in enumerate(_single_steps(envs, done, A)):
             np.testing.assert_array_equal(obs[k], ok)
             assert abs(rew[k] - rk) <= 1e-9 and term[k] == tk and trunc[k] == uk, (t, k)
             _same_info(ik, info, k, t)
