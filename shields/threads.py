@@ -14,7 +14,7 @@ import os
 import time
 
 __all__ = ["Watch", "pieces", "default_chunks", "auto_threads", "own_load", "other_load",
-           "MIN_BATCH", "MIN_WORK"]
+           "start_pool", "MIN_BATCH", "MIN_WORK"]
 
 #: Batches below this size run in one piece without a row count (the batched env's own
 #: step: ~1.4 us per surveillance env; two pieces of 16 gain ~7 us, measured in
@@ -131,6 +131,8 @@ def pieces(chunks: int) -> int:
     fork-safe: numba would end the child).
     """
     global _LAUNCH_PID
+    if _POOL_PID != os.getpid():  # (a batched kernel is called next: numba starts its pool)
+        start_pool()
     n = int(chunks)
     if n <= 1:
         return 1
@@ -142,6 +144,65 @@ def pieces(chunks: int) -> int:
     if _LAUNCH_PID is None:
         _LAUNCH_PID = os.getpid()
     return min(n, _max_threads())
+
+
+def start_pool() -> None:
+    """Start numba's thread pool now (once per process; :func:`pieces` calls it before the
+    first batched kernel), keeping this thread's OpenMP thread count as it was.
+
+    numba's ``omp`` layer sets that count (``omp_set_num_threads``) to its own thread
+    count when it starts its pool, at the first call of any ``parallel=True`` kernel,
+    even one that then runs serially. PyTorch on the same GNU OpenMP reads the same
+    count, so ``torch.set_num_threads(1)`` (what ``cbf-envs train`` sets for its small
+    MLPs) silently became 2 at the first batched ``reset``: every PPO update then ran on
+    two threads that met at a barrier after each small op. With two trainings on this
+    2-core machine that made each ~18x slower (``docs/notes/vecthreads.md``). numba's
+    own calls name their thread count, so they do not need it. Without the compiled
+    kernels, or without ``/proc/self/maps`` to find the OpenMP libraries loaded, only
+    numba's pool is started.
+    """
+    global _POOL_PID
+    if _POOL_PID == os.getpid():
+        return
+    _POOL_PID = os.getpid()
+    from shields import jit
+
+    if not jit.ENABLED:
+        return
+    from numba.np.ufunc import parallel
+
+    kept = [(lib, lib.omp_get_max_threads()) for lib in _openmp_libs()]
+    parallel._launch_threads()
+    for lib, n in kept:
+        if lib.omp_get_max_threads() != n:
+            lib.omp_set_num_threads(n)
+
+
+def _openmp_libs() -> list:
+    """The OpenMP runtimes mapped into this process (``ctypes`` handles of the loaded
+    ``libgomp``/``libomp``/``libiomp`` files; PyTorch wheels bring their own), [] where
+    ``/proc/self/maps`` cannot be read.
+    """
+    import ctypes
+
+    try:
+        with open("/proc/self/maps") as f:
+            paths = {c[5].strip() for c in (line.split(None, 5) for line in f) if len(c) == 6}
+    except OSError:
+        return []
+    libs = []
+    for path in sorted(paths):
+        name = os.path.basename(path)
+        if not name.startswith(("libgomp", "libomp", "libiomp")) or ".so" not in name:
+            continue
+        try:
+            lib = ctypes.CDLL(path)
+            lib.omp_get_max_threads.restype = ctypes.c_int
+            lib.omp_set_num_threads.argtypes = [ctypes.c_int]
+        except (OSError, AttributeError):
+            continue
+        libs.append(lib)
+    return libs
 
 
 def _parallel_ok() -> bool:
@@ -240,6 +301,8 @@ class Watch:
             self.backoff = min(2.0 * self.backoff, 300.0)
 
 
+#: The process that started numba's pool (:func:`start_pool`).
+_POOL_PID: int | None = None
 #: The process that first ran a batched kernel on numba's threads (see :func:`pieces`).
 _LAUNCH_PID: int | None = None
 #: Per process id, whether its batched kernels may use numba's threads.
