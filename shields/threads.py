@@ -156,10 +156,9 @@ def start_pool() -> None:
     count, so ``torch.set_num_threads(1)`` (what ``cbf-envs train`` sets for its small
     MLPs) silently became 2 at the first batched ``reset``: every PPO update then ran on
     two threads that met at a barrier after each small op: 11x slower training here
-    (``docs/notes/vecthreads.md``). numba's
-    own calls name their thread count, so they do not need it. Without the compiled
-    kernels, or without ``/proc/self/maps`` to find the OpenMP libraries loaded, only
-    numba's pool is started.
+    (``docs/notes/vecthreads.md``). numba's own calls name their thread count, so they
+    do not need it. Without the compiled kernels, or without ``/proc/self/maps`` to find
+    the OpenMP libraries loaded, only numba's pool is started.
     """
     global _POOL_PID
     if _POOL_PID == os.getpid():
