@@ -261,7 +261,10 @@ def ppo_wall_clock(n_envs: int = 16, steps: int = 20_000, scenario: str = "surve
     """Seconds of ``agents.train.train(... shield=True, vec=v)`` per ``v``, each in a
     fresh process (imports included alike), alternated ``repeat`` times: the lowest
     wall-clock (``ppo.<scenario>.n<N>.<v>_seconds``) and the child's CPU seconds of that
-    run (``..._cpu_seconds``: user + system, less sensitive to other processes).
+    run (``..._cpu_seconds``: user + system, less sensitive to other processes), and
+    torch's thread count at the end of each run (``..._torch_threads``: ``train`` sets 1;
+    numba's OpenMP layer once turned it into 2 behind its back, which made the batched
+    runs 11x slower: ``shields.threads.start_pool``).
     """
     import resource
 
@@ -272,17 +275,20 @@ def ppo_wall_clock(n_envs: int = 16, steps: int = 20_000, scenario: str = "surve
                 "import time, tempfile; t0 = time.perf_counter(); from agents.train import train; "
                 f"train({scenario!r}, algo='ppo', shield=True, timesteps={int(steps)}, "
                 f"n_envs={int(n_envs)}, vec={v!r}, seed=0, out=tempfile.mkdtemp(), "
-                "checkpoint_freq=10**9); print('WALL', time.perf_counter() - t0)"
+                "checkpoint_freq=10**9); print('WALL', time.perf_counter() - t0); "
+                "import torch; print('THREADS', torch.get_num_threads())"
             )
             r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
             p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                                check=True)
             r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-            wall = float([ln for ln in p.stdout.splitlines() if ln.startswith("WALL")][-1]
-                         .split()[1])
+            said = {ln.split()[0]: ln.split()[1] for ln in p.stdout.splitlines()
+                    if ln.startswith(("WALL ", "THREADS "))}
+            wall = float(said["WALL"])
             cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
             key = f"ppo.{scenario}.n{n_envs}.{v}"
             res.setdefault(key + "_runs_seconds", []).append(round(wall, 2))
+            res.setdefault(key + "_torch_threads", []).append(int(said["THREADS"]))
             if wall < res.get(key + "_seconds", float("inf")):
                 res[key + "_seconds"] = wall
                 res[key + "_cpu_seconds"] = cpu
