@@ -19,9 +19,11 @@
   totals count environment steps once.
 
 Everything that defines a run goes to ``out/config.json`` (arguments, resolved
-hyperparameters, the scenario dict, package versions); ``out/tb`` holds the TensorBoard
-logs (SB3's own scalars and those of :class:`agents.callbacks.SafetyCallback`),
-``out/checkpoints`` the periodic checkpoints, ``out/model.zip`` the final model and
+hyperparameters, the scenario dict, package versions; at the end the wall-clock and
+``torch_threads_end``, torch's thread count then, which should equal ``torch_threads``);
+``out/tb`` holds the TensorBoard logs (SB3's own scalars and those of
+:class:`agents.callbacks.SafetyCallback`), ``out/checkpoints`` the periodic
+checkpoints, ``out/model.zip`` the final model and
 ``out/metrics.json`` the callback's totals (``total_cost`` over all of training,
 interventions, episodes) and its logged history.
 """
@@ -294,7 +296,8 @@ def train(
                   agents_per_env, progress, int(critic_warmup))
     model.save(out / "model.zip")
     config.update(status="done", wall_seconds=wall, finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-                  final_timesteps=int(model.num_timesteps))
+                  final_timesteps=int(model.num_timesteps),
+                  torch_threads_end=torch.get_num_threads())  # (what torch_threads set, still?)
     _write_json(out / "config.json", config)
     return out
 

@@ -31,6 +31,8 @@ def test_train_writes_model_config_tensorboard_and_checkpoints(shielded_run):
     assert cfg["scenario_dict"]["name"] == "surveillance"
     assert "stable-baselines3" in cfg["versions"] and "torch" in cfg["versions"]
     assert cfg["algo_kwargs"]["n_steps"] == 256
+    # torch's thread count as train set it, after the batched env started numba's pool
+    assert cfg["vec"] == "batched" and cfg["torch_threads"] == cfg["torch_threads_end"] == 1
 
 
 def test_train_shielded_total_cost_is_zero(shielded_run):
