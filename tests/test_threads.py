@@ -27,7 +27,7 @@ print("RESULT", torch.get_num_threads(), numba.get_num_threads(), numba.threadin
 def test_a_batched_env_leaves_torchs_thread_count_alone():
     """numba's ``omp`` layer set the OpenMP thread count to its own when its pool started
     (the first batched ``reset``), so ``torch.set_num_threads(1)`` became 2 and every
-    PPO update ran on two threads (12x slower training here). The batched env and
+    PPO update ran on two threads (11x slower training here). The batched env and
     shield, stepped on one and on two of numba's threads, leave it at 1."""
     pytest.importorskip("torch")
     env = dict(os.environ, NUMBA_NUM_THREADS="2", CBF_ENVS_THREADS="2")
