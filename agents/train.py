@@ -19,13 +19,12 @@
   totals count environment steps once.
 
 Everything that defines a run goes to ``out/config.json`` (arguments, resolved
-hyperparameters, the scenario dict, package versions; at the end the wall-clock and
-``torch_threads_end``, torch's thread count then, which should equal ``torch_threads``);
-``out/tb`` holds the TensorBoard logs (SB3's own scalars and those of
-:class:`agents.callbacks.SafetyCallback`), ``out/checkpoints`` the periodic
-checkpoints, ``out/model.zip`` the final model and
+hyperparameters, the scenario dict, package versions); ``out/tb`` holds the TensorBoard
+logs (SB3's own scalars and those of :class:`agents.callbacks.SafetyCallback`),
+``out/checkpoints`` the periodic checkpoints, ``out/model.zip`` the final model and
 ``out/metrics.json`` the callback's totals (``total_cost`` over all of training,
-interventions, episodes) and its logged history.
+interventions, episodes), its logged history, the wall-clock and ``torch_threads_end``
+(torch's thread count after training: it should equal the config's ``torch_threads``).
 """
 
 import sys
@@ -296,8 +295,7 @@ def train(
                   agents_per_env, progress, int(critic_warmup))
     model.save(out / "model.zip")
     config.update(status="done", wall_seconds=wall, finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-                  final_timesteps=int(model.num_timesteps),
-                  torch_threads_end=torch.get_num_threads())  # (what torch_threads set, still?)
+                  final_timesteps=int(model.num_timesteps))
     _write_json(out / "config.json", config)
     return out
 
@@ -383,6 +381,7 @@ def _learn(model, venv, out: Path, algo: str, timesteps: int, checkpoint_freq: i
     """``model.learn`` with the safety callback (and checkpoints); ``metrics.json`` is
     written and the vector env closed even if training stops early. The wall seconds.
     """
+    import torch
     from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
 
     from agents.callbacks import SafetyCallback
@@ -410,6 +409,7 @@ def _learn(model, venv, out: Path, algo: str, timesteps: int, checkpoint_freq: i
         metrics = safety.summary()
         metrics["wall_seconds"] = wall
         metrics["timesteps"] = int(model.num_timesteps)
+        metrics["torch_threads_end"] = torch.get_num_threads()  # (torch_threads, still?)
         _write_json(out / "metrics.json", metrics)
         venv.close()
     return wall

@@ -32,7 +32,8 @@ def test_train_writes_model_config_tensorboard_and_checkpoints(shielded_run):
     assert "stable-baselines3" in cfg["versions"] and "torch" in cfg["versions"]
     assert cfg["algo_kwargs"]["n_steps"] == 256
     # torch's thread count as train set it, after the batched env started numba's pool
-    assert cfg["vec"] == "batched" and cfg["torch_threads"] == cfg["torch_threads_end"] == 1
+    end = json.loads((out / "metrics.json").read_text())["torch_threads_end"]
+    assert cfg["vec"] == "batched" and cfg["torch_threads"] == end == 1
 
 
 def test_train_shielded_total_cost_is_zero(shielded_run):
