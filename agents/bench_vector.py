@@ -282,8 +282,8 @@ def ppo_wall_clock(n_envs: int = 16, steps: int = 20_000, scenario: str = "surve
             p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                                check=True)
             r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-            said = {ln.split()[0]: ln.split()[1] for ln in p.stdout.splitlines()
-                    if ln.startswith(("WALL ", "THREADS "))}
+            said = dict(ln.split()[:2] for ln in p.stdout.splitlines()
+                        if ln.startswith(("WALL ", "THREADS ")))
             wall = float(said["WALL"])
             cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
             key = f"ppo.{scenario}.n{n_envs}.{v}"

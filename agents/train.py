@@ -409,7 +409,7 @@ def _learn(model, venv, out: Path, algo: str, timesteps: int, checkpoint_freq: i
         metrics = safety.summary()
         metrics["wall_seconds"] = wall
         metrics["timesteps"] = int(model.num_timesteps)
-        metrics["torch_threads_end"] = torch.get_num_threads()  # (torch_threads, still?)
+        metrics["torch_threads_end"] = torch.get_num_threads()  # (= train's torch_threads)
         _write_json(out / "metrics.json", metrics)
         venv.close()
     return wall

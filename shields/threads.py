@@ -131,7 +131,7 @@ def pieces(chunks: int) -> int:
     fork-safe: numba would end the child).
     """
     global _LAUNCH_PID
-    if _POOL_PID != os.getpid():  # (a batched kernel is called next: numba starts its pool)
+    if not _POOL_STARTED:  # (a batched kernel is called next: numba would start its pool)
         start_pool()
     n = int(chunks)
     if n <= 1:
@@ -147,8 +147,9 @@ def pieces(chunks: int) -> int:
 
 
 def start_pool() -> None:
-    """Start numba's thread pool now (once per process; :func:`pieces` calls it before the
-    first batched kernel), keeping this thread's OpenMP thread count as it was.
+    """Start numba's thread pool now (once; :func:`pieces` calls it before the first
+    batched kernel), keeping this thread's OpenMP thread count as it was. A forked child
+    inherits the started pool and the count, so it has nothing to do.
 
     numba's ``omp`` layer sets that count (``omp_set_num_threads``) to its own thread
     count when it starts its pool, at the first call of any ``parallel=True`` kernel,
@@ -160,10 +161,10 @@ def start_pool() -> None:
     do not need it. Without the compiled kernels, or without ``/proc/self/maps`` to find
     the OpenMP libraries loaded, only numba's pool is started.
     """
-    global _POOL_PID
-    if _POOL_PID == os.getpid():
+    global _POOL_STARTED
+    if _POOL_STARTED:
         return
-    _POOL_PID = os.getpid()
+    _POOL_STARTED = True
     from shields import jit
 
     if not jit.ENABLED:
@@ -300,8 +301,8 @@ class Watch:
             self.backoff = min(2.0 * self.backoff, 300.0)
 
 
-#: The process that started numba's pool (:func:`start_pool`).
-_POOL_PID: int | None = None
+#: Whether :func:`start_pool` ran (in this process or in the parent it was forked from).
+_POOL_STARTED = False
 #: The process that first ran a batched kernel on numba's threads (see :func:`pieces`).
 _LAUNCH_PID: int | None = None
 #: Per process id, whether its batched kernels may use numba's threads.
