@@ -20,15 +20,20 @@ default figure near the one-thread one apart from a slow kernel.
 through the same states for the same actions (to 1e-9, the equality tests), but in the
 same budget the batched env runs ten times as many steps, later into the episodes, where
 swarm20's QPs take more work (more robots close together: 5.7 active rows at step 50,
-10 at step 1400). So ``shielded_speedup_vs_sync`` is measured on identical work: the
-``k`` steps ``SyncVectorEnv`` ran from ``reset(seed=0)`` (``sync_steps_measured``), then
-the batched shield over the same ``k`` steps from the same reset, repeated (``reset``
-between) until the budget is spent; each side's figure is ``B`` over its median step
-time (the batched one: the median over the repeats of each repeat's median;
-``SyncVectorEnv``'s: the lowest of 5 chunk medians, as before, which favours it). The
-batched figure over its own budget (``shielded_env_steps_per_s``, the throughput
-targets) and its ratio to ``SyncVectorEnv`` (``shielded_speedup_vs_sync_unmatched``) are
-reported as before.
+10 at step 1400). So ``shielded_speedup_vs_sync`` is measured on identical work, in
+interleaved rounds (:func:`_same_steps`): each round runs ``SyncVectorEnv`` from
+``reset(seed=0)`` (the first round fixes the number of steps, ``sync_steps_measured``),
+then the batched shield over the same ``k`` steps from the same reset, repeated
+(``reset`` between) for as long as that ``SyncVectorEnv`` round took. The ratio is the
+median of the rounds' ratios (their range: ``..._rounds_min``, ``..._rounds_max``): a
+round's two sides run seconds apart, so a slow phase of a shared machine slows both (run
+one after the other, a phase that fell on one side only moved the ratio by up to 2x).
+Each side's figure in a round is ``B`` over its median step time (the batched one: the
+median over the repeats of each repeat's median; ``SyncVectorEnv``'s: the lowest of 5
+chunk medians, which favours it); the figures reported are ``B`` over the median across
+the rounds. The batched figure over its own budget (``shielded_env_steps_per_s``, the
+throughput targets) and its ratio to ``SyncVectorEnv``
+(``shielded_speedup_vs_sync_unmatched``) are reported as before.
 
 :func:`parallel_figures` adds the batched PettingZoo-style API against a loop of
 ``ParallelShieldWrapper`` parallel envs (surveillance, ``B = 64``, shielded).
@@ -54,6 +59,8 @@ import numpy as np
 __all__ = ["batched_figures", "parallel_figures", "ppo_wall_clock", "targets", "TARGETS"]
 
 SIZES = (1, 64, 1024)
+#: Interleaved rounds of the same-steps ratio (:func:`_same_steps`; ``quick``: 3).
+ROUNDS = 5
 SCENARIOS = ("surveillance", "swarm20")
 
 #: Issue 13's targets: (name, key of the measured figure, lower bound).
@@ -172,19 +179,19 @@ def batched_figures(out: dict, quick: bool = False, progress=None) -> dict:
             raw._chunks, sh._chunks, sh.env.unwrapped._chunks = chunks0
             paths = sh._sb.path
             out[f"batched.{name}.B{B}.solver_share"] = float(np.mean(paths == 2))
-            t, k = _sync_steps(eid, B, acts, budget if B < 1024 else 0.0, 3 if B >= 1024 else 5)
-            out[f"{pre}.sync_shielded_env_steps_per_s"] = B / t
-            out[f"{pre}.sync_steps_measured"] = k
+            r = _same_steps(eid, B, sh, acts, budget if B < 1024 else 0.0,
+                            3 if B >= 1024 else 5, 3 if quick else ROUNDS)
+            out[f"{pre}.sync_shielded_env_steps_per_s"] = B / r["sync"]
+            out[f"{pre}.sync_steps_measured"] = r["k"]
             out[f"{pre}.shielded_speedup_vs_sync_unmatched"] = (
                 out[f"{pre}.shielded_env_steps_per_s"]
                 / out[f"{pre}.sync_shielded_env_steps_per_s"])
-            # the batched shield over the same k steps from the same reset (same states)
-            t, reps = _window_median(sh.step, lambda e=sh: e.reset(seed=0), acts, k, budget)
-            out[f"{pre}.shielded_same_steps_env_steps_per_s"] = B / t
-            out[f"{pre}.same_steps_repeats"] = reps
-            out[f"{pre}.shielded_speedup_vs_sync"] = (
-                out[f"{pre}.shielded_same_steps_env_steps_per_s"]
-                / out[f"{pre}.sync_shielded_env_steps_per_s"])
+            out[f"{pre}.shielded_same_steps_env_steps_per_s"] = B / r["batched"]
+            out[f"{pre}.same_steps_repeats"] = r["repeats"]
+            out[f"{pre}.same_steps_rounds"] = len(r["ratios"])
+            out[f"{pre}.shielded_speedup_vs_sync_rounds_min"] = min(r["ratios"])
+            out[f"{pre}.shielded_speedup_vs_sync_rounds_max"] = max(r["ratios"])
+            out[f"{pre}.shielded_speedup_vs_sync"] = float(np.median(r["ratios"]))
     parallel_figures(out, budget)
     out["batched.load_average_1min_end"] = os.getloadavg()[0]
     out.update(targets(out))
@@ -231,13 +238,21 @@ def parallel_figures(out: dict, budget: float, scenario: str = "surveillance",
     return out
 
 
-def _sync_steps(eid: str, B: int, actions, budget_s: float,
-                min_steps: int) -> tuple[float, int]:
-    """:func:`_median_step` of ``SyncVectorEnv`` of ``B`` ``ShieldWrapper(gym.make(eid))``
-    from ``reset(seed=0)`` with ``actions[j]`` at step ``j`` (the sequence the batched env
-    replays over the same steps): the lowest of 5 chunk medians, which favours
-    ``SyncVectorEnv`` over the batched side's plain median (a first reset and step load
-    everything; the reset after it starts the clock).
+def _same_steps(eid: str, B: int, sh, actions, budget_s: float, min_steps: int,
+                rounds: int) -> dict:
+    """The batched shield ``sh`` against ``SyncVectorEnv`` of ``B``
+    ``ShieldWrapper(gym.make(eid))`` on the same steps, in ``rounds`` interleaved rounds.
+
+    Each round runs ``SyncVectorEnv`` from ``reset(seed=0)`` with ``actions[j]`` at step
+    ``j`` (the first round for ``budget_s / 2`` seconds, at least ``min_steps`` steps: that
+    fixes ``k``; the others for exactly ``k`` steps), its figure the lowest of 5 chunk
+    medians (:func:`_median_step`, which favours it); then the batched shield replays the
+    same ``k`` steps from the same reset for as long as that round of ``SyncVectorEnv``
+    took (:func:`_window_median`, at least 3 repeats). A round's ratio compares two
+    figures taken seconds apart, so a slow phase of the machine (its speed swings by
+    1.4-2x within a minute) slows both sides of it alike. Returns the median step times
+    over the rounds (``sync``, ``batched``), ``k``, the batched repeats in all, and the
+    rounds' ratios (``ratios``, ``SyncVectorEnv``'s step time over the batched one's).
     """
     import gymnasium as gym
 
@@ -248,12 +263,28 @@ def _sync_steps(eid: str, B: int, actions, budget_s: float,
         sync = gym.vector.SyncVectorEnv(
             [lambda e=eid: ShieldWrapper(gym.make(e)) for _ in range(B)])
         sync.reset(seed=0)
-        sync.step(actions[0])
-        sync.reset(seed=0)
+        sync.step(actions[0])  # (a first reset and step load everything)
+        res = {"k": None, "repeats": 0, "ratios": []}
+        ts, tb = [], []
         try:
-            return _median_step(sync.step, actions, budget_s, min_steps)
+            for _ in range(max(1, int(rounds))):
+                sync.reset(seed=0)
+                w0 = time.perf_counter()
+                if res["k"] is None:
+                    t, res["k"] = _median_step(sync.step, actions, budget_s / 2, min_steps)
+                else:
+                    t, _ = _median_step(sync.step, actions, 0.0, res["k"])
+                wall = time.perf_counter() - w0
+                b, reps = _window_median(sh.step, lambda: sh.reset(seed=0), actions,
+                                         res["k"], wall)
+                ts.append(t)
+                tb.append(b)
+                res["repeats"] += reps
+                res["ratios"].append(t / b)
         finally:
             sync.close()
+    res["sync"], res["batched"] = float(np.median(ts)), float(np.median(tb))
+    return res
 
 
 def ppo_wall_clock(n_envs: int = 16, steps: int = 20_000, scenario: str = "surveillance",

@@ -461,3 +461,44 @@ def test_bench_ratio_replays_the_sync_steps_from_the_same_reset():
     assert reps == 3 and t >= 0.0
     one = ["reset", 0.0, 1.0, 2.0, 3.0, 4.0, 0.0, 1.0]
     assert calls == one * 3
+
+
+def test_bench_ratio_interleaves_rounds_of_the_same_steps(monkeypatch):
+    """Each round runs SyncVectorEnv, then the batched side over the same k steps from
+    the same reset (k fixed by the first round); the ratio is per round, so a slow phase
+    of the machine falls on both sides of a round alike."""
+    import agents.bench_vector as bv
+
+    log = []
+    real = bv._median_step
+
+    def spy(step, actions, budget_s, min_steps):
+        log.append("sync")
+        return real(step, actions, budget_s, min_steps)
+
+    monkeypatch.setattr(bv, "_median_step", spy)
+
+    class Fake:  # the batched shield: records what it is asked to run
+        def reset(self, seed=None):
+            log.append(("reset", seed))
+
+        def step(self, a):
+            log.append(round(float(a[0, 0]), 6))
+
+    acts = np.arange(6.0).reshape(6, 1, 1) * np.ones((6, 2, 6)) / 10  # (step, env, action)
+    r = bv._same_steps("cbf_envs/Surveillance-v0", 2, Fake(), acts.astype(np.float32),
+                       0.0, 4, 3)
+    assert r["k"] == 4 and len(r["ratios"]) == 3 and r["repeats"] >= 9
+    rounds, cur = [], None
+    for e in log:
+        if e == "sync":
+            cur = []
+            rounds.append(cur)
+        else:
+            cur.append(e)
+    one = [("reset", 0), 0.0, 0.1, 0.2, 0.3]
+    assert len(rounds) == 3
+    for got in rounds:  # (at least 3 repeats of the same 4 steps after each sync round)
+        assert len(got) >= 15 and got == one * (len(got) // 5)
+    assert r["sync"] > 0 and r["batched"] > 0
+    assert min(r["ratios"]) <= np.median(r["ratios"]) <= max(r["ratios"])
