@@ -52,7 +52,6 @@ import numpy as np
 
 from cbf_envs import kernels
 from cbf_envs.task import Task
-from shields import jit
 from shields.dynamics import dynamics_class
 
 __all__ = ["ObservationBuilder", "LOCAL_SPACING", "LOCAL_CLIP"]
@@ -110,7 +109,6 @@ class ObservationBuilder:
         lo, hi = self.bounds()
         self._lo, self._hi = lo[: self.base_size], hi[: self.base_size]
         self._compile()
-        self.jit = jit.ENABLED  # (compiled kernels: the batched env reads it)
 
     def _compile(self) -> None:
         """Index plans for :meth:`encode`: a template per objective (static entries),

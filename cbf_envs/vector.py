@@ -23,11 +23,12 @@ compiled step by the single env's sampler over the whole batch.
 
 The compiled step needs the default reward, every proposition on the row table
 (discs, ellipses, the collision rows, shapes with a point kernel such as the rounded
-rectangle; connectivity's metric is computed in the kernel) and the kernels of
-:mod:`shields.jit` enabled. Anything else -- another reward,
-other shapes, ``NUMBA_DISABLE_JIT=1``, ``RandomLasso-v0`` and ``TrapLasso-v0`` whose maps
-differ per env -- runs the same class over a loop of single envs (``mode == "loop"``,
-a :class:`gymnasium.vector.SyncVectorEnv` inside), with the same API.
+rectangle; connectivity's metric is computed in the kernel). Anything else -- another
+reward, other shapes, ``RandomLasso-v0`` and ``TrapLasso-v0`` whose maps differ per env
+-- runs the same class over a loop of single envs (``mode == "loop"``, a
+:class:`gymnasium.vector.SyncVectorEnv` inside), with the same API. Under
+``NUMBA_DISABLE_JIT=1`` (the debugging and coverage mode) the batched step runs its
+kernels as Python, on one thread.
 
 :func:`to_sb3` turns any of them into a ``stable_baselines3`` ``VecEnv``.
 

@@ -20,7 +20,6 @@ from cbf_envs.vector_kernels import (
     RewardParams,
     WorldRows,
 )
-from shields import jit
 
 __all__ = ["compile_tables"]
 
@@ -39,17 +38,17 @@ def compile_tables(env: LassoEnv, max_steps: int) -> tuple | None:
     :class:`LassoEnv`, or None when its step is not on the compiled form (see the
     module docstring).
     """
-    if not jit.ENABLED or type(env.reward_fn) is not LassoReward:
+    if type(env.reward_fn) is not LassoReward:
         return None
     sim, task, ob = env.sim, env.sim.task, env.obs_builder
     dyn = sim.dynamics
-    if not dyn.batched or not ob.jit:  # (a model the batch kernel covers)
+    if not dyn.batched:  # (a model the batch kernel covers)
         return None
     w = task._world_h
     n = sim.n
     if not (w.compiled and w.k > 0):  # (every row in the row table: quadratic or point)
         return None
-    midx, inv, sc, _, _ = w._metric_plan(task._n_props)
+    midx, inv, sc, _ = w._metric_plan(task._n_props)
     conn, rest = w.metric_terms(task._n_props)  # the single env's connectivity table
     if rest:
         return None

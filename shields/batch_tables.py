@@ -16,7 +16,6 @@ from typing import NamedTuple
 
 import numpy as np
 
-from shields import jit
 from shields.batch_csr import column_index
 
 __all__ = ["ShieldTables", "ShieldBatch", "compile_shield", "new_batch", "dense_rows",
@@ -149,8 +148,6 @@ def compile_shield(qp, x: np.ndarray, objectives: list, scale: float,
     on the compiled form (``Problem._jfill`` is None: non-linear ``alpha``, other
     limits, a row off the row table).
     """
-    if not jit.ENABLED:
-        return None
     probs = [qp._problem(x, terms, None) for terms in objectives]
     if any(p._jfill is None for p in probs):
         return None

@@ -64,7 +64,7 @@ class _Parts:
         self.qrow: list[int] = []
         self.point: list[tuple] = []  # (code, robot, row, sign, prm) per point row
         self.generic: list[tuple[Barrier, int, int]] = []
-        # value mode: rows whose metric follows from h (metric_from): (row, s/c0, s*scale)
+        # value mode: rows whose metric follows from h (the kernel's): (row, s/c0, s*scale)
         self.derive: list[tuple[int, float, float]] = []
         row = 0
         for b in barriers:
@@ -272,10 +272,9 @@ class RowSet:
 
     # -- propositions: values and metrics at once --------------------------------------
     def _metric_plan(self, k: int) -> tuple:
-        """``(idx, inv, sc, generic, whole)`` for the metric of rows ``:k``: the rows
-        whose metric follows from ``h`` with their factors, the terms evaluated by their
-        own :meth:`Barrier.metric_value` (not in the table's metric), and whether the
-        first are exactly rows ``0..k-1`` (built once per ``k``).
+        """``(idx, inv, sc, generic)`` for the metric of rows ``:k``: the rows whose
+        metric follows from ``h`` with their factors, and the terms evaluated by their
+        own :meth:`Barrier.metric_value` (not in the table's metric; built once per ``k``).
         """
         plan = self._mplan.get(k)
         if plan is None:
@@ -288,9 +287,7 @@ class RowSet:
                     gen.append((b, row, min(b.k, k - row)))
                 row += b.k
             plan = self._mplan[k] = (
-                idx, np.array([r[1] for r in der]), np.array([r[2] for r in der]), gen,
-                len(idx) == k and bool(np.all(idx == np.arange(k))),
-            )
+                idx, np.array([r[1] for r in der]), np.array([r[2] for r in der]), gen)
         return plan
 
     def values_metric(self, P: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -301,7 +298,7 @@ class RowSet:
         """
         if self.metric:
             raise ValueError("values_metric needs a value-mode RowSet (metric=False)")
-        midx, inv, sc, gen, _ = self._metric_plan(k)
+        midx, inv, sc, _ = self._metric_plan(k)
         Pz, g = self._scratch_for(P.size + 2)
         h, met = np.empty(self.k), np.empty(k)
         self._k.table_values_metric(*self.table(P.size + 2), P, Pz, g, h, midx, inv, sc, met)
@@ -329,23 +326,4 @@ class RowSet:
                 else:
                     rest.append((b, r0, kk))
             out = self._mterms[k] = (np.array(conn, dtype=float).reshape(-1, 5), rest)
-        return out
-
-    def metric_from(self, P: np.ndarray, h: np.ndarray, k: int | None = None) -> np.ndarray:
-        """The metric (:meth:`Barrier.metric` values) of rows ``:k`` (default all) of a
-        value-mode set, given their ``h`` at ``P`` (from :meth:`values`).
-
-        Disc and ellipse rows need no second evaluation: ``d^T M' d = 1 - s h / c0``
-        (``M' = M / c0``), so their metric is ``s scale (1 - sqrt(1 - s h / c0))``; the
-        other rows are those of :meth:`values_metric`.
-        """
-        k = self.k if k is None else k
-        idx, inv, sc, _, whole = self._metric_plan(k)
-        q = 1.0 - h[idx] * inv
-        np.maximum(q, 0.0, out=q)
-        m = sc - sc * np.sqrt(q)
-        if whole:
-            return m
-        out = self.values_metric(P, k)[0]
-        out[idx] = m
         return out

@@ -106,8 +106,9 @@ def _numba_prange():
 
 prange = _numba_prange()
 #: Whether the kernels are compiled (False with ``NUMBA_DISABLE_JIT=1`` or without
-#: numba: the same functions then run as Python). Read by the batched env to choose
-#: its loop mode; the single env's code paths do not depend on it.
+#: numba: the same functions then run as Python). The batched env and shield read it
+#: for their thread count (one thread without it); a RowSet built without it calls its
+#: kernels' Python functions (the same code).
 ENABLED: bool = _compiled
 
 

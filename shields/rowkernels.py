@@ -307,8 +307,9 @@ def _values_metric(C, bz, sidx, kc, ns, ri, pf, P, Pz, g, h, midx, inv, sc,
                    met):  # pragma: no cover - compiled
     """``h`` of every row at the points ``P`` (N, 2), and the metric of the first
     ``met.size`` rows: ``met[midx[j]] = sc[j] (1 - sqrt(max(1 - h inv[j], 0)))`` for the
-    disc and ellipse rows (:meth:`shields.fast.RowSet.metric_from`), the point rows'
-    own metric for theirs. ``Pz``, ``g``: scratch (``2N + 2``, gradient entries).
+    disc and ellipse rows (``d^T M' d = 1 - s h / c0``, :meth:`shields.fast.RowSet.
+    values_metric`), the point rows' own metric for theirs. ``Pz``, ``g``: scratch
+    (``2N + 2``, gradient entries).
     """
     n = P.shape[0]
     for a in range(n):

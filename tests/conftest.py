@@ -11,8 +11,9 @@ import pytest  # noqa: E402
 
 @pytest.fixture(params=["jit", "numpy"])
 def kernels(request, monkeypatch):
-    """Run a test with the compiled kernels of ``shields.jit`` and with their numpy
-    twins (objects read ``shields.jit.ENABLED`` when they are built)."""
+    """Run a test with the compiled kernels of ``shields.jit`` and with the same kernels
+    run as Python (objects read ``shields.jit.ENABLED`` when they are built: a RowSet
+    built with it False calls its kernels' ``py_func``; there are no numpy twins)."""
     import shields.jit
 
     if request.param == "jit" and not shields.jit.ENABLED:

@@ -293,9 +293,10 @@ def test_would_violate_matches_the_step():
     assert seen == {True, False}
 
 
-def test_metric_from_values_matches_the_metric_of_every_row():
-    """RowSet.metric_from derives disc / ellipse metrics from h and evaluates the rest
-    (connectivity, half-planes) itself; it equals each barrier's metric."""
+def test_values_metric_matches_the_metric_of_every_row():
+    """RowSet.values_metric (the kernel derives disc / ellipse metrics from h; the rest,
+    connectivity and half-planes, are evaluated by their own) equals each barrier's
+    metric."""
     rng = np.random.default_rng(11)
     bars: list[Barrier] = [
         Disc(0, [0.1, 0.2], 0.3), Ellipse(1, [0.0, -0.1], [0.4, 0.2], 0.7),
@@ -307,9 +308,9 @@ def test_metric_from_values_matches_the_metric_of_every_row():
     k = sum(b.k for b in bars)
     for _ in range(50):
         P = rng.uniform(-1, 1, size=(4, 2))
-        m = rows.metric_from(P, rows.values(P), k)
+        m = rows.values_metric(P, k)[0]
         np.testing.assert_allclose(m, [b.metric(P)[0][0] for b in bars], atol=1e-9)
     discs = RowSet(bars[:4])  # every row derived from h: no second evaluation
     P = rng.uniform(-1, 1, size=(4, 2))
-    np.testing.assert_allclose(discs.metric_from(P, discs.values(P)),
+    np.testing.assert_allclose(discs.values_metric(P, discs.k)[0],
                                RowSet(bars[:4], metric=True).values(P), atol=1e-12)

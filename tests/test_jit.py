@@ -4,10 +4,11 @@ each term's own numpy methods and against the same kernels run as Python.
 Every RowSet-backed function is run twice on the same inputs: once by objects built and
 run with the kernels (``shields.jit.ENABLED`` True) and once by objects built *and run*
 with ``ENABLED`` False for the whole of their life (RowSet then runs the same row kernels
-as Python, ``kernels=False``). A spy on the
-module's functions checks that the kernel side did call the row kernels and that the
-numpy side called none of them. (The other kernels have no twin any more: they run on
-both sides, and ``tests/test_kernels.py`` checks them against the readable definitions.)
+as Python, ``kernels=False``). A spy on the module's functions checks that the kernel
+side did call the row kernels and that the Python side called none of them through the
+module (its calls go to their ``py_func``). (The other kernels have no twin any more:
+they run on both sides, and ``tests/test_kernels.py`` checks them against the readable
+definitions.)
 """
 
 from __future__ import annotations
@@ -53,7 +54,8 @@ TIMING = {"solve_seconds", "build_seconds"}
 # -- helpers --------------------------------------------------------------------------
 @contextlib.contextmanager
 def twins():
-    """Inside: objects are built and run with the numpy twins (``ENABLED = False``)."""
+    """Inside: objects are built and run with ``ENABLED = False`` (RowSet then calls the
+    same row kernels as Python)."""
     old = J.ENABLED
     J.ENABLED = False
     try:
@@ -63,7 +65,7 @@ def twins():
 
 
 def pair(factory):
-    """``(factory() with the kernels, factory() with the numpy twins)``."""
+    """``(factory() with the compiled kernels, factory() with them as Python)``."""
     a = factory()
     with twins():
         b = factory()
@@ -117,7 +119,7 @@ def twin_calls(counts, f, *args, **kwargs):
     before = sum(counts[k] for k in ROW_KERNELS)
     with twins():
         out = f(*args, **kwargs)
-    assert sum(counts[k] for k in ROW_KERNELS) == before, "the numpy side called a row kernel"
+    assert sum(counts[k] for k in ROW_KERNELS) == before, "the Python side called a row kernel"
     return out
 
 

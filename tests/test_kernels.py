@@ -504,6 +504,55 @@ def test_numba_disable_jit_runs_the_same_episode():
     assert max(fast["corr"]) > 1e-3  # the shield did intervene
 
 
+_BATCH = """
+import json, sys
+import numpy as np
+import shields.jit as J
+from cbf_envs.vector import LassoVectorEnv
+from shields import VectorShieldWrapper
+out = {"compiled": J.ENABLED}
+for name in sys.argv[2:]:
+    sh = VectorShieldWrapper(LassoVectorEnv(2, name))
+    sh.reset(seed=0)
+    rng = np.random.default_rng(0)
+    obs, rew, paths = [], [], set()
+    for t in range(int(sys.argv[1])):
+        a = np.clip(rng.normal(0.3, 0.8, sh.action_space.shape), -1.5, 1.5)
+        o, r, term, trunc, info = sh.step(a.astype(np.float32))
+        obs.append(o.tolist())
+        rew.append(r.tolist())
+        paths |= set(sh._sb.path.tolist())
+    out[name] = {"modes": [sh.env.unwrapped.mode, sh.mode], "obs": obs, "rew": rew,
+                 "paths": sorted(paths)}
+print(json.dumps(out))
+"""
+
+
+def test_numba_disable_jit_runs_the_batched_kernels_as_python():
+    """Under ``NUMBA_DISABLE_JIT=1`` the batched env and the batched shield run their
+    kernels (the env's step, the shield's fill, dual QP and checks) as Python, not a loop
+    of single envs, so breakpoints and coverage reach them; the same observations and
+    rewards as compiled (1e-9). A unicycle map with discs, an ellipse and connectivity; a
+    rounded rectangle as goal and as obstacle; single integrators."""
+    names = ["surveillance", "surveillance_rect", "corridor"]
+    runs = []
+    for env in ({}, {"NUMBA_DISABLE_JIT": "1"}):
+        p = subprocess.run([sys.executable, "-c", _BATCH, "30", *names],
+                           env=_environ(**env), capture_output=True, text=True,
+                           timeout=900, cwd=os.path.dirname(os.path.dirname(__file__)))
+        assert p.returncode == 0, p.stderr
+        runs.append(json.loads(p.stdout.strip().splitlines()[-1]))
+    fast, slow = runs
+    assert fast["compiled"] and not slow["compiled"]
+    for name in names:
+        assert slow[name]["modes"] == ["batched", "batched"], name
+        assert slow[name]["paths"] == fast[name]["paths"], name
+        for key in ("obs", "rew"):
+            np.testing.assert_allclose(np.array(slow[name][key]), np.array(fast[name][key]),
+                                       rtol=0, atol=1e-9, err_msg=f"{name} {key}")
+    assert 2 in fast["surveillance"]["paths"]  # (rows bound: the dual QP ran)
+
+
 def test_cbf_envs_jit_only_warns():
     """The former switch ``CBF_ENVS_JIT=0`` warns and changes nothing."""
     code = ("import warnings; warnings.simplefilter('always'); "

@@ -136,5 +136,4 @@ def test_shapes_mixed_rowset_values_metric_matches_the_numpy_reference():
             m1, h1 = fast.values_metric(P, k)
             np.testing.assert_allclose(h1, h2, atol=1e-12)
             np.testing.assert_allclose(m1, m2[:k], atol=1e-12)
-            np.testing.assert_allclose(fast.metric_from(P, h2, k), m1, atol=1e-12)
             np.testing.assert_allclose(fast.values(P), h2, atol=1e-12)
