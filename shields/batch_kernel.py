@@ -19,7 +19,8 @@ inlined steps:
    from the env's active set of the previous step when its objective is the same),
    with the single shield's acceptance check (``QPSolver.accept_tol`` on the
    residual);
-4. the pre-filter cost (:func:`shields.jit.crossed`) and the shielded action.
+4. the pre-filter cost (:func:`shields.rowkernels.crossed_skipping`: the single shield's
+   check without the rows the pre-filter's residuals prove positive) and the action.
 
 An env whose compiled solve fails (infeasible, not converged, off its rows) or whose
 action is not finite gets ``path = -1``: :class:`shields.batch.VectorShieldWrapper`
@@ -48,7 +49,7 @@ from shields.batch_tables import (
 )
 from shields.jit import kernel
 from shields.qpkernels import prefilter_norms
-from shields.rowkernels import call_point
+from shields.rowkernels import crossed_quad, crossed_skipping, crossed_walls
 from shields.threads import pieces
 
 __all__ = ["ShieldTables", "ShieldBatch", "compile_shield", "new_batch", "shield_range",
@@ -117,73 +118,6 @@ def _qp(rp, ci, cv, cols, hx, K, un, u, warm, act_b, nact, qs, max_iter,
     for k in range(q):
         act_b[k] = act[k]
     return True, max(res, 0.0), it, q, held
-
-
-@kernel(inline="always")
-def _crossed(C, bz, sidx, kc, ns, P, un2, dt, h0, arena, Pz, hq, g, s0, hx, k0,
-             cq):  # pragma: no cover - compiled
-    """:func:`shields.jit.crossed` (the same answer): a ZCBF row whose value at
-    ``P + u dt`` is provably positive from its value ``h0``, its slope along ``u`` (from the
-    pre-filter's residual ``s0``: its matrix row is ``-g``) and its curvature bound ``cq``
-    is not evaluated; the others are, one row each by :func:`shields.jit.rows_eval`;
-    non-finite ``u`` and the arena walls by ``jit.crossed`` itself (on no rows).
-    """
-    n = P.shape[0]
-    umax = 0.0
-    for a in range(n):
-        umax = max(umax, abs(un2[a, 0]), abs(un2[a, 1]))
-    d2 = dt * dt * umax * umax
-    ready = False
-    for r in range(kc.shape[0]):
-        if not h0[r] >= 0.0:
-            continue
-        if cq[r] >= 0.0:
-            gu = -(s0[k0 + r] + hx[k0 + r])  # g . u
-            low = h0[r] + dt * gu - 0.5 * cq[r] * d2
-            tol = 1e-9 * (1.0 + abs(h0[r]) + abs(kc[r]) + dt * (abs(s0[k0 + r]) + abs(
-                hx[k0 + r])) + cq[r] * d2)
-            if low > tol:
-                continue
-        if not ready:
-            for a in range(n):
-                Pz[2 * a] = P[a, 0] + un2[a, 0] * dt
-                Pz[2 * a + 1] = P[a, 1] + un2[a, 1] * dt
-            Pz[2 * n] = 0.0
-            Pz[2 * n + 1] = 1.0
-            ready = True
-        b = r * ns
-        jit.rows_eval(C[b: b + ns], bz[b: b + ns], sidx[b: b + ns], kc[r: r + 1], ns, Pz,
-                      hq[r: r + 1], g[b: b + ns])
-        if hq[r] < 0.0:
-            return True
-    return jit.crossed(C, bz, sidx, kc[:0], ns, P, un2, dt, h0[:0], arena, Pz, hq, g)
-
-
-@kernel
-def _crossed_points(C, bz, sidx, kc, ns, ri, pf, P, un2, dt, h0, arena, Pz, hq, g, s0, hx,
-                    k0, cq):  # pragma: no cover - compiled
-    """:func:`_crossed` of an objective with point rows (``ri``, ``pf``: the row table's,
-    :mod:`shields.rowkernels`), as :func:`shields.jit.table_crossed` answers: its
-    quadratic rows (``h0``, ``s0``, ``hx`` are in the table's row order, quadratic row
-    ``r`` at ``ri[r]``) gathered into the compact form's order for :func:`_crossed`, then
-    each point row by its own kernel at ``P + u dt``. It is out of line: the objectives
-    with quadratic rows alone call :func:`_crossed` directly, as fast as before.
-    """
-    kq = kc.shape[0]
-    h0q, s0q, hxq = np.empty(kq), np.empty(kq), np.empty(kq)
-    for r in range(kq):
-        q = ri[r]
-        h0q[r], s0q[r], hxq[r] = h0[q], s0[k0 + q], hx[k0 + q]
-    if _crossed(C, bz, sidx, kc, ns, P, un2, dt, h0q, arena, Pz, hq, g, s0q, hxq, 0, cq):
-        return True
-    for j in range(pf.shape[0]):
-        t = kq + 3 * j
-        a = ri[t + 1]
-        if h0[ri[t + 2]] >= 0.0:
-            px, py = P[a, 0] + un2[a, 0] * dt, P[a, 1] + un2[a, 1] * dt
-            if pf[j, 0] * call_point(ri[t], pf[j, 1:], px, py, False)[0] < 0.0:
-                return True
-    return False
 
 
 @kernel(inline="always")
@@ -260,11 +194,14 @@ def shield_range(tb, sb, X, Pts, stage, A, skip, b0, b1):  # pragma: no cover - 
             u[:] = cand
         sb.path[b], sb.res[b] = path, res
         sb.corr[b] = _correction(u, un) if path != 0 else 0.0
+        # the pre-filter cost at the nominal (the rows the pre-filter proved positive
+        # skipped): quadratic rows inline; with point rows the whole check out of line
         sb.pre[b] = path != 0 and (
-            _crossed(C, bz, sidx, kc, ns, P, un2, tb.dt, h0[:nq], tb.arena, Pz, hq[:nq],
-                     g[: nq * ns], s0, hx, tb.k0[i], tb.cq[i]) if npf == 0 else
-            _crossed_points(C, bz, sidx, kc, ns, ri, tb.pf[i, :npf], P, un2, tb.dt, h0[:ks],
-                            tb.arena, Pz, hq[:nq], g[: nq * ns], s0, hx, tb.k0[i], tb.cq[i]))
+            crossed_quad(C, bz, sidx, kc, ns, ri, P, un2, tb.dt, h0[:ks], Pz, hq[:nq],
+                         g[: nq * ns], s0, hx, tb.k0[i], tb.cq[i])
+            or crossed_walls(P, un2, tb.dt, tb.arena) if npf == 0 else
+            crossed_skipping(C, bz, sidx, kc, ns, ri, tb.pf[i, :npf], P, un2, tb.dt, h0[:ks],
+                             tb.arena, Pz, hq[:nq], g[: nq * ns], s0, hx, tb.k0[i], tb.cq[i]))
         for j in range(m):
             sb.action[b, j] = min(max(u[j] * inv, -1.0), 1.0)
 

@@ -201,7 +201,6 @@ def _zcbf_tables(probs: list, maps: list) -> dict:
     heading rows' ``com``), their margins and curvature bounds (``cq``).
     """
     jf = [p._jfill for p in probs]
-    m = probs[0].m
     Cs = [np.asarray(j[7], dtype=float) for j in jf]
     bz, _ = _pad2([j[8] for j in jf])
     sidx, _ = _pad2([j[9] for j in jf], np.intp)
@@ -211,11 +210,7 @@ def _zcbf_tables(probs: list, maps: list) -> dict:
     margin, _ = _pad2([j[13] for j in jf])
     com, _ = _pad2([inv[np.asarray(j[1], np.intp)] for j, inv in zip(jf, maps, strict=True)],
                    np.intp)
-    cq = _pad2([_curvature(C, b, si, nq_, ns_, m)
-                for C, b, si, nq_, ns_ in zip(
-                    Cs, [j[8] for j in jf], [j[9] for j in jf],
-                    [len(j[10]) for j in jf], [j[11] for j in jf],
-                    strict=True)])[0]
+    cq = _pad2([p.cq for p in probs])[0]
     ri, _ = _pad2([p.point_rows[0] for p in probs], np.int64)
     pfs = [np.asarray(p.point_rows[1], dtype=float) for p in probs]
     pf = _pad3(pfs, max(a.shape[1] for a in pfs))
@@ -244,23 +239,6 @@ def _body_tables(probs: list, maps: list) -> dict:
         bmap = np.zeros((len(probs), 0, 4), np.intp)
     names = ("bI", "bJ", "b_beta", "b_ratio", "b_dist", "b_margin")
     return dict(zip(names, body, strict=True), bmap=bmap)
-
-
-def _curvature(C, bz, sidx, nq: int, ns: int, m: int) -> np.ndarray:
-    """Per ZCBF row: ``||C_r||_F * (robot slots)``, the bound of ``|d^T C_r d| / |d|_inf^2``
-    that :func:`_crossed` uses, where the row's polynomial is ``h = y^T C y / 2 + c.y + k``
-    (``C_r`` symmetric, ``bz = c``: then its gradient is the row's ``g`` and
-    ``h(y + d) = h + g.d + d^T C d / 2`` exactly); -1 where it is not.
-    """
-    out = np.full(nq, -1.0)
-    for r in range(nq):
-        blk = np.asarray(C[r * ns: (r + 1) * ns], dtype=float)
-        lin, c = blk[:, :ns], blk[:, ns]
-        if np.array_equal(lin, lin.T) and np.array_equal(np.asarray(bz[r * ns: (r + 1) * ns]),
-                                                         c):
-            slots = np.asarray(sidx[r * ns: (r + 1) * ns])
-            out[r] = float(np.sqrt((lin ** 2).sum())) * int(np.count_nonzero(slots < m))
-    return out
 
 
 def _pattern(p) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

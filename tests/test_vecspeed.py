@@ -300,19 +300,20 @@ def test_train_defaults_to_the_batched_env_where_it_can(tmp_path):
 @pytest.mark.parametrize("scenario", ["surveillance", "swarm20", "corridor",
                                       "surveillance_rect"])
 def test_pre_filter_cost_skips_only_rows_that_cannot_cross(scenario):
-    """The batched shield's crossing check (rows provably positive at P + u dt are not
-    evaluated) answers as shields.jit.table_crossed on every row (the point rows of
-    surveillance_rect's rectangles included), over states and velocities from small to
-    far past the limits."""
+    """The batched shield's crossing check (``shields.rowkernels.crossed_skipping``: rows
+    its bound proves positive at P + u dt are not evaluated) answers as every row
+    evaluated there (the point rows of surveillance_rect's rectangles included) and as
+    ``shields.jit.table_crossed`` (the single shield's), over states and velocities from
+    small to far past the limits; residuals that lie about the rows fool it (so it does
+    skip rows)."""
     from shields import jit, rowkernels
-    from shields.batch_kernel import _crossed, _crossed_points
     from shields.batch_qp import csr_prefilter
 
     vec = VectorShieldWrapper(LassoVectorEnv(8, scenario))
     vec.reset(seed=3)
     rng = np.random.default_rng(3)
     tb, bt = vec._tables, vec._sb
-    n_true = n = 0
+    n_true = n = n_fooled = 0
     for _ in range(10):
         vec.step(rng.uniform(-1, 1, vec.action_space.shape).astype(np.float32))
         x, P, stage, skip = vec.unwrapped.shield_batch_state()
@@ -329,25 +330,42 @@ def test_pre_filter_cost_skips_only_rows_that_cannot_cross(scenario):
             ks = nq + npf
             m = bt.u.shape[1]
             Pz, hq, g = np.empty(m + 2), np.empty(max(ks, 1)), np.empty(nq * ns + 2 * len(pf))
-            h0 = np.empty(ks)
+            h0, h1 = np.empty(ks), np.empty(ks)
             rowkernels.table_fill(C, bz, sidx, kc, ns, ri, pf, np.r_[P[b].ravel(), 0.0, 1.0],
                                   np.zeros(0, np.intp), g, 1.0, False, kc, h0)
+            hx, k0, cq = bt.hx[b, :R], int(tb.k0[i]), tb.cq[i, :nq]
             for scale in (0.01, 0.3, 1.0, 5.0, 50.0):
                 u = rng.normal(size=(m // 2, 2)) * scale
                 s0 = np.empty(R)
-                csr_prefilter(tb.rp[i], tb.ci[i], bt.cv[b], bt.hx[b, :R], int(tb.K[i]),
-                              u.ravel(), 1e-12, np.empty(m), s0)
-                want = jit.table_crossed(C, bz, sidx, kc, ns, ri, pf, P[b], u, tb.dt, h0,
-                                         tb.arena, Pz, hq, g)
-                cross = _crossed_points if len(pf) else _crossed  # (as shield_range)
-                args = (ri, pf) if len(pf) else ()
-                got = cross(C, bz, sidx, kc, ns, *args, P[b], u, tb.dt, h0, tb.arena, Pz,
-                            hq[:nq], g[: nq * ns], s0, bt.hx[b, :R], int(tb.k0[i]),
-                            tb.cq[i, :nq])
+                csr_prefilter(tb.rp[i], tb.ci[i], bt.cv[b], hx, int(tb.K[i]), u.ravel(),
+                              1e-12, np.empty(m), s0)
+                # every row evaluated at P + u dt, and the walls
+                Q = P[b] + u * tb.dt
+                rowkernels.table_fill(C, bz, sidx, kc, ns, ri, pf, np.r_[Q.ravel(), 0.0, 1.0],
+                                      np.zeros(0, np.intp), np.empty_like(g), 1.0, False, kc,
+                                      h1)
+                lo, hi = tb.arena[[0, 2]], tb.arena[[1, 3]]
+                wall = tb.arena.size == 4 and bool(
+                    (((P[b] >= lo) & (Q < lo)) | ((P[b] <= hi) & (Q > hi))).any())
+                rows = bool(((h1 < 0) & (h0 >= 0)).any())
+                want = rows or wall
+                assert jit.table_crossed(C, bz, sidx, kc, ns, ri, pf, P[b], u, tb.dt, h0,
+                                         tb.arena, Pz, np.empty(max(ks, 1)), g) == want
+                got = rowkernels.crossed_skipping(C, bz, sidx, kc, ns, ri, pf, P[b], u, tb.dt,
+                                                  h0, tb.arena, Pz, hq[:nq], g[: nq * ns],
+                                                  s0, hx, k0, cq)
                 assert got == want
+                # residuals that claim every quadratic row climbs fast (no walls): rows
+                # are skipped on the bound's word
+                liar = -hx - 1e6
+                fooled = rowkernels.crossed_skipping(
+                    C, bz, sidx, kc, ns, ri, pf, P[b], u, tb.dt, h0, np.zeros(0), Pz, hq[:nq],
+                    g[: nq * ns], liar, hx, k0, cq)
                 n += 1
                 n_true += want
+                n_fooled += rows and not fooled
     assert n > 100 and 0 < n_true < n
+    assert n_fooled > 0  # (the bound did skip rows)
     assert (tb.cq >= 0).any()  # the bound applies to the rows of these scenarios
 
 
