@@ -177,7 +177,16 @@ class LassoVectorEnv(TablesPickle, VectorEnv):
         return [task.safety_terms(i) for i in range(len(task.objectives))]
 
     def shield_batch_state(self):
-        """``(states (B, N, d), points (B, N, 2), stages (B,), autoreset (B,))`` (live)."""
+        """``(states (B, N, d), points (B, N, 2), stages (B,), autoreset (B,))`` (live;
+        ``mode == "batched"`` only: a looped env's state is its single envs').
+        """
+        if self.mode != "batched":
+            raise RuntimeError(
+                "shield_batch_state() needs the compiled batch (mode 'batched'); this "
+                f"{type(self).__name__} runs a loop of single envs (mode {self.mode!r}): "
+                "read each env's shield_state() through "
+                "vec.unwrapped._sync.envs, or shield it with VectorShieldWrapper, which "
+                "shields a looped env env by env")
         st = self._st
         return st.x, st.P, st.index, self._autoreset
 

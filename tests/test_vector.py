@@ -105,6 +105,8 @@ def test_random_maps_loop_single_envs():
     single = gym.make("cbf_envs/RandomLasso-v0")
     o1, _ = single.reset(seed=4)
     np.testing.assert_array_equal(obs[1], o1)
+    with pytest.raises(RuntimeError, match="needs the compiled batch.*mode 'loop'"):
+        vec.unwrapped.shield_batch_state()  # (a clear error, not an AttributeError)
 
 
 def test_seeds_and_random_stage():
