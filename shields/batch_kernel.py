@@ -19,7 +19,7 @@ inlined steps:
    from the env's active set of the previous step when its objective is the same),
    with the single shield's acceptance check (``QPSolver.accept_tol`` on the
    residual);
-4. the pre-filter cost (:func:`shields.rowkernels.crossed_skipping`: the single shield's
+4. the pre-filter cost (:func:`shields.crosskernels.crossed_skipping`: the single shield's
    check without the rows the pre-filter's residuals prove positive) and the action.
 
 An env whose compiled solve fails (infeasible, not converged, off its rows) or whose
@@ -47,9 +47,9 @@ from shields.batch_tables import (
     dense_rows,
     new_batch,
 )
+from shields.crosskernels import crossed_quad, crossed_skipping, crossed_walls
 from shields.jit import kernel
 from shields.qpkernels import prefilter_norms
-from shields.rowkernels import crossed_quad, crossed_skipping, crossed_walls
 from shields.threads import pieces
 
 __all__ = ["ShieldTables", "ShieldBatch", "compile_shield", "new_batch", "shield_range",

@@ -32,6 +32,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from shields import crosskernels as _ck
 from shields import jit
 from shields import rowkernels as _rk
 from shields.barriers import Barrier
@@ -45,8 +46,9 @@ DENSE_MAX = 60_000
 
 _NO_IDX = np.zeros(0, dtype=np.intp)
 #: the row kernels run as Python (a set built with ``kernels=False``)
-_PY = SimpleNamespace(**{n: getattr(getattr(_rk, n), "py_func", getattr(_rk, n))
-                         for n in ("table_fill", "table_values_metric", "table_crossed")})
+_PY = SimpleNamespace(**{n: getattr(getattr(m, n), "py_func", getattr(m, n))
+                         for m, n in ((_rk, "table_fill"), (_rk, "table_values_metric"),
+                                      (_ck, "table_crossed"))})
 
 
 def _quad_rows(b: Barrier, metric: bool) -> list[tuple] | None:

@@ -128,6 +128,10 @@ def kernel(f=None, **options):
 
 
 # -- the kernels, one module per concept (each imports kernel, above) ---------------------
+from shields.crosskernels import (  # noqa: E402  (the pre-filter cost: a row crossed)
+    crossed,
+    table_crossed,
+)
 from shields.dynkernels import (  # noqa: E402  (input limits, saturation, the unicycle)
     _gauge,  # noqa: F401  (private names: importable from here as before)
     clip_saturate,
@@ -157,12 +161,10 @@ from shields.qpkernels import (  # noqa: E402  (QP first tries, on compressed ro
 )
 from shields.rowkernels import (  # noqa: E402  (barrier rows: the row table, any shape)
     _fill,  # noqa: F401
-    crossed,
     rows_eval,
     rows_fill,
     rows_fill_metric,
     rows_values_metric,
-    table_crossed,
     table_fill,
     table_values_metric,
 )

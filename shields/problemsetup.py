@@ -150,7 +150,7 @@ class ProblemSetup:
                          np.empty(srows.gradient_entries(size)))
         C, bz, sidx, kc, ns = rows[:5]
         #: per quadratic ZCBF row, the curvature bound of the batched shield's row
-        #: skipping in its pre-filter cost (shields.rowkernels.crossed_skipping; -1: none)
+        #: skipping in its pre-filter cost (shields.crosskernels.crossed_skipping; -1: none)
         self.cq = curvature_bounds(C, bz, sidx, len(kc), ns, self.m)
         return rows
 
@@ -226,7 +226,7 @@ class ProblemSetup:
 
 def curvature_bounds(C, bz, sidx, nq: int, ns: int, m: int) -> np.ndarray:
     """Per quadratic row of a compact form: ``||C_r||_F * (robot slots)``, the bound of
-    ``|d^T C_r d| / |d|_inf^2`` that :func:`shields.rowkernels.crossed_quad` uses, where
+    ``|d^T C_r d| / |d|_inf^2`` that :func:`shields.crosskernels.crossed_quad` uses, where
     the row's polynomial is ``h = y^T C y / 2 + c.y + k`` (``C_r`` symmetric, ``bz = c``:
     then its gradient is the row's ``g`` and ``h(y + d) = h + g.d + d^T C d / 2``
     exactly); -1 where it is not.

@@ -300,13 +300,13 @@ def test_train_defaults_to_the_batched_env_where_it_can(tmp_path):
 @pytest.mark.parametrize("scenario", ["surveillance", "swarm20", "corridor",
                                       "surveillance_rect"])
 def test_pre_filter_cost_skips_only_rows_that_cannot_cross(scenario):
-    """The batched shield's crossing check (``shields.rowkernels.crossed_skipping``: rows
+    """The batched shield's crossing check (``shields.crosskernels.crossed_skipping``: rows
     its bound proves positive at P + u dt are not evaluated) answers as every row
     evaluated there (the point rows of surveillance_rect's rectangles included) and as
     ``shields.jit.table_crossed`` (the single shield's), over states and velocities from
     small to far past the limits; residuals that lie about the rows fool it (so it does
     skip rows)."""
-    from shields import jit, rowkernels
+    from shields import crosskernels, jit, rowkernels
     from shields.batch_qp import csr_prefilter
 
     vec = VectorShieldWrapper(LassoVectorEnv(8, scenario))
@@ -351,14 +351,14 @@ def test_pre_filter_cost_skips_only_rows_that_cannot_cross(scenario):
                 want = rows or wall
                 assert jit.table_crossed(C, bz, sidx, kc, ns, ri, pf, P[b], u, tb.dt, h0,
                                          tb.arena, Pz, np.empty(max(ks, 1)), g) == want
-                got = rowkernels.crossed_skipping(C, bz, sidx, kc, ns, ri, pf, P[b], u, tb.dt,
+                got = crosskernels.crossed_skipping(C, bz, sidx, kc, ns, ri, pf, P[b], u, tb.dt,
                                                   h0, tb.arena, Pz, hq[:nq], g[: nq * ns],
                                                   s0, hx, k0, cq)
                 assert got == want
                 # residuals that claim every quadratic row climbs fast (no walls): rows
                 # are skipped on the bound's word
                 liar = -hx - 1e6
-                fooled = rowkernels.crossed_skipping(
+                fooled = crosskernels.crossed_skipping(
                     C, bz, sidx, kc, ns, ri, pf, P[b], u, tb.dt, h0, np.zeros(0), Pz, hq[:nq],
                     g[: nq * ns], liar, hx, k0, cq)
                 n += 1
