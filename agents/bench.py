@@ -243,16 +243,36 @@ def format_bench(results: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``cbf-envs bench [--json] [--quick]``: print the table (or JSON) to stdout."""
+    """``cbf-envs bench [--json] [--quick] [--against OLD.json [--tolerance 0.1]]``: print
+    the table (or JSON) to stdout; with ``--against``, 1 when a single-env figure
+    regressed (:mod:`agents.bench_against`), 2 when ``OLD.json`` is not a bench run.
+    """
     ap = argparse.ArgumentParser(prog="cbf-envs bench", description=__doc__.split("\n")[0])
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--quick", action="store_true", help="fewer repetitions (< 60 s)")
+    ap.add_argument("--against", metavar="OLD.json",
+                    help="compare the single-env figures with an earlier --json run")
+    ap.add_argument("--tolerance", type=float, default=0.10,
+                    help="--against: the slowdown allowed, machine-normalised (0.10)")
     args = ap.parse_args(argv)
+    from agents.bench_against import compare, load_reference
+
+    if not 0.0 <= args.tolerance < float("inf"):
+        print(f"cbf-envs bench: --tolerance must be >= 0, got {args.tolerance}",
+              file=sys.stderr)
+        return 2
+    try:
+        old = load_reference(args.against) if args.against else None
+    except ValueError as e:  # (before the run: a bad file costs nothing)
+        print(f"cbf-envs bench: {e}", file=sys.stderr)
+        return 2
     t0 = time.perf_counter()
     res = run_bench(quick=args.quick, progress=lambda s: print(f"bench: {s}", file=sys.stderr))
     res["bench_seconds"] = time.perf_counter() - t0
+    if old is not None:
+        res.update(compare(res, old, args.tolerance))
     print(json.dumps(res, indent=1) if args.json else format_bench(res))
-    return 0
+    return 1 if old is not None and res["against.regressions"] else 0
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -303,6 +303,8 @@ def cmd_bench(args) -> int:
     from agents import bench
 
     argv = (["--json"] if args.json else []) + (["--quick"] if args.quick else [])
+    if args.against:
+        argv += ["--against", args.against, "--tolerance", str(args.tolerance)]
     return int(bench.main(argv) or 0)
 
 

@@ -180,6 +180,11 @@ def _add_bench(sub) -> None:
     s = sub.add_parser("bench", help="measure the shield, the controller and the solvers")
     s.add_argument("--json", action="store_true")
     s.add_argument("--quick", action="store_true")
+    s.add_argument("--against", metavar="OLD.json",
+                   help="compare the single-env figures with an earlier --json run "
+                        "(exit 1 when one regressed beyond --tolerance)")
+    s.add_argument("--tolerance", type=float, default=0.10,
+                   help="--against: the slowdown allowed, machine-normalised (0.10)")
 
 
 def _odd_at_least_3(text: str) -> int:
