@@ -9,8 +9,11 @@ over the old one: > 1 is slower).
 
 A shared machine changes speed between runs (this project's has swung by 1.4-2x within
 minutes), so the ratios are also divided by the machine's own: ``against.machine_ratio``,
-the median ratio of the QP solvers this project does not build (DAQP, PIQP, and cvxopt and
-quadprog through qpsolvers, on the same instances in both runs). A figure regresses when
+the median ratio of the QP solvers this project does not build (every backend of
+``solver.*``: DAQP and PIQP directly, cvxopt, DAQP, PIQP and quadprog through qpsolvers,
+on the same instances in both runs; the median, as one of them can be off: the direct
+DAQP and PIQP figures have read 9 and 19 us in runs minutes apart, the others within
+10 %). A figure regresses when
 its ``against.<key>.normalised`` ratio exceeds ``1 + tolerance`` (default 0.10);
 ``against.regressions`` counts them and ``against.regressed`` names them. The
 normalisation assumes the machine slowed every code alike; the raw ratios are reported
@@ -23,15 +26,21 @@ import json
 import math
 from pathlib import Path
 
-__all__ = ["load_reference", "compare", "FIGURES", "MACHINE"]
+__all__ = ["load_reference", "compare", "machine_keys", "FIGURES"]
 
 #: The per-scenario figures compared (``<scenario>.<figure>.median``).
 FIGURES = ("raw_env_step_us", "shielded_env_step_us", "shield_us", "shield_filter_us",
            "alg2_control_us")
-#: Code this project does not build: how fast the machine is in each run.
-MACHINE = ("solver.daqp.solve_us.median", "solver.piqp.solve_us.median",
-           "solver.qpsolvers:cvxopt.solve_us.median",
-           "solver.qpsolvers:quadprog.solve_us.median")
+#: Code this project does not build, timed on the same QPs in every run: how fast the
+#: machine is (``solver.<backend>.solve_us.median`` of every backend but ``fast_path``,
+#: the shield's own path).
+MACHINE_PREFIX, MACHINE_SUFFIX = "solver.", ".solve_us.median"
+
+
+def machine_keys(res: dict) -> list[str]:
+    """The figures of :data:`MACHINE_PREFIX` ... :data:`MACHINE_SUFFIX` in ``res``."""
+    return [k for k in res if k.startswith(MACHINE_PREFIX) and k.endswith(MACHINE_SUFFIX)
+            and k != "solver.fast_path.solve_us.median"]
 
 
 def load_reference(path: str | Path) -> dict:
@@ -72,7 +81,8 @@ def compare(new: dict, old: dict, tolerance: float = 0.10) -> dict:
     """The ``against.*`` keys (see the module docstring) of ``new`` against ``old``."""
     out: dict = {"against.commit": old.get("commit", "unknown"),
                  "against.tolerance": float(tolerance)}
-    machine = sorted(r for r in (_ratio(new, old, k) for k in MACHINE) if r is not None)
+    machine = sorted(r for r in (_ratio(new, old, k) for k in machine_keys(new))
+                     if r is not None)
     m = machine[len(machine) // 2] if len(machine) % 2 else (
         0.5 * (machine[len(machine) // 2 - 1] + machine[len(machine) // 2]) if machine
         else 1.0)

@@ -8,7 +8,7 @@ import json
 import pytest
 
 from agents import bench
-from agents.bench_against import MACHINE, compare, load_reference
+from agents.bench_against import compare, load_reference, machine_keys
 
 
 def _run(shield=25.0, raw=32.0, machine=1.0):
@@ -18,8 +18,9 @@ def _run(shield=25.0, raw=32.0, machine=1.0):
            "surveillance.shield_us.median": shield,
            "surveillance.raw_env_steps_per_s": 1e6 / raw,  # (not compared: a rate)
            "solver.fast_path.solve_us.median": 5.0 * machine}
-    for k, t in zip(MACHINE, (9.0, 75.0, 1800.0, 57.0), strict=True):
-        res[k] = t * machine
+    for k, t in (("daqp", 9.0), ("piqp", 75.0), ("qpsolvers:cvxopt", 1800.0),
+                 ("qpsolvers:quadprog", 57.0), ("qpsolvers:daqp", 35.0)):
+        res[f"solver.{k}.solve_us.median"] = t * machine
     return res
 
 
@@ -27,6 +28,10 @@ def test_a_slower_shield_is_a_regression_and_a_slower_machine_is_not():
     old = _run()
     same = compare(_run(), old)
     assert same["against.regressions"] == 0 and same["against.machine_ratio"] == 1.0
+    assert len(machine_keys(old)) == 5 and same["against.machine_figures"] == 5
+    odd = _run()  # one machine figure off by 2x (as DAQP's own has read): the median holds
+    odd["solver.daqp.solve_us.median"] *= 0.5
+    assert compare(_run(), odd)["against.machine_ratio"] == 1.0
     slow = compare(_run(shield=25.0 * 1.2), old)  # the shield 20 % slower, machine alike
     assert slow["against.regressions"] == 1  # (the shielded step: 62 / 57 = 1.09, within)
     assert "surveillance.shield_us" in slow["against.regressed"]
