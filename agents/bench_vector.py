@@ -11,8 +11,11 @@ chunks, as ``agents.bench._stats``). The batched figures use the default number 
 threads (``batched.<s>.B<B>.threads``: ``CBF_ENVS_THREADS``, else the cores the load
 leaves free, :func:`shields.threads.auto_threads`); at ``B >= 64`` the 1- and 2-thread
 figures are reported too (``raw_1thread_*``, ``raw_2threads_*``, ``shielded_*``). The
-default mode steps serially for a while when its threads lose to a serial probe
-(:class:`shields.threads.Watch`); ``raw_serial_share`` is the share of the default
+default figures are measured in three windows spread over that (:func:`_thread_figures`:
+``B`` over the median window; ``..._low``: the slowest window), so a slow phase of the
+machine on one window does not decide them. The default mode steps serially for a while
+when its threads lose to a serial probe (:class:`shields.threads.Watch`);
+``raw_serial_share`` is the share of the default
 figure's calls it ran serially and ``raw_serial_spells`` its spells so far, which tell a
 default figure near the one-thread one apart from a slow kernel.
 
@@ -159,24 +162,8 @@ def batched_figures(out: dict, quick: bool = False, progress=None) -> dict:
             sh = VectorShieldWrapper(LassoVectorEnv(B, name))
             sh.reset(seed=0)
             sh.step(acts[0])
-            # the default (shields.threads.default_chunks: the cores the other processes
-            # leave free); at B >= 64 also 1 and 2 threads explicitly
             pre = f"batched.{name}.B{B}"
-            out[f"{pre}.threads"] = raw._chunks
-            chunks0 = raw._chunks, sh._chunks, sh.env.unwrapped._chunks
-            for tag, ch in [("", None)] + ([("_1thread", 1), ("_2threads", 2)] if B >= 64
-                                           else []):
-                if ch is not None:
-                    raw._chunks = sh._chunks = sh.env.unwrapped._chunks = ch
-                s0 = raw._watch.serial
-                t, k = _median_step(raw.step, acts, budget, 5)
-                out[f"{pre}.raw{tag}_env_steps_per_s"] = B / t
-                if ch is None and raw._chunks > 1:  # (threads.Watch: serial spells, probes)
-                    out[f"{pre}.raw_serial_share"] = (raw._watch.serial - s0) / k
-                    out[f"{pre}.raw_serial_spells"] = raw._watch.trips
-                t, k = _median_step(sh.step, acts, budget, 5)
-                out[f"{pre}.shielded{tag}_env_steps_per_s"] = B / t
-            raw._chunks, sh._chunks, sh.env.unwrapped._chunks = chunks0
+            _thread_figures(out, pre, raw, sh, acts, B, budget)
             paths = sh._sb.path
             out[f"batched.{name}.B{B}.solver_share"] = float(np.mean(paths == 2))
             r = _same_steps(eid, B, sh, acts, budget if B < 1024 else 0.0,
@@ -196,6 +183,45 @@ def batched_figures(out: dict, quick: bool = False, progress=None) -> dict:
     out["batched.load_average_1min_end"] = os.getloadavg()[0]
     out.update(targets(out))
     return out
+
+
+def _thread_figures(out: dict, pre: str, raw, sh, acts, B: int, budget: float) -> None:
+    """Raw and shielded env-steps/s of ``raw`` and ``sh`` on their default threads
+    (``shields.threads.default_chunks``: the cores the other processes leave free) in
+    three windows of ``budget / 2`` s spread over the measurement, at ``B >= 64``
+    between the 1- and 2-thread figures (``raw_1thread_*``, ``raw_2threads_*``,
+    ``shielded_*``; ``budget`` each): the default figure is ``B`` over the median of the
+    windows' step times, and ``..._low`` the slowest window's, so a slow phase of the
+    machine that falls on one window shows there without deciding the figure.
+    """
+    out[f"{pre}.threads"] = raw._chunks
+    chunks0 = raw._chunks, sh._chunks, sh.env.unwrapped._chunks
+    plan = ([None, 1, None, 2, None] if B >= 64 else [None, None, None])
+    times: dict = {"raw": [], "shielded": []}
+    serial = calls = 0
+    for ch in plan:
+        raw._chunks, sh._chunks, sh.env.unwrapped._chunks = (chunks0 if ch is None
+                                                            else (ch, ch, ch))
+        tag = "" if ch is None else ("_1thread" if ch == 1 else "_2threads")
+        s0 = raw._watch.serial
+        t, k = _median_step(raw.step, acts, budget / 2 if ch is None else budget, 5)
+        if ch is None:
+            times["raw"].append(t)
+            serial, calls = serial + raw._watch.serial - s0, calls + k
+        else:
+            out[f"{pre}.raw{tag}_env_steps_per_s"] = B / t
+        t, k = _median_step(sh.step, acts, budget / 2 if ch is None else budget, 5)
+        if ch is None:
+            times["shielded"].append(t)
+        else:
+            out[f"{pre}.shielded{tag}_env_steps_per_s"] = B / t
+    raw._chunks, sh._chunks, sh.env.unwrapped._chunks = chunks0
+    for kind, ts in times.items():
+        out[f"{pre}.{kind}_env_steps_per_s"] = B / float(np.median(ts))
+        out[f"{pre}.{kind}_env_steps_per_s_low"] = B / max(ts)
+    if raw._chunks > 1:  # (threads.Watch: serial spells, probes)
+        out[f"{pre}.raw_serial_share"] = serial / max(calls, 1)
+        out[f"{pre}.raw_serial_spells"] = raw._watch.trips
 
 
 def parallel_figures(out: dict, budget: float, scenario: str = "surveillance",

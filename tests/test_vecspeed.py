@@ -520,3 +520,41 @@ def test_bench_ratio_interleaves_rounds_of_the_same_steps(monkeypatch):
         assert len(got) >= 15 and got == one * (len(got) // 5)
     assert r["sync"] > 0 and r["batched"] > 0
     assert min(r["ratios"]) <= np.median(r["ratios"]) <= max(r["ratios"])
+
+
+def test_bench_default_figure_is_the_median_of_three_spread_windows(monkeypatch):
+    """The default-thread figures are measured in three windows between the 1- and
+    2-thread ones; the figure is the median window, ``_low`` the slowest: one slow
+    window (a slow phase of the machine) shows in ``_low`` only."""
+    import types
+
+    import agents.bench_vector as bv
+
+    order = []
+    ms = {"raw": iter([4.0, 2.0, 1.0, 1.0, 1.0]), "sh": iter([1.0, 3.0, 1.0, 1.0, 1.0])}
+
+    def fake(step, acts, budget, k):  # ms per step, by env, in the order of the calls
+        name = step.__self__.name
+        order.append((name, step.__self__._chunks))
+        return next(ms[name]) * 1e-3, 10
+
+    class E:
+        def __init__(self, name):
+            self.name, self._chunks = name, 2
+            self._watch = types.SimpleNamespace(serial=0, trips=0)
+            self.env = types.SimpleNamespace(unwrapped=self)
+
+        def step(self, a):
+            pass
+
+    monkeypatch.setattr(bv, "_median_step", fake)
+    out = {}
+    raw, sh = E("raw"), E("sh")
+    bv._thread_figures(out, "p", raw, sh, None, 64, 1.0)
+    assert [c for n, c in order if n == "raw"] == [2, 1, 2, 2, 2]  # default, 1, d, 2, d
+    assert out["p.raw_env_steps_per_s"] == 64 / 1e-3  # windows 4, 1, 1 ms: the median
+    assert out["p.raw_env_steps_per_s_low"] == 64 / 4e-3
+    assert out["p.raw_1thread_env_steps_per_s"] == 64 / 2e-3
+    assert out["p.shielded_1thread_env_steps_per_s"] == 64 / 3e-3
+    assert out["p.shielded_env_steps_per_s"] == out["p.shielded_env_steps_per_s_low"]
+    assert raw._chunks == sh._chunks == 2  # (restored)
