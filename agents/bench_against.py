@@ -26,6 +26,8 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
+
 __all__ = ["load_reference", "compare", "machine_keys", "FIGURES"]
 
 #: The per-scenario figures compared (``<scenario>.<figure>.median``).
@@ -81,11 +83,8 @@ def compare(new: dict, old: dict, tolerance: float = 0.10) -> dict:
     """The ``against.*`` keys (see the module docstring) of ``new`` against ``old``."""
     out: dict = {"against.commit": old.get("commit", "unknown"),
                  "against.tolerance": float(tolerance)}
-    machine = sorted(r for r in (_ratio(new, old, k) for k in machine_keys(new))
-                     if r is not None)
-    m = machine[len(machine) // 2] if len(machine) % 2 else (
-        0.5 * (machine[len(machine) // 2 - 1] + machine[len(machine) // 2]) if machine
-        else 1.0)
+    machine = [r for r in (_ratio(new, old, k) for k in machine_keys(new)) if r is not None]
+    m = float(np.median(machine)) if machine else 1.0
     out["against.machine_ratio"] = m
     out["against.machine_figures"] = len(machine)
     bad = []

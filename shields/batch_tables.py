@@ -17,6 +17,7 @@ from typing import NamedTuple
 import numpy as np
 
 from shields.batch_csr import column_index
+from shields.crosskernels import curvature_bounds
 
 __all__ = ["ShieldTables", "ShieldBatch", "compile_shield", "new_batch", "dense_rows",
            "TablesPickle"]
@@ -201,6 +202,7 @@ def _zcbf_tables(probs: list, maps: list) -> dict:
     heading rows' ``com``), their margins and curvature bounds (``cq``).
     """
     jf = [p._jfill for p in probs]
+    m = probs[0].m
     Cs = [np.asarray(j[7], dtype=float) for j in jf]
     bz, _ = _pad2([j[8] for j in jf])
     sidx, _ = _pad2([j[9] for j in jf], np.intp)
@@ -210,7 +212,8 @@ def _zcbf_tables(probs: list, maps: list) -> dict:
     margin, _ = _pad2([j[13] for j in jf])
     com, _ = _pad2([inv[np.asarray(j[1], np.intp)] for j, inv in zip(jf, maps, strict=True)],
                    np.intp)
-    cq = _pad2([p.cq for p in probs])[0]
+    cq = _pad2([curvature_bounds(C, j[8], j[9], len(j[10]), j[11], m)
+                for C, j in zip(Cs, jf, strict=True)])[0]
     ri, _ = _pad2([p.point_rows[0] for p in probs], np.int64)
     pfs = [np.asarray(p.point_rows[1], dtype=float) for p in probs]
     pf = _pad3(pfs, max(a.shape[1] for a in pfs))

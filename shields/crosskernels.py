@@ -13,11 +13,13 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from shields.jit import kernel
 from shields.rowkernels import _NO_IDX, _NO_PF, _NO_RI, _fill, call_point, rows_eval
 
 __all__ = ["table_crossed", "crossed", "crossed_skipping", "crossed_quad", "crossed_points",
-           "crossed_walls", "finite_points"]
+           "crossed_walls", "finite_points", "curvature_bounds"]
 
 
 @kernel
@@ -154,3 +156,22 @@ def crossed_walls(P, u, dt, arena):  # pragma: no cover - compiled
 def crossed(C, bz, sidx, kc, ns, P0, u, dt, h0, arena, Pz, hq, g):  # pragma: no cover
     """:func:`table_crossed` of the compact form alone."""
     return table_crossed(C, bz, sidx, kc, ns, _NO_RI, _NO_PF, P0, u, dt, h0, arena, Pz, hq, g)
+
+
+def curvature_bounds(C, bz, sidx, nq: int, ns: int, m: int) -> np.ndarray:
+    """Per quadratic row of a compact form: ``||C_r||_F * (robot slots)``, the bound of
+    ``|d^T C_r d| / |d|_inf^2`` that :func:`crossed_quad` uses, where
+    the row's polynomial is ``h = y^T C y / 2 + c.y + k`` (``C_r`` symmetric, ``bz = c``:
+    then its gradient is the row's ``g`` and ``h(y + d) = h + g.d + d^T C d / 2``
+    exactly); -1 where it is not. Computed where the batched shield's tables are built
+    (:func:`shields.batch_tables.compile_shield`), not per :class:`Problem`.
+    """
+    out = np.full(nq, -1.0)
+    for r in range(nq):
+        blk = np.asarray(C[r * ns: (r + 1) * ns], dtype=float)
+        lin, c = blk[:, :ns], blk[:, ns]
+        if np.array_equal(lin, lin.T) and np.array_equal(np.asarray(bz[r * ns: (r + 1) * ns]),
+                                                         c):
+            slots = np.asarray(sidx[r * ns: (r + 1) * ns])
+            out[r] = float(np.sqrt((lin ** 2).sum())) * int(np.count_nonzero(slots < m))
+    return out

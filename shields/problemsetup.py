@@ -143,15 +143,10 @@ class ProblemSetup:
             # (a row off the table: RowSet.fill writes them all; the kernel checks u and
             # the walls) scratch of shields.jit.table_crossed: points, values, entries
             self.jscratch = (np.empty(size), np.empty(0), np.empty(0))
-            self.cq = np.zeros(0)
             return None
         rows = srows.table(size)
         self.jscratch = (np.empty(size), np.empty(srows.k),
                          np.empty(srows.gradient_entries(size)))
-        C, bz, sidx, kc, ns = rows[:5]
-        #: per quadratic ZCBF row, the curvature bound of the batched shield's row
-        #: skipping in its pre-filter cost (shields.crosskernels.crossed_skipping; -1: none)
-        self.cq = curvature_bounds(C, bz, sidx, len(kc), ns, self.m)
         return rows
 
     def _fill_tables(self) -> jit.FillTables:
@@ -222,21 +217,3 @@ class ProblemSetup:
             f"body{k}({a_},{b_})" for k in range(len(bc)) for a_, b_ in zip(i, j, strict=True)
         )
         self.weights = np.concatenate([self.weights, np.full(self.kb, BODY_WEIGHT)])
-
-
-def curvature_bounds(C, bz, sidx, nq: int, ns: int, m: int) -> np.ndarray:
-    """Per quadratic row of a compact form: ``||C_r||_F * (robot slots)``, the bound of
-    ``|d^T C_r d| / |d|_inf^2`` that :func:`shields.crosskernels.crossed_quad` uses, where
-    the row's polynomial is ``h = y^T C y / 2 + c.y + k`` (``C_r`` symmetric, ``bz = c``:
-    then its gradient is the row's ``g`` and ``h(y + d) = h + g.d + d^T C d / 2``
-    exactly); -1 where it is not.
-    """
-    out = np.full(nq, -1.0)
-    for r in range(nq):
-        blk = np.asarray(C[r * ns: (r + 1) * ns], dtype=float)
-        lin, c = blk[:, :ns], blk[:, ns]
-        if np.array_equal(lin, lin.T) and np.array_equal(np.asarray(bz[r * ns: (r + 1) * ns]),
-                                                         c):
-            slots = np.asarray(sidx[r * ns: (r + 1) * ns])
-            out[r] = float(np.sqrt((lin ** 2).sum())) * int(np.count_nonzero(slots < m))
-    return out
