@@ -138,11 +138,13 @@ def encode_plan(p, P, met, x, sc, prog, out):  # pragma: no cover - compiled
     for j in range(3):
         out[k - 3 + j] = prog[j]
     lo, hi = p.lo, p.hi
-    for j in range(k):
-        if out[j] > hi[j]:
-            out[j] = hi[j]
-        if out[j] < lo[j]:
-            out[j] = lo[j]
+    for j in range(k):  # (one unconditional store: a store under each test compiled to
+        v = out[j]      # masked vector stores, 10 % of the batched env step on this CPU)
+        if v > hi[j]:
+            v = hi[j]
+        if v < lo[j]:
+            v = lo[j]
+        out[j] = v
 
 
 @kernel(inline="always")

@@ -48,7 +48,7 @@ from shields.jit import kernel
 from shields.threads import default_chunks, pieces
 
 __all__ = ["info_arrays", "WorldRows", "DynParams", "TaskTables", "RewardParams", "ObsTables",
-           "BatchState", "step_batch", "step_range", "default_chunks"]
+           "BatchState", "step_batch", "step_range", "step_envs", "default_chunks"]
 
 
 class WorldRows(NamedTuple):
@@ -258,10 +258,21 @@ def step_batch(wr, dp, tt, rp, ot, st, A, reset, chunks=1, only_reset=False):
 @kernel
 def step_range(wr, dp, tt, rp, ot, st, A, reset, b0, b1,
                only_reset=False):  # pragma: no cover - compiled
-    """:func:`step_batch` of the envs ``b0 <= b < b1`` (serial)."""
+    """:func:`step_batch` of the envs ``b0 <= b < b1`` (serial): the scratch of one range
+    (the padded points, the progress entries, the gradient entries), then
+    :func:`step_envs`.
+    """
     n = st.x.shape[1]
-    Pz, prog = np.empty(2 * n + 2), np.empty(3)
-    g = np.empty(max(wr.bz.shape[0] + 2 * wr.pf.shape[0], 1))  # (gradient entries)
+    step_envs(wr, dp, tt, rp, ot, st, A, reset, b0, b1, only_reset, np.empty(2 * n + 2),
+              np.empty(3), np.empty(max(wr.bz.shape[0] + 2 * wr.pf.shape[0], 1)))
+
+
+@kernel(counted=False)  # (no reference counts on the per-env views: shields.jit.kernel)
+def step_envs(wr, dp, tt, rp, ot, st, A, reset, b0, b1, only_reset, Pz, prog,
+              g):  # pragma: no cover - compiled
+    """The loop of :func:`step_range` over its envs, on the scratch ``Pz``, ``prog``,
+    ``g`` it allocates (this kernel allocates nothing).
+    """
     for b in range(b0, b1):
         if only_reset and not reset[b]:
             continue

@@ -53,7 +53,7 @@ from shields.qpkernels import prefilter_norms
 from shields.threads import pieces
 
 __all__ = ["ShieldTables", "ShieldBatch", "compile_shield", "new_batch", "shield_range",
-           "run_shield", "dense_rows"]
+           "shield_envs", "run_shield", "dense_rows"]
 
 _CLOSED_FORM_TOL = 1e-12  # as shields.problem
 
@@ -146,10 +146,19 @@ def _scratch(tb, m):  # pragma: no cover - compiled
 def shield_range(tb, sb, X, Pts, stage, A, skip, b0, b1):  # pragma: no cover - compiled
     """Shield every env ``b0 <= b < b1`` (not ``skip[b]``) with the flat action ``A[b]``:
     see the module docstring. ``sb.path[b] = -1`` marks an env left to the single shield.
+    The scratch of one range (:func:`_scratch`), then :func:`shield_envs`.
+    """
+    shield_envs(tb, sb, X, Pts, stage, A, skip, b0, b1, _scratch(tb, A.shape[1]))
+
+
+@kernel(counted=False)  # (no reference counts on the per-env views: shields.jit.kernel)
+def shield_envs(tb, sb, X, Pts, stage, A, skip, b0, b1, scratch):  # pragma: no cover
+    """The loop of :func:`shield_range` over its envs, on its ``scratch`` (this kernel
+    allocates nothing).
     """
     m = A.shape[1]
     n = m // 2
-    Pz, lo, hi, cand, h0, hq, g, qs, Gb = _scratch(tb, m)
+    Pz, lo, hi, cand, h0, hq, g, qs, Gb = scratch
     s0 = qs.s0
     inv = 1.0 / tb.scale
     for b in range(b0, b1):
@@ -167,7 +176,10 @@ def shield_range(tb, sb, X, Pts, stage, A, skip, b0, b1):  # pragma: no cover - 
         R, K, nq, ns, nz = tb.rows[i], tb.K[i], tb.nq[i], tb.ns[i], tb.nnz[i]
         cv, hx = sb.cv[b], sb.hx[b, :R]
         if sb.last[b] != i:  # the objective's constant entries (its layout) once
-            cv[:nz], hx[:] = tb.cv0[i, :nz], tb.hx0[i, :R]
+            for j in range(nz):  # (loops: a slice copy allocates a temporary)
+                cv[j] = tb.cv0[i, j]
+            for j in range(R):
+                hx[j] = tb.hx0[i, j]
             sb.last[b], sb.nact[b] = i, 0
         C, bz, sidx, kc = (tb.C[i, : tb.nC[i], : ns + 2], tb.bz[i, : nq * ns],
                            tb.sidx[i, : nq * ns], tb.kc[i, :nq])
@@ -191,7 +203,8 @@ def shield_range(tb, sb, X, Pts, stage, A, skip, b0, b1):  # pragma: no cover - 
                 sb.path[b] = -1
                 continue
         else:
-            u[:] = cand
+            for j in range(m):
+                u[j] = cand[j]
         sb.path[b], sb.res[b] = path, res
         sb.corr[b] = _correction(u, un) if path != 0 else 0.0
         # the pre-filter cost at the nominal (the rows the pre-filter proved positive

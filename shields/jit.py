@@ -112,15 +112,26 @@ prange = _numba_prange()
 ENABLED: bool = _compiled
 
 
-def kernel(f=None, **options):
+def kernel(f=None, *, counted=True, **options):
     """``numba.njit(cache=True)`` (without the disk cache where numba finds no writable
     place for it); the plain function without numba. ``NUMBA_DISABLE_JIT=1``: numba
     itself returns the plain function.
+
+    ``counted=False`` compiles the kernel without numba's reference counting (its
+    runtime's atomic ``NRT_incref`` / ``NRT_decref`` on every array view and every array
+    passed to an inlined step): for the batched loops over envs, where they were 26 % of
+    surveillance's B = 1024 env step and 23 % of the shielded one (perf). Such a kernel
+    must not allocate (numba refuses to compile ``np.empty`` there) and must not keep an
+    array that a callee returns; the caller allocates its scratch and holds every array
+    for the call (:func:`cbf_envs.vector_kernels.step_range`,
+    :func:`shields.batch_kernel.shield_range`).
     """
     if f is None:  # @kernel(inline="always") and the like: numba.njit options
-        return lambda g: kernel(g, **options)
+        return lambda g: kernel(g, counted=counted, **options)
     if _njit is None:
         return f
+    if not counted:
+        options["_nrt"] = False
     try:
         return _njit(cache=True, nogil=True, error_model="numpy", **options)(f)
     except RuntimeError:  # "cannot cache function ...: no locator available"

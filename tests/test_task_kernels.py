@@ -1,10 +1,11 @@
 """One implementation of the task / reward / wall arithmetic (issue 13 point 1, env side).
 
 The single env and the batched env both step through :mod:`cbf_envs.task_kernels`
-(spied here: the batched step is run as Python, ``step_range.py_func``, so a patched
-module attribute is seen by both), and each kernel equals the readable definition of
-what it computes (the docstring maths of ``Task.update``, ``Task.lasso_potential``,
-``LassoReward`` and ``Simulation.step``'s wall) on random inputs.
+(spied here: the batched step is run as Python, ``step_range.py_func`` and its loop
+``step_envs.py_func``, so a patched module attribute is seen by both), and each kernel
+equals the readable definition of what it computes (the docstring maths of
+``Task.update``, ``Task.lasso_potential``, ``LassoReward`` and ``Simulation.step``'s
+wall) on random inputs.
 """
 
 from __future__ import annotations
@@ -78,8 +79,10 @@ def test_the_batched_env_steps_through_the_same_kernels(monkeypatch):
     assert vec.mode == "batched"
     vec.reset(seed=0)  # (compiled before the spies go in)
     spies = _spy(monkeypatch)
-    # the step as Python (its helper that calls the wall, too), the kernels it calls spied
+    # the step as Python (its loop over the envs and its helper that calls the wall, too),
+    # the kernels it calls spied
     monkeypatch.setattr(vector_kernels, "_advance", vector_kernels._advance.py_func)
+    monkeypatch.setattr(vector_kernels, "step_envs", vector_kernels.step_envs.py_func)
     st_ = vec._st
     A = np.zeros((B, vec._zero_actions.shape[1]))
     A[:, 0] = -1.0  # every env towards the left wall
