@@ -129,6 +129,15 @@ def _correction(u, un):  # pragma: no cover - compiled
 
 
 @kernel(inline="always")
+def _copy(dst, src):  # pragma: no cover - compiled
+    """``dst[:] = src`` as a loop (numba's slice copy allocates a temporary where the two
+    may overlap, which a kernel without reference counting cannot do).
+    """
+    for j in range(dst.shape[0]):
+        dst[j] = src[j]
+
+
+@kernel(inline="always")
 def _scratch(tb, m):  # pragma: no cover - compiled
     """The scratch of :func:`shield_range` for ``m`` velocity entries (one set per range):
     points, bounds, candidate, the ZCBF values ``h0`` (every row of the row table), the
@@ -176,10 +185,8 @@ def shield_envs(tb, sb, X, Pts, stage, A, skip, b0, b1, scratch):  # pragma: no 
         R, K, nq, ns, nz = tb.rows[i], tb.K[i], tb.nq[i], tb.ns[i], tb.nnz[i]
         cv, hx = sb.cv[b], sb.hx[b, :R]
         if sb.last[b] != i:  # the objective's constant entries (its layout) once
-            for j in range(nz):  # (loops: a slice copy allocates a temporary)
-                cv[j] = tb.cv0[i, j]
-            for j in range(R):
-                hx[j] = tb.hx0[i, j]
+            _copy(cv[:nz], tb.cv0[i, :nz])
+            _copy(hx, tb.hx0[i, :R])
             sb.last[b], sb.nact[b] = i, 0
         C, bz, sidx, kc = (tb.C[i, : tb.nC[i], : ns + 2], tb.bz[i, : nq * ns],
                            tb.sidx[i, : nq * ns], tb.kc[i, :nq])
@@ -203,8 +210,7 @@ def shield_envs(tb, sb, X, Pts, stage, A, skip, b0, b1, scratch):  # pragma: no 
                 sb.path[b] = -1
                 continue
         else:
-            for j in range(m):
-                u[j] = cand[j]
+            _copy(u, cand)
         sb.path[b], sb.res[b] = path, res
         sb.corr[b] = _correction(u, un) if path != 0 else 0.0
         # the pre-filter cost at the nominal (the rows the pre-filter proved positive
