@@ -60,10 +60,19 @@ positions both ways. Without numba installed (a Robotarium bundle,
 ``CBF_ENVS_JIT=0`` is gone: it only warns. :data:`ENABLED` says whether the kernels
 are compiled. Kernels compile on first use and are cached on disk (numba's
 ``cache=True``), so a new process loads them in milliseconds.
+
+**The disk cache covers the kernels a kernel calls.** numba keys a cached kernel on its
+own file only, so after an edit of a kernel it inlines from another file (say
+``cbf_envs/kernels.py``, inlined into ``cbf_envs/vector_kernels.py``'s step) it kept
+serving the old machine code, silently. :func:`kernel` adds a hash of every source file
+of ``shields`` and ``cbf_envs`` (:func:`sources_stamp`) to the cache's key, so any edit
+of them recompiles (``tests/test_jit_cache.py``).
 """
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import os
 import warnings
 
@@ -133,9 +142,32 @@ def kernel(f=None, *, counted=True, **options):
     if not counted:
         options["_nrt"] = False
     try:
-        return _njit(cache=True, nogil=True, error_model="numpy", **options)(f)
+        d = _njit(cache=True, nogil=True, error_model="numpy", **options)(f)
     except RuntimeError:  # "cannot cache function ...: no locator available"
         return _njit(nogil=True, error_model="numpy", **options)(f)
+    cache = getattr(getattr(d, "_cache", None), "_cache_file", None)
+    if hasattr(cache, "_source_stamp"):  # (numba's own stamp: the kernel's file alone)
+        cache._source_stamp = (cache._source_stamp, sources_stamp())
+    return d
+
+
+@functools.cache
+def sources_stamp() -> str:
+    """sha256 of every ``.py`` file of the ``shields`` and ``cbf_envs`` packages (paths
+    and contents), computed once per process: part of every cached kernel's key.
+    """
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    paths = []
+    for pkg in ("shields", "cbf_envs"):
+        for top, dirs, files in os.walk(os.path.join(root, pkg)):
+            dirs[:] = [d for d in dirs if d != "__pycache__"]
+            paths += [os.path.join(top, f) for f in files if f.endswith(".py")]
+    h = hashlib.sha256()
+    for path in sorted(paths):
+        h.update(os.path.relpath(path, root).encode())
+        with open(path, "rb") as fh:
+            h.update(fh.read())
+    return h.hexdigest()
 
 
 # -- the kernels, one module per concept (each imports kernel, above) ---------------------
