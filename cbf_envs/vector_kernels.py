@@ -48,7 +48,7 @@ from shields.jit import kernel
 from shields.threads import default_chunks, pieces
 
 __all__ = ["info_arrays", "WorldRows", "DynParams", "TaskTables", "RewardParams", "ObsTables",
-           "BatchState", "step_batch", "step_range", "step_envs", "default_chunks"]
+           "BatchState", "step_batch", "step_range", "default_chunks"]
 
 
 class WorldRows(NamedTuple):

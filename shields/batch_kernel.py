@@ -53,7 +53,7 @@ from shields.qpkernels import prefilter_norms
 from shields.threads import pieces
 
 __all__ = ["ShieldTables", "ShieldBatch", "compile_shield", "new_batch", "shield_range",
-           "shield_envs", "run_shield", "dense_rows"]
+           "run_shield", "dense_rows"]
 
 _CLOSED_FORM_TOL = 1e-12  # as shields.problem
 
