@@ -12,6 +12,10 @@ violated, if that point meets every row; else it leaves the QP to the solver.
 
 from __future__ import annotations
 
+import importlib
+import inspect
+import re
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -197,3 +201,34 @@ def test_batched_swarm20_at_b64_may_split(monkeypatch):
     assert vec._chunks == min(2, threads.os.cpu_count() or 1)
     one = VectorShieldWrapper(LassoVectorEnv(4, "surveillance", max_episode_steps=5))
     assert one._chunks == 1
+
+
+def _bundle_args(src: str, cls: str) -> list[str]:
+    """The argument names of the call ``cls(...)`` in the source ``src``."""
+    body = re.search(rf"\b{cls}\(([^)]*)\)", src).group(1)
+    return [a.strip() for a in body.split(",") if a.strip()]
+
+
+@pytest.mark.parametrize("flat, bundles", [
+    ("cbf_envs.vector_kernels.step_range_flat",
+     [("wr", "WorldRows"), ("dp", "DynParams"), ("tt", "TaskTables"), ("rp", "RewardParams"),
+      ("ot", "ObsTables"), ("st", "BatchState")]),
+    ("shields.batch_kernel.shield_range_flat", [("tb", "ShieldTables"), ("sb", "ShieldBatch")]),
+])
+def test_the_flat_launchers_take_each_bundle_field_by_name_in_order(flat, bundles):
+    """The compiled launchers take the bundles' fields flat (numba types an array
+    argument fast and a tuple of arrays slowly) and rebuild the bundles inside: their
+    parameters and the rebuilds must follow the bundles' fields, name by name, so a field
+    added, removed or reordered in a bundle fails here instead of shifting arguments.
+    """
+    mod, name = flat.rsplit(".", 1)
+    mod = importlib.import_module(mod)
+    f = getattr(getattr(mod, name), "py_func", getattr(mod, name))
+    params = list(inspect.signature(f).parameters)
+    src = inspect.getsource(f)
+    expect = []
+    for prefix, cls in bundles:
+        fields = [f"{prefix}_{x}" for x in getattr(mod, cls)._fields]
+        assert _bundle_args(src, cls) == fields, cls
+        expect += fields
+    assert params[: len(expect)] == expect
