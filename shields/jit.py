@@ -130,10 +130,10 @@ def kernel(f=None, *, counted=True, **options):
     runtime's atomic ``NRT_incref`` / ``NRT_decref`` on every array view and every array
     passed to an inlined step): for the batched loops over envs, where they were 26 % of
     surveillance's B = 1024 env step and 23 % of the shielded one (perf). Such a kernel
-    must not allocate (numba refuses to compile ``np.empty`` there) and must not keep an
-    array that a callee returns; the caller allocates its scratch and holds every array
-    for the call (:func:`cbf_envs.vector_kernels.step_range`,
-    :func:`shields.batch_kernel.shield_range`).
+    must not allocate (numba refuses to compile ``np.empty`` there), nor may the kernels
+    compiled for it (they inherit the setting: numba's ``nrt`` flag); its caller
+    allocates the scratch and holds every array for the call
+    (:func:`cbf_envs.vector_kernels.step_range`, :func:`shields.batch_kernel.shield_range`).
     """
     if f is None:  # @kernel(inline="always") and the like: numba.njit options
         return lambda g: kernel(g, counted=counted, **options)
