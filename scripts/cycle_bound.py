@@ -8,7 +8,10 @@ steps, and reaching it from inside another disc at least (centre distance - both
 (v dt). Objectives are sequential, so a bound on the step at which cycle ``k`` completes is
 the sum of each objective's slowest robot. The bound ignores every constraint but the
 input limits (obstacle, connectivity, collisions, turning), so it is optimistic: no
-controller can beat it. Usage: ``python scripts/cycle_bound.py [horizon]``.
+controller can beat it. Usage: ``python scripts/cycle_bound.py [horizon] [--greedy]``;
+``--greedy`` also rolls greedy-preposition through the shield over the horizon and prints
+where its legs lose steps against the bound (each suffix leg's steps, and the attack
+robots' mean point speed over the leg's first and last 90 steps).
 """
 
 from __future__ import annotations
@@ -66,5 +69,40 @@ def main(horizon: int = 6000) -> None:
               f"(bound {need} steps of {horizon})")
 
 
+def greedy_legs(horizon: int = 6000) -> None:
+    """Roll greedy-preposition + shield on surveillance; print its legs' steps and speeds."""
+    import gymnasium as gym
+
+    import cbf_envs  # noqa: F401  (registers the ids)
+    from agents.greedy import GreedyPolicy
+    from shields import ShieldWrapper
+
+    env = ShieldWrapper(gym.make("cbf_envs/Surveillance-v0", max_episode_steps=horizon))
+    pol = GreedyPolicy(env, preposition=True)
+    obs, info = env.reset(seed=0)
+    P, switches, stage = [env.unwrapped.sim.points().copy()], [], info["stage"]
+    for t in range(1, horizon + 1):
+        obs, _, term, trunc, info = env.step(pol.predict(obs)[0])
+        P.append(env.unwrapped.sim.points().copy())
+        if info["stage"] != stage:
+            switches.append((t, info["stage"], info["cycles"]))
+            stage = info["stage"]
+        if term or trunc:
+            break
+    P = np.asarray(P)
+    speed = np.linalg.norm(np.diff(P, axis=0), axis=2) / env.unwrapped.scenario.dt
+    print(f"greedy-preposition + shield: {info['cycles']} cycles in {horizon} steps; "
+          f"switches (step, new stage, cycles): {switches}")
+    stages = [s for _, s, _ in switches]
+    k0 = next(k for k, s in enumerate(stages) if stages.count(s) > 1)  # the first suffix one
+    for (t0, s0, _), (t1, _, _) in zip(switches[k0:-1], switches[k0 + 1:], strict=True):
+        head, tail = speed[t0:t0 + 90, :2].mean(), speed[t1 - 90:t1, :2].mean()
+        print(f"  leg to stage {s0}'s goal: {t1 - t0} steps; r1, r2 mean point speed "
+              f"{head:.3f} m/s in its first 90 steps, {tail:.3f} in its last 90")
+
+
 if __name__ == "__main__":
-    main(int(sys.argv[1]) if len(sys.argv) > 1 else 6000)
+    args = [a for a in sys.argv[1:] if a != "--greedy"]
+    main(int(args[0]) if args else 6000)
+    if "--greedy" in sys.argv[1:]:
+        greedy_legs(int(args[0]) if args else 6000)
