@@ -160,7 +160,8 @@ _connectivity_metric = _inlined(rowkernels.connectivity_metric)
 
 
 # -- the steps of step_range (inlined; they take arrays, not the bundles: an inlined
-# call that receives a bundle of arrays still costs ~0.05 us per array in numba) -------------
+# call that received a bundle of arrays cost ~0.05 us per array, measured when the loop
+# still counted references, where that cost went; step_envs does not, not re-measured) --
 @kernel(inline="always")
 def world_eval(C, bz, sidx, kc, ns, ri, pf, midx, inv, sc, conn, P, Pz, g, h,
                met):  # pragma: no cover - compiled
