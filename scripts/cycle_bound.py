@@ -8,10 +8,16 @@ steps, and reaching it from inside another disc at least (centre distance - both
 (v dt). Objectives are sequential, so a bound on the step at which cycle ``k`` completes is
 the sum of each objective's slowest robot. The bound ignores every constraint but the
 input limits (obstacle, connectivity, collisions, turning), so it is optimistic: no
-controller can beat it. Usage: ``python scripts/cycle_bound.py [horizon] [--greedy]``;
+controller can beat it. Usage: ``python scripts/cycle_bound.py [horizon] [--greedy] [--funnel]``;
 ``--greedy`` also rolls greedy-preposition through the shield over the horizon and prints
 where its legs lose steps against the bound (each suffix leg's steps, and the attack
-robots' mean point speed over the leg's first and last 90 steps).
+robots' mean point speed over the leg's first and last 90 steps); ``--funnel`` also
+prints the shortest shuttle path of r1 between C and A when r2 mirrors it about y = 0
+(so the connectivity row reads ``(2y)^2 <= (x + delta1)^2 + delta2``, the collision row
+``2y >= collision_distance``) and the point stays out of O, each end ``margin`` inside its
+disc: what the connectivity neck costs in path length. The mirror is the natural
+symmetric plan, not a proof that no other plan is shorter, so the bound above stays the
+one that holds for every controller.
 """
 
 from __future__ import annotations
@@ -101,8 +107,49 @@ def greedy_legs(horizon: int = 6000) -> None:
               f"{head:.3f} m/s in its first 90 steps, {tail:.3f} in its last 90")
 
 
+def funnel_leg(margin: float = 0.02, n: int = 60) -> None:
+    """Print the mirrored shuttle path's length with and without the connectivity row."""
+    from scipy.optimize import minimize
+
+    sc = load_scenario("surveillance")
+    v = max_point_speed(sc.make_dynamics(), np.asarray(sc.initial_state(), dtype=float))
+    conn = sc.named["conn"]
+    (cA, rA), (cC, rC) = ((np.asarray(sc.regions[k].geometry.center, float),
+                           sc.regions[k].geometry.radius) for k in ("A", "C"))
+    O = sc.regions["O"].geometry
+    if O.angle != 0.0:
+        raise ValueError("the funnel path assumes an axis-aligned O")
+
+    def path(z):  # z = (x_C, x_A, y_C, y_A, interior y...): y over n equally spaced x
+        return np.linspace(z[0], z[1], n), np.concatenate([[z[2]], z[4:], [z[3]]])
+
+    def length(z):
+        xs, ys = path(z)
+        return float(np.sum(np.hypot(np.diff(xs), np.diff(ys))))
+
+    rows = [
+        lambda z: (rC - margin) - math.hypot(z[0] - cC[0], z[2] - cC[1]),
+        lambda z: (rA - margin) - math.hypot(z[1] - cA[0], z[3] - cA[1]),
+        lambda z: path(z)[1] - sc.collision_distance / 2,
+        lambda z: ((path(z)[0] - O.center[0]) / O.axes[0]) ** 2
+        + ((path(z)[1] - O.center[1]) / O.axes[1]) ** 2 - 1.0,
+    ]
+    funnel = lambda z: 0.5 * np.sqrt((path(z)[0] + conn["delta1"]) ** 2  # noqa: E731
+                                     + conn["delta2"]) - path(z)[1]
+    ends = [cC[0] + rC - margin, cA[0] - rA + margin, 0.08, cA[1] - 0.05]
+    z0 = np.concatenate([ends, np.linspace(ends[2], ends[3], n)[1:-1]])
+    for name, cons in (("without the connectivity row", rows), ("with it", rows + [funnel])):
+        r = minimize(length, z0, method="SLSQP", options={"maxiter": 500, "ftol": 1e-10},
+                     constraints=[{"type": "ineq", "fun": f} for f in cons])
+        print(f"mirrored C-A shuttle path {name}, ends {margin} m inside: {r.fun:.4f} m = "
+              f"{r.fun / (v * sc.dt):.1f} steps at {v:.4f} m/s ({r.message})")
+
+
 if __name__ == "__main__":
-    args = [a for a in sys.argv[1:] if a != "--greedy"]
+    args = [a for a in sys.argv[1:] if not a.startswith("--")]
     main(int(args[0]) if args else 6000)
+    if "--funnel" in sys.argv[1:]:
+        for m in (0.0, 0.02):  # 0.02: greedy's stopping depth (agents.greedy.DEFAULT_MARGIN)
+            funnel_leg(m)
     if "--greedy" in sys.argv[1:]:
         greedy_legs(int(args[0]) if args else 6000)

@@ -776,3 +776,17 @@ def test_scenario_from_dict_non_string_keys_raise(path, message):
     _set(path, 1.0)(d)
     with pytest.raises(ScenarioError, match=message):
         scenario_from_dict(d)
+
+
+def test_docs_ideal_surveillance_is_the_builtin_one_but_for_its_limits():
+    """docs/scenarios/surveillance_ideal.toml (issue 11's setting, README "Residual RL")
+    must stay surveillance.toml with the ideal limits: a change to one without the other
+    fails here.
+    """
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "docs" / "scenarios" / "surveillance_ideal.toml"
+    ideal, robotarium = load_scenario(path).to_dict(), load_scenario("surveillance").to_dict()
+    assert (ideal.pop("limits", "ideal"), robotarium.pop("limits")) == ("ideal", "robotarium")
+    assert ideal.pop("name") == "surveillance_ideal" and robotarium.pop("name") == "surveillance"
+    assert ideal == robotarium
