@@ -14,12 +14,25 @@ moves as ``p' = p + u dt`` exactly (:mod:`shields.dynamics` module docstring).
 
 give ``|omega(t)| <= wmax`` for every ``t`` in ``[0, dt]`` (``wmax`` =
 ``max_angular_speed``; ``dt`` = the model's ``dt``, 0 = at the sample instants only,
-as before). The heading then moves by at most ``delta = min(wmax, max_speed / l) dt``
-in a step. A wheel speed is ``(v +- omega L/2) / r = a(theta) . u / r`` with
-``a(theta) = e +- (L / 2l) n``, a vector of constant norm turning with the heading;
-for ``|theta - theta0| <= delta`` the rows ``+-a(theta0 -+ delta) . u <= r w_wheel cos(delta)``
-(the two ends of the arc, a chord of the circle it sweeps) bound it on the whole arc:
-the wheel limit holds over the whole step (``cos(0.119) = 0.993`` on surveillance).
+as before). The heading then turns by at most ``phi = min(wmax, max_speed / l) dt`` in
+a step, and by at most ``g |q0|`` with ``g = (dt / l) exp(max_speed dt / l)`` (``q0 =
+n0 . u``, ``|omega(t)| <= |omega0| exp(max_speed t / l)``).
+
+**Wheels over the whole step** (:func:`step_wheel_rows`). A wheel's rim speed is ``W =
+v +- (L / 2) omega = e . u +- k n . u`` with ``k = L / 2l``. With ``v0 = e0 . u`` and
+the heading turned by ``psi``, ``W(psi) = W(0) cos psi + (q0 -+ k v0) sin psi``, so
+``W(psi) <= W(0) + |q0 -+ k v0| g |q0| + |W(0)| psi^2 / 2``. On the rows'
+rhombus ``|v0| + w |q0| <= b`` the factor ``|q0| + k |v0|`` is at most ``k b`` (when
+``k w >= 1``; else ``sqrt(1 + k^2) max_speed``), so the four rows
+``+-(e0 +- w n0) . u <= b`` with ``w = k + k b g`` and ``b = r w_wheel (1 - phi^2 / 2)``
+give ``|W(psi)| <= r w_wheel`` on the whole step, at the heading of the sample instant.
+On surveillance ``w = 1.207`` (``k = 1.05``) and ``b = 0.1986`` m/s: straight ahead or
+back the point may move at 0.1986 m/s, sideways at 0.1645. (The rows used until
+2026-12-25 sat at the two ends ``theta0 -+ phi`` of the heading's reach with ``b =
+r w_wheel cos(phi)``, whatever ``u``: straight ahead 0.1777 m/s, sideways 0.171.)
+The rhombus lies inside ``|u| <= b``; when ``w >= 1`` and ``b <= max_speed`` the speed
+octagon circumscribes the disc ``|u| <= max_speed`` instead of being inscribed in it
+(the wheel rows already keep ``|u| <= b``), so no direction loses 7.6 % to it.
 
 **The Robotarium.** :func:`robotarium_unicycle` (scenario key ``limits = "robotarium"``)
 adds the testbed's rules, each held over the whole step, with the stricter constant of
@@ -73,7 +86,7 @@ from shields.dynamics import (
     _float_rows,
 )
 
-__all__ = ["Unicycle", "robotarium_unicycle", "ROBOTARIUM", "ROBOTARIUM_CLEARANCE"]
+__all__ = ["Unicycle", "robotarium_unicycle", "step_wheel_rows", "ROBOTARIUM", "ROBOTARIUM_CLEARANCE"]
 
 
 @dataclass
@@ -131,20 +144,28 @@ class Unicycle(Dynamics):
             raise ValueError(f"arena_margin must be >= 0 m, got {self.arena_margin!r}")
         self.name = "unicycle"
         # Heading-dependent rows (module docstring, "Limits over the whole step"):
-        # |omega| at the sample instant, its growth while backing up, the wheels at
-        # the headings th -+ delta the step can reach.
+        # |omega| at the sample instant, its growth while backing up, the wheels at the
+        # sample instant with the margin the step's heading change needs.
         l, wm = self.projection_distance, self.max_angular_speed
         self._om_c = wm * self.dt  # the backing-up rows: |n.u| - wm dt e.u <= l wm
         self._wheels = self.max_wheel_speed > 0
-        self._wk = 0.5 * self.base_length / l if self._wheels else 0.0
-        self._delta = min(wm, self.max_speed / l) * self.dt  # |heading change| in a step
-        self._nhead = (2 if self._delta > 0 else 1) if self._wheels else 0
-        wheel_b = self.wheel_radius * self.max_wheel_speed * math.cos(self._delta)
+        self._delta = 0.0  # every wheel row sits at the heading itself
+        self._nhead = 1 if self._wheels else 0
+        self._wk, wheel_b = (step_wheel_rows(0.5 * self.base_length / l,
+                                             self.wheel_radius * self.max_wheel_speed, l, wm,
+                                             self.max_speed, self.dt)
+                             if self._wheels else (0.0, 0.0))
         nom = 4 if self._om_c > 0 else 2
         self._head_b = np.array([l * wm] * nom + [wheel_b] * (4 * self._nhead))
         self._head_inv_ = 1.0 / self._head_b
         self._head_prm_ = np.array([self._om_c, self._wk, self._delta, float(self._nhead),
-                                    math.cos(self._delta), math.sin(self._delta)])
+                                    1.0, 0.0])
+        if self._wheels and self._wk >= 1.0 and wheel_b <= self.max_speed:
+            # the wheel rows keep |u| <= wheel_b <= max_speed (their rhombus's farthest
+            # vertices are +-wheel_b e): the speed octagon can circumscribe the disc
+            # instead of cutting 7.6 % off it across its faces
+            self._oct_b = np.full(8, self.max_speed)
+            self._inv_a = 1.0 / self.max_speed
         self._bind_limits()
 
     def __setstate__(self, state: dict) -> None:
@@ -304,6 +325,24 @@ class Unicycle(Dynamics):
         x1, P1 = np.empty(x.shape), np.empty((x.shape[0], 2))
         jit.unicycle_advance(x, u, float(dt), self.projection_distance, x1, P1)
         return x1, P1
+
+
+def step_wheel_rows(k: float, rw: float, l: float, wmax: float, vmax: float,
+                    dt: float) -> tuple[float, float]:
+    """``(w, b)`` of the wheel rows ``+-(e +- w n) . u <= b`` at the sample instant that
+    keep both wheels within ``rw`` (m/s at the rim) over a whole step of ``dt`` s
+    (``dt = 0``: at the sample instant only, ``(k, rw)``). ``k = L / 2l``; see the module
+    docstring for the derivation.
+    """
+    if dt <= 0:
+        return k, rw
+    phi = min(wmax, vmax / l) * dt  # the most the heading turns in a step
+    b = rw * (1.0 - 0.5 * phi * phi)
+    grow = (dt / l) * math.exp(vmax * dt / l)  # |theta(t) - theta0| <= grow |n0 . u|
+    c = k * b * grow  # |n0.u| + k |e0.u| <= k b on the rows' rhombus when k (k + c) >= 1
+    if k * (k + c) < 1.0:
+        c = math.hypot(1.0, k) * vmax * grow  # Cauchy-Schwarz, |u| <= vmax
+    return k + c, b
 
 
 #: The Robotarium's constants (the stricter of the PyPI release and the upstream

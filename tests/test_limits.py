@@ -178,7 +178,7 @@ def test_surveillance_baseline_keeps_its_task_results(runs):
     res = runs[("baseline", False)]
     assert res["rungs"] == {"hard": 3000}
     rep = res["report"]
-    assert rep.prefix_done_step == 877 and rep.cycles >= 1
+    assert rep.prefix_done_step == 879 and rep.cycles >= 1  # (877 with the arc wheel rows)
 
 
 def test_body_rows_hold_with_robots_pushed_together():
