@@ -86,7 +86,8 @@ from shields.dynamics import (
     _float_rows,
 )
 
-__all__ = ["Unicycle", "robotarium_unicycle", "step_wheel_rows", "ROBOTARIUM", "ROBOTARIUM_CLEARANCE"]
+__all__ = ["Unicycle", "robotarium_unicycle", "step_wheel_rows", "ROBOTARIUM",
+           "ROBOTARIUM_CLEARANCE"]
 
 
 @dataclass
