@@ -49,7 +49,8 @@ def _add_run(sub) -> None:
     s = sub.add_parser("run", help="run one episode and print its summary")
     s.add_argument("scenario")
     s.add_argument("--policy", default="baseline",
-                   help="baseline | greedy | greedy-preposition | planner | geodesic | random "
+                   help="baseline | greedy | greedy-preposition | greedy-lookahead | planner "
+                        "| geodesic | random "
                         "| zero | adversarial "
                         "| MODEL.zip")
     s.add_argument("--shield", action="store_true", help="pass every action through the CBF-QP")
@@ -90,7 +91,8 @@ def _add_train(sub) -> None:
                         "PettingZoo env's default) or the team terms plus the shaping of its "
                         "own part of the potential (own)")
     s.add_argument("--no-progress", action="store_true")
-    s.add_argument("--residual", choices=["greedy", "greedy-preposition", "baseline"],
+    s.add_argument("--residual", choices=["greedy", "greedy-preposition", "greedy-lookahead",
+                                          "baseline"],
                    default=None, help="residual RL: add the learned action to this "
                    "controller's before the shield (the policy starts at the nominal)")
     s.add_argument("--init", default=None, metavar="MODEL.zip",
@@ -139,7 +141,8 @@ def _add_evaluate(sub) -> None:
     s = sub.add_parser("evaluate", help="evaluate a policy over seeded episodes")
     s.add_argument("scenario")
     s.add_argument("--policy", nargs="+", default=["baseline"],
-                   help="baseline | greedy | greedy-preposition | planner | geodesic | random "
+                   help="baseline | greedy | greedy-preposition | greedy-lookahead | planner "
+                        "| geodesic | random "
                         "| zero | adversarial "
                         "| MODEL.zip | RUN_DIR; several models, run directories or a quoted "
                         "glob: one row across training seeds (mean, median, 95%% t-interval)")
@@ -170,7 +173,7 @@ def _add_export(sub) -> None:
     s.add_argument("--robotarium", metavar="DIR", required=True,
                    help="directory of the submission (main.py, README.md)")
     s.add_argument("--policy", default="baseline",
-                   help="baseline | greedy | greedy-preposition | MODEL.zip")
+                   help="baseline | greedy | greedy-preposition | greedy-lookahead | MODEL.zip")
     s.add_argument("--shield", action="store_true", help="pass every action through the CBF-QP")
     s.add_argument("--steps", type=_steps, default=None, help="default: the scenario's max_steps")
     s.add_argument("--force", action="store_true", help="overwrite the files of a non-empty DIR")

@@ -207,7 +207,8 @@ def export_robotarium(
     """Write the Robotarium submission of ``policy`` (+ ``shield``) on ``scenario`` into
     ``out_dir`` (``main.py``, ``README.md``); return the path of ``main.py``.
 
-    ``policy``: ``"baseline"`` (Algorithm 2), ``"greedy"``, ``"greedy-preposition"``
+    ``policy``: ``"baseline"`` (Algorithm 2), ``"greedy"``, ``"greedy-preposition"``,
+    ``"greedy-lookahead"``
     or a path to an SB3 (residual or plain, :mod:`agents.residual`)
     ``MODEL.zip`` (PPO or SAC ``MlpPolicy``). ``steps``: control periods (default the
     scenario's ``max_steps``). An existing non-empty ``out_dir`` is refused unless
@@ -279,9 +280,9 @@ def _policy_weights(sc, policy: str) -> tuple[str, str, str | None]:
         buf = io.BytesIO()
         mlp_from_model(model).save(buf)
         return base64.b64encode(buf.getvalue()).decode("ascii"), "mlp", residual
-    if policy not in ("baseline", "greedy", "greedy-preposition"):
-        raise ValueError("export takes --policy baseline, greedy, greedy-preposition or "
-                         f"MODEL.zip, got {policy!r}")
+    if policy not in ("baseline", "greedy", "greedy-preposition", "greedy-lookahead"):
+        raise ValueError("export takes --policy baseline, greedy, greedy-preposition, "
+                         f"greedy-lookahead or MODEL.zip, got {policy!r}")
     return "", policy, None
 
 

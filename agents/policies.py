@@ -79,17 +79,19 @@ class AdversarialPolicy:
 
 def make_policy(name: str, env, seed: int | None = None):
     """``"baseline"`` (Algorithm 2), ``"greedy"`` (``"greedy-preposition"``: idle robots
-    head for their next goal), ``"planner"`` (the TrapLasso reference), ``"geodesic"``
+    head for their next goal; ``"greedy-lookahead"``: also entry points towards the next
+    goal, spread aims, closing up before connectivity rows; :data:`agents.greedy.GREEDY_POLICIES`),
+    ``"planner"`` (the TrapLasso reference), ``"geodesic"``
     (:class:`cbf_envs.geodesic.GeodesicPolicy`), ``"random"``, ``"zero"``, ``"adversarial"``.
     """
     if name == "baseline":
         from agents.lasso_qp import LassoQPPolicy
 
         return LassoQPPolicy(env)
-    if name in ("greedy", "greedy-preposition"):
-        from agents.greedy import GreedyPolicy
+    from agents.greedy import GREEDY_POLICIES, GreedyPolicy
 
-        return GreedyPolicy(env, seed, preposition=name == "greedy-preposition")
+    if name in GREEDY_POLICIES:
+        return GreedyPolicy(env, seed, **GREEDY_POLICIES[name])
     if name == "planner":  # the TrapLasso reference: A* paths, waypoint nominal
         from cbf_envs.planner import PlannerPolicy
 
@@ -101,7 +103,8 @@ def make_policy(name: str, env, seed: int | None = None):
     table = {"random": RandomPolicy, "zero": ZeroPolicy, "adversarial": AdversarialPolicy}
     if name not in table:
         raise ValueError(
-            f"unknown policy {name!r}: use baseline, greedy, greedy-preposition, planner, "
+            f"unknown policy {name!r}: use baseline, greedy, greedy-preposition, "
+            "greedy-lookahead, planner, "
             "geodesic, random, "
             "zero, adversarial or a MODEL.zip"
         )

@@ -1,6 +1,6 @@
 """Residual RL: the learned action is added to a nominal controller's, before the shield.
 
-``cbf-envs train S --residual greedy|greedy-preposition|baseline``:
+``cbf-envs train S --residual greedy|greedy-preposition|greedy-lookahead|baseline``:
 
 * :class:`ResidualAction` wraps the (shielded) env: the action that reaches the shield
   is ``clip(a_nominal + a_learned, -1, 1)`` with ``a_nominal`` the normalised action of
@@ -44,7 +44,7 @@ __all__ = [
 ]
 
 #: Nominal controllers a model can be residual to.
-NOMINALS = ("greedy", "greedy-preposition", "baseline")
+NOMINALS = ("greedy", "greedy-preposition", "greedy-lookahead", "baseline")
 
 
 def make_nominal(name: str, env):

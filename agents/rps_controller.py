@@ -181,8 +181,9 @@ class RpsController:
     scenario : Scenario
         A unicycle scenario.
     policy : str
-        ``"baseline"`` (Algorithm 2), ``"greedy"``, ``"greedy-preposition"``
-        (:class:`agents.greedy.GreedyController`) or ``"mlp"`` (then ``mlp``).
+        ``"baseline"`` (Algorithm 2), ``"greedy"``, ``"greedy-preposition"``,
+        ``"greedy-lookahead"`` (:class:`agents.greedy.GreedyController`) or ``"mlp"``
+        (then ``mlp``).
     shield : bool
         Filter the policy's action through the CBF-QP, as ``shields.ShieldWrapper``.
     solver : str or QPSolver, optional
@@ -191,17 +192,18 @@ class RpsController:
         The network of ``policy="mlp"``.
     residual : str, optional
         For ``policy="mlp"``: the nominal the network is residual to (``"baseline"``,
-        ``"greedy"``, ``"greedy-preposition"``; :mod:`agents.residual`): the action is
+        ``"greedy"``, ``"greedy-preposition"``, ``"greedy-lookahead"``;
+        :mod:`agents.residual`): the action is
         ``clip(nominal + mlp(obs), -1, 1)``.
     """
 
-    _NOMINAL = ("baseline", "greedy", "greedy-preposition")
+    _NOMINAL = ("baseline", "greedy", "greedy-preposition", "greedy-lookahead")
 
     def __init__(self, scenario, policy: str = "baseline", shield: bool = False,
                  solver=None, mlp: MLP | None = None, residual: str | None = None):
         if policy not in self._NOMINAL + ("mlp",):
-            raise ValueError("policy must be 'baseline', 'greedy', 'greedy-preposition' or "
-                             f"'mlp', got {policy!r}")
+            raise ValueError("policy must be 'baseline', 'greedy', 'greedy-preposition', "
+                             f"'greedy-lookahead' or 'mlp', got {policy!r}")
         if policy == "mlp" and mlp is None:
             raise ValueError("policy 'mlp' needs the network (mlp=MLP.load('policy.npz'))")
         if residual is not None and (policy != "mlp" or residual not in self._NOMINAL):
@@ -220,10 +222,9 @@ class RpsController:
             self.obs_builder = ObservationBuilder(self.sim.task, None)
         self.greedy = None
         if self.nominal is not None and self.nominal.startswith("greedy"):
-            from agents.greedy import GreedyController
+            from agents.greedy import GREEDY_POLICIES, GreedyController
 
-            self.greedy = GreedyController(self.sim,
-                                           preposition=self.nominal == "greedy-preposition")
+            self.greedy = GreedyController(self.sim, **GREEDY_POLICIES[self.nominal])
         self._u: np.ndarray | None = None
         self.last = None  # the QPResult-bearing ShieldResult of the last QP (if any)
 
