@@ -204,8 +204,8 @@ def train(
         measured around the unsafe regions, for maps with walls; shaping ``discount`` 1
         as for ``"env"``).
     residual : str, optional
-        Residual RL (:mod:`agents.residual`): ``"greedy"``, ``"greedy-preposition"`` or
-        ``"baseline"`` (Algorithm 2). The learned action is added to that controller's
+        Residual RL (:mod:`agents.residual`): ``"greedy"``, ``"greedy-preposition"``,
+        ``"greedy-lookahead"`` or ``"baseline"`` (Algorithm 2). The learned action is added to that controller's
         before the shield, and the policy's action head starts at zero, so training
         starts exactly at the nominal's behaviour. The model and ``config.json`` record
         the nominal; ``evaluate``/``run`` apply it again. Joint mode only.

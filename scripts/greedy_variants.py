@@ -6,18 +6,14 @@ variant: suffix cycles in the horizon, total cost, the first switches and the su
 (steps between objective switches). ``python scripts/greedy_variants.py [scenario]
 [horizon]``; ``scenario`` is a name or a TOML path (default ``surveillance``).
 
-* ``greedy-preposition``: :class:`agents.GreedyController` as shipped.
-* ``look``: a robot heading for a disc aims at the point of the disc (``margin`` inside)
-  that minimises the distance to it plus the distance on to its next goal disc, instead
-  of the centre; a robot sharing its goal disc with one already aiming keeps ``sep`` m
-  from that robot's aim point.
-* ``anticipate``: every safety barrier of kind ``kinds`` whose distance-like metric is
-  under ``rho`` m adds ``kappa (1 - metric / rho)`` times its unit gradient to the moving
-  robots' directions (a potential field that closes up before the connectivity neck
-  instead of letting the shield slow the robots there).
-* ``reverse``: a unicycle whose goal lies behind it (``d . e < -gate``) drives backwards:
-  its point velocity is the goal direction reflected about the heading, which moves the
-  point behind the centre straight at the goal (no turnaround).
+* ``greedy-preposition``: :class:`agents.greedy.GreedyController` with ``preposition``.
+* ``lookahead``, ``separation``, ``anticipate``: the controller's options (its module
+  docstring); ``--policy greedy-lookahead`` is the three together.
+* ``reverse`` (this script only): a unicycle whose goal lies behind it (``d . e <
+  -gate``) drives backwards: its point velocity is the goal direction reflected about
+  the heading, which moves the point behind the centre straight at the goal (no
+  turnaround). Under the shield it deadlocks (the shield's corrections of the labelled
+  point turn the heading the wrong way), so it is not an option of the controller.
 """
 
 from __future__ import annotations
@@ -33,59 +29,17 @@ from shields import ShieldWrapper
 
 
 class Variant(GreedyController):
-    """greedy-preposition with the optional changes of the module docstring."""
+    """greedy-preposition with the controller's options, and the script's ``reverse``."""
 
-    def __init__(self, sim, look=False, sep=0.0, kappa=0.0, rho=0.1,
-                 kinds=("Connectivity",), reverse=False, gate=0.87):
-        super().__init__(sim, preposition=True)
-        self.look, self.sep, self.kappa, self.rho = look, sep, kappa, rho
-        self.kinds, self.reverse, self.gate = kinds, reverse, gate
+    def __init__(self, sim, reverse=False, gate=0.87, **options):
+        super().__init__(sim, preposition=True, **options)
+        self.reverse, self.gate = reverse, gate
         self.back = np.zeros(sim.scenario.n, dtype=bool)
 
-    def _goals(self, i: int) -> list[str]:
-        """Region names robot ``i``'s positive goal literals name, current objective on."""
-        task, name, out, k = self.sim.task, self.sim.scenario.robots[i], [], self.sim.task.index
-        for _ in range(2 * len(task.objectives)):
-            out += [lit.region for lit in task.objectives[k].gamma
-                    if lit.positive and lit.robot == name]
-            k = task.lasso.next_index(k)
-        return out
-
-    def _look(self, u: np.ndarray, P: np.ndarray) -> np.ndarray:
-        reg, speed, aims = self.sim.scenario.regions, self.sim.scenario.max_speed, []
-        th = np.linspace(0.0, 2 * np.pi, 360, endpoint=False)
-        ring = np.stack([np.cos(th), np.sin(th)], axis=1)
-        for i in np.flatnonzero(np.linalg.norm(u, axis=1) > 1e-12):
-            goals = self._goals(i)
-            if len(goals) < 2 or not all(hasattr(reg[g], "radius") for g in goals[:2]):
-                continue
-            (c, r), (cn, rn) = ((np.asarray(reg[g].center, float), reg[g].radius)
-                                for g in goals[:2])
-            Q = c + (r - self.margin - 0.003) * ring
-            cost = np.linalg.norm(Q - P[i], axis=1) + np.maximum(
-                np.linalg.norm(Q - cn, axis=1) - rn, 0.0)
-            for q, g in aims:
-                if g == goals[0]:
-                    cost += 10.0 * (np.linalg.norm(Q - q, axis=1) < self.sep)
-            q = Q[np.argmin(cost)]
-            aims.append((q, goals[0]))
-            u[i] = (q - P[i]) / max(np.linalg.norm(q - P[i]), 1e-12) * speed
-        return u
-
-    def _anticipate(self, u: np.ndarray, P: np.ndarray) -> np.ndarray:
-        add = np.zeros_like(u)
-        for term in self.sim.task.safety_terms():
-            if self.kinds and type(term.barrier).__name__ not in self.kinds:
-                continue
-            m, J = term.barrier.metric(P)
-            for k in np.flatnonzero(m < self.rho):
-                add += (1.0 - m[k] / self.rho) * J[k]
-        d = u / self.sim.scenario.max_speed + self.kappa * add
-        nd = np.linalg.norm(d, axis=1, keepdims=True)
-        moving = (np.linalg.norm(u, axis=1, keepdims=True) > 1e-12) & (nd > 1e-12)
-        return np.where(moving, d / np.maximum(nd, 1e-12) * self.sim.scenario.max_speed, u)
-
-    def _reverse(self, u: np.ndarray) -> np.ndarray:
+    def control(self) -> np.ndarray:
+        u = super().control()
+        if not self.reverse:
+            return u
         th = self.sim.x[:, 2]
         e = np.stack([np.cos(th), np.sin(th)], axis=1)
         n = np.stack([-np.sin(th), np.cos(th)], axis=1)
@@ -96,25 +50,18 @@ class Variant(GreedyController):
                 u[i] = (u[i] @ e[i]) * e[i] - (u[i] @ n[i]) * n[i]
         return u
 
-    def control(self) -> np.ndarray:
-        u, P = super().control(), self.sim.points()
-        if self.look:
-            u = self._look(u, P)
-        if self.kappa > 0:
-            u = self._anticipate(u, P)
-        if self.reverse:
-            u = self._reverse(u)
-        return u
-
 
 VARIANTS = {
     "greedy-preposition": {},
-    "look": {"look": True},
-    "look, sep 0.2": {"look": True, "sep": 0.2},
-    "anticipate conn (kappa 0.5, rho 0.1)": {"kappa": 0.5},
-    "anticipate all (kappa 0.5, rho 0.1)": {"kappa": 0.5, "kinds": ()},
-    "look, sep 0.2, anticipate conn": {"look": True, "sep": 0.2, "kappa": 0.5},
-    "look, sep 0.2, reverse": {"look": True, "sep": 0.2, "reverse": True},
+    "lookahead": {"lookahead": True},
+    "lookahead, separation 0.2": {"lookahead": True, "separation": 0.2},
+    "anticipate 0.5": {"anticipate": 0.5},
+    "greedy-lookahead (lookahead, separation 0.2, anticipate 0.5)":
+        {"lookahead": True, "separation": 0.2, "anticipate": 0.5},
+    "greedy-lookahead, margin 0.01": {"lookahead": True, "separation": 0.2,
+                                      "anticipate": 0.5, "margin": 0.01},
+    "lookahead, separation 0.2, reverse": {"lookahead": True, "separation": 0.2,
+                                           "reverse": True},
 }
 
 

@@ -23,7 +23,7 @@ from agents.cli import _toml, run_scenario
 from agents.export import _scenario_data
 from cbf_envs.scenario import load_scenario
 
-RUNS = (("baseline", False), ("greedy", True), ("random", True))
+RUNS = (("baseline", False), ("greedy", True), ("greedy-lookahead", True), ("random", True))
 
 
 def upstream_collisions(states: np.ndarray, offset: float = 0.025, dist: float = 0.135) -> int:

@@ -76,6 +76,32 @@ def test_every_input_of_the_limit_polytope_keeps_omega_and_wheels_over_the_step(
     assert np.all(np.hypot(U[..., 0], U[..., 1]) <= dyn.max_speed * (1 + 1e-12))
 
 
+def test_the_wheel_rows_need_their_turn_margin_and_leave_straight_driving_its_speed():
+    """The wheel rows sit at the sample heading (``shields.unicycle.step_wheel_rows``):
+    without their margin for the heading's turn (``w = k``) boundary inputs overshoot the
+    wheels inside the step; with it, straight ahead and back keep ``b`` = 0.1986 m/s of
+    the Robotarium's 0.2 (the rows at the arc's ends allowed 0.1777)."""
+    dyn = robotarium_unicycle(DT)
+    k = 0.5 * dyn.base_length / dyn.projection_distance
+    assert dyn._wk > k
+    loose = robotarium_unicycle(DT)
+    loose._wk = k
+    loose._head_prm_[1] = k
+    loose._bind_limits()
+    rng = np.random.default_rng(4)
+    x = np.column_stack([np.zeros((400, 2)), rng.uniform(-np.pi, np.pi, 400)])
+    U = boundary_inputs(rng, loose, x, 20)
+    v, w = inside_step(np.broadcast_to(x[:, 2], U.shape[:2]), U, loose.projection_distance)
+    wl, wr = wheels(v, w)
+    assert max(np.abs(wl).max(), np.abs(wr).max()) > 1.05 * dyn.max_wheel_speed
+    th = rng.uniform(-np.pi, np.pi, 50)
+    xs = np.column_stack([np.zeros((50, 2)), th])
+    ahead = 10.0 * np.column_stack([np.cos(th), np.sin(th)])
+    for sign in (1.0, -1.0):
+        speed = np.linalg.norm(dyn.saturate(xs, sign * ahead), axis=1)
+        np.testing.assert_allclose(speed, 0.2 * (1 - 0.5 * (3.6 * DT) ** 2), rtol=1e-9)
+
+
 def test_the_sample_instant_limit_alone_lets_omega_grow_inside_the_step():
     """Why the rows above are needed: backing up at the old sample-instant bound
     ``|omega(0)| = max_angular_speed`` ends the step above it (the issue's 3.695)."""
