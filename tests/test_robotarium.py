@@ -314,7 +314,8 @@ def test_export_bad_input(tmp_path, capsys):
     assert "unicycle" in capsys.readouterr().err
     assert main(["export", "surveillance", "--robotarium", str(tmp_path / "b"),
                  "--policy", "zero"]) == 2
-    assert "baseline, greedy, greedy-preposition or MODEL.zip" in capsys.readouterr().err
+    assert ("baseline, greedy, greedy-preposition, greedy-lookahead or MODEL.zip"
+            in capsys.readouterr().err)
     (tmp_path / "c").mkdir()
     (tmp_path / "c" / "x.txt").write_text("mine")
     assert main(["export", "surveillance", "--robotarium", str(tmp_path / "c")]) == 2
