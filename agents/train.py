@@ -205,10 +205,11 @@ def train(
         as for ``"env"``).
     residual : str, optional
         Residual RL (:mod:`agents.residual`): ``"greedy"``, ``"greedy-preposition"``,
-        ``"greedy-lookahead"`` or ``"baseline"`` (Algorithm 2). The learned action is added to that controller's
-        before the shield, and the policy's action head starts at zero, so training
-        starts exactly at the nominal's behaviour. The model and ``config.json`` record
-        the nominal; ``evaluate``/``run`` apply it again. Joint mode only.
+        ``"greedy-lookahead"`` or ``"baseline"`` (Algorithm 2). The learned action is
+        added to that controller's before the shield, and the policy's action head
+        starts at zero, so training starts exactly at the nominal's behaviour. The
+        model and ``config.json`` record the nominal; ``evaluate``/``run`` apply it
+        again. Joint mode only.
     stagger : bool
         Desynchronise the vector envs (:class:`agents.curriculum.StaggeredStart`): the
         first episode of env ``k`` of ``n_envs`` is cut after ``T (n_envs - k) / n_envs``
