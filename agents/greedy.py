@@ -98,6 +98,7 @@ class GreedyController:
         self.separation = float(separation)
         self.anticipate = float(anticipate)
         self.anticipate_range = float(anticipate_range)
+        self.aims: dict[int, np.ndarray] = {}  # robot -> aim point of the last control()
 
     def directions(self, index: int, P: np.ndarray) -> np.ndarray:
         """Summed unit gradients (N, 2) of the goal literals of objective ``index`` that
@@ -158,6 +159,7 @@ class GreedyController:
         ring = np.linspace(0.0, 2 * np.pi, 360, endpoint=False)
         ring = np.stack([np.cos(ring), np.sin(ring)], axis=1)
         aims: list[tuple[np.ndarray, str]] = []
+        self.aims = {}
         for i in np.flatnonzero(np.abs(unit).sum(axis=1) > 0):
             goals = self._goal_discs(i)
             if len(goals) < 2 or not all(g.shape == "disc" for g in goals):
@@ -174,6 +176,7 @@ class GreedyController:
                     cost += 10.0 * (np.linalg.norm(Q - q, axis=1) < self.separation)
             q = Q[int(np.argmin(cost))]
             aims.append((q, goals[0].name))
+            self.aims[int(i)] = q
             d = q - P[i]
             unit[i] = d / max(float(np.linalg.norm(d)), 1e-12)
         return unit

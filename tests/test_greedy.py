@@ -3,7 +3,7 @@ import pytest
 
 from agents import GreedyParallelPolicy, GreedyPolicy, make_policy
 from agents.cli import main, run_scenario
-from agents.greedy import GreedyController
+from agents.greedy import DEFAULT_MARGIN, GreedyController
 from cbf_envs.env import LassoEnv
 from cbf_envs.parallel import parallel_env
 from cbf_envs.scenario import scenario_from_dict
@@ -97,8 +97,9 @@ def test_greedy_with_shield_completes_surveillance_on_the_hard_rung():
     res = run_scenario("surveillance", "greedy", shield=True)
     ref = run_scenario("surveillance", "baseline", shield=False)["report"]
     rep = res["report"]
-    # Algorithm 2: prefix at step 877, 3 cycles; greedy + shield: 747 and 7 (Robotarium
-    # limits; 698 and 8 before them)
+    # Algorithm 2: prefix at step 879, 3 cycles; greedy + shield: 678 and 7 (Robotarium
+    # limits with the wheel rows of 2026-12-25: 877 / 747 with the earlier rows; 698 and
+    # 8 before the Robotarium limits)
     assert rep.prefix_done_step is not None and rep.prefix_done_step < ref.prefix_done_step
     assert ref.cycles >= 3 and rep.cycles >= 2 * ref.cycles
     assert res["cost"] == 0 and res["collisions"] == 0
@@ -116,3 +117,92 @@ def test_cli_run_and_evaluate_greedy(capsys):
     assert main(["evaluate", "surveillance", "--policy", "greedy-preposition", "--shield",
                  "--episodes", "1", "--steps", "100"]) == 0
     assert "greedy-preposition" in capsys.readouterr().out
+
+
+def _two_discs(spec: str, starts, conn=None) -> dict:
+    d = _two_robots(spec)
+    d["robots"] = [{"name": n, "start": list(p)} for n, p in zip(("r1", "r2"), starts, strict=True)]
+    d["collision_distance"] = 0.1
+    if conn is not None:
+        d["propositions"] = {"conn": {"kind": "connectivity", "robots": ["r1", "r2"],
+                                      "delta1": conn[0], "delta2": conn[1]}}
+    return d
+
+
+def test_greedy_lookahead_aims_at_the_entry_point_towards_the_next_goal():
+    """r1 heads for A with B next: it aims at A's point that minimises the way in plus
+    the way on to B, not at A's centre."""
+    sc = scenario_from_dict(_two_robots("GF r1.A & GF r1.B", start1=(0.0, 0.8)))
+    env = LassoEnv(sc)
+    env.reset(seed=0)
+    sim = env.sim
+    P = sim.points()
+    plain = GreedyController(sim, preposition=True).control()[0]
+    ahead = GreedyController(sim, preposition=True, lookahead=True).control()[0]
+    c, r = np.asarray(sc.regions["A"].center), sc.regions["A"].radius
+    cb, rb = np.asarray(sc.regions["B"].center), sc.regions["B"].radius
+    th = np.linspace(0, 2 * np.pi, 3600, endpoint=False)
+    Q = c + (r - DEFAULT_MARGIN - 0.003) * np.stack([np.cos(th), np.sin(th)], axis=1)
+    q = Q[np.argmin(np.linalg.norm(Q - P[0], axis=1) + np.linalg.norm(Q - cb, axis=1) - rb)]
+    want = (q - P[0]) / np.linalg.norm(q - P[0]) * sc.max_speed
+    assert ahead == pytest.approx(want, abs=2e-3 * sc.max_speed)
+    assert plain == pytest.approx((c - P[0]) / np.linalg.norm(c - P[0]) * sc.max_speed)
+    assert np.linalg.norm(ahead - plain) > 0.05 * sc.max_speed
+
+
+def test_greedy_separation_spreads_the_aims_of_robots_bound_for_one_disc():
+    spec = "GF (r1.A & r2.A) & GF (r1.B & r2.B)"
+    sc = scenario_from_dict(_two_discs(spec, [(-1.0, 0.05), (-1.0, -0.05)]))
+    env = LassoEnv(sc)
+    env.reset(seed=0)
+    sim = env.sim
+    P = sim.points()
+    c = np.asarray(sc.regions["A"].center)
+
+    def aims(sep):
+        ctl = GreedyController(sim, preposition=True, lookahead=True, separation=sep)
+        u = ctl.control()
+        for i in range(2):  # each robot moves straight at its aim point
+            d = ctl.aims[i] - P[i]
+            assert u[i] == pytest.approx(d / np.linalg.norm(d) * sc.max_speed)
+            assert np.linalg.norm(ctl.aims[i] - c) < sc.regions["A"].radius - DEFAULT_MARGIN
+        return ctl.aims[0], ctl.aims[1]
+
+    close, apart = aims(0.0), aims(0.25)
+    assert np.linalg.norm(close[0] - close[1]) < 0.1
+    assert np.linalg.norm(apart[0] - apart[1]) >= 0.25
+
+
+def test_greedy_anticipation_closes_up_before_the_connectivity_row_binds():
+    """Near the edge of the connectivity set the two robots' directions tilt towards
+    each other; far from it they are the plain greedy directions."""
+    spec = "GF (r1.A & r2.B) & G conn"
+    sc = scenario_from_dict(_two_discs(spec, [(-1.0, 0.12), (-1.0, -0.12)], conn=(1.0, 0.06)))
+    env = LassoEnv(sc)
+    env.reset(seed=0)
+    sim = env.sim
+    plain = GreedyController(sim, preposition=True).control()
+    near = GreedyController(sim, preposition=True, anticipate=0.5,
+                            anticipate_range=0.2).control()
+    assert near[0, 1] < plain[0, 1] and near[1, 1] > plain[1, 1]  # r1 down, r2 up
+    np.testing.assert_allclose(np.linalg.norm(near, axis=1), sc.max_speed)
+    far = GreedyController(sim, preposition=True, anticipate=0.5,
+                           anticipate_range=1e-6).control()
+    np.testing.assert_allclose(far, plain)
+
+
+@pytest.mark.parametrize("option, value", [("separation", -0.1), ("anticipate", float("nan")),
+                                           ("anticipate_range", 0.0), ("margin", np.inf)])
+def test_greedy_rejects_bad_options(option, value):
+    env = LassoEnv("surveillance")
+    with pytest.raises(ValueError, match=option):
+        GreedyController(env.sim, **{option: value})
+
+
+def test_greedy_lookahead_with_shield_does_nine_surveillance_cycles_on_the_hard_rung():
+    """issue 11's nominal: 9 suffix cycles in 6000 steps (the 9th at step 5992; greedy-
+    preposition + shield does 8), cost 0, every step on the hard rung."""
+    res = run_scenario("surveillance", "greedy-lookahead", shield=True)
+    assert res["report"].cycles >= 9
+    assert res["cost"] == 0 and res["collisions"] == 0
+    assert res["shield_rungs"] == {"hard": 6000}
