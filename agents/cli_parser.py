@@ -100,7 +100,8 @@ def _add_train(sub) -> None:
                         "residual and observation options)")
     s.add_argument("--critic-warmup", type=int, default=0, metavar="N",
                    help="PPO: train only the value function for the first N timesteps "
-                        "(fine-tuning from --init)")
+                        "(fine-tuning from --init; with --residual the policy stays the "
+                        "nominal meanwhile)")
     s.add_argument("--random-stage", action="store_true",
                    help="reset training episodes into an objective drawn across the lasso")
     s.add_argument("--no-stagger", action="store_true",

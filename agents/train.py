@@ -225,7 +225,9 @@ def train(
         ``ValueError`` names the difference); this run's hyperparameters apply.
     critic_warmup : int
         PPO: train only the critic for the first this many timesteps
-        (:class:`agents.callbacks.CriticWarmup`; for fine-tuning from ``init``). 0: off.
+        (:class:`agents.callbacks.CriticWarmup`; for fine-tuning from ``init``, and for
+        ``residual``, where the actor stays exactly the nominal until the critic has
+        learnt its values). 0: off.
     gamma : float or "auto", optional
         Discount; ``"auto"``: :func:`agents.curriculum.horizon_gamma` (``1 - 1/L``, ``L``
         the mean steps per objective of greedy + shield). Default

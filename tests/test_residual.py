@@ -1,4 +1,5 @@
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,6 +15,7 @@ from agents.evaluate import evaluate, load_policy  # noqa: E402
 from agents.residual import (  # noqa: E402
     ResidualAction,
     ResidualPolicy,
+    make_nominal,
     mark_residual,
     residual_of,
     zero_action_head,
@@ -144,3 +146,33 @@ def test_train_residual_sac_skips_the_uniform_warm_up(tmp_path):
     assert cfg["algo_kwargs"]["learning_starts"] == 0 and cfg["residual"] == "greedy"
     back = load_policy(out / "model.zip", LassoEnv("surveillance"))
     assert isinstance(back, ResidualPolicy) and isinstance(back.model, SAC)
+
+
+def test_residual_critic_warmup_keeps_the_nominal_until_the_actor_trains(tmp_path):
+    """--residual with --critic-warmup N: during the warm-up only the value function
+    learns, so the zeroed action head (and log_std) stay exactly as built and the trained
+    model still acts exactly like its nominal; after N timesteps the head moves (that the
+    critic learns meanwhile is test_train's critic warm-up test)."""
+    kw = dict(algo="ppo", shield=True, residual="greedy-lookahead", n_envs=1, seed=0,
+              progress=False, checkpoint_freq=0, max_episode_steps=128, log_every=128,
+              algo_kwargs={"n_steps": 64, "batch_size": 64, "n_epochs": 2,
+                           "learning_rate": 1e-3})
+
+    def head(out):
+        pol = PPO.load(Path(out) / "model.zip", device="cpu").policy
+        return (pol.action_net.weight.detach().clone(), pol.action_net.bias.detach().clone(),
+                pol.log_std.detach().clone())
+
+    warm = train("surveillance", timesteps=128, out=tmp_path / "warm", critic_warmup=128, **kw)
+    w, b, log_std = head(warm)
+    assert torch.count_nonzero(w) == 0 and torch.count_nonzero(b) == 0
+    assert torch.equal(log_std, torch.full_like(log_std, -1.0))
+    env = make_env("surveillance", shield=True, residual="greedy-lookahead")
+    pol = load_policy(Path(warm) / "model.zip", env)
+    ref = make_nominal("greedy-lookahead", env)
+    obs, _ = env.reset(seed=0)
+    for _ in range(30):
+        assert np.array_equal(pol.predict(obs)[0], np.clip(ref.predict(obs)[0], -1, 1))
+        obs, *_ = env.step(np.zeros(env.action_space.shape, dtype=np.float32))
+    both = train("surveillance", timesteps=256, out=tmp_path / "both", critic_warmup=128, **kw)
+    assert torch.count_nonzero(head(both)[0]) > 0
