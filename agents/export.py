@@ -280,9 +280,11 @@ def _policy_weights(sc, policy: str) -> tuple[str, str, str | None]:
         buf = io.BytesIO()
         mlp_from_model(model).save(buf)
         return base64.b64encode(buf.getvalue()).decode("ascii"), "mlp", residual
-    if policy not in ("baseline", "greedy", "greedy-preposition", "greedy-lookahead"):
-        raise ValueError("export takes --policy baseline, greedy, greedy-preposition, "
-                         f"greedy-lookahead or MODEL.zip, got {policy!r}")
+    from agents.greedy import GREEDY_POLICIES
+
+    if policy not in ("baseline", *GREEDY_POLICIES):
+        raise ValueError(f"export takes --policy {', '.join(('baseline', *GREEDY_POLICIES))} "
+                         f"or MODEL.zip, got {policy!r}")
     return "", policy, None
 
 

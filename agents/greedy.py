@@ -23,7 +23,9 @@ three with preposition; ``python scripts/greedy_variants.py`` measures each alon
   ``robot.region`` literal in lasso order) are discs aims at the point ``margin`` inside
   its goal that minimises the distance to it plus the distance on to the next disc,
   rather than at the centre: it enters where it will leave. Other shapes keep the
-  gradient direction.
+  gradient direction. Still a local controller: an entry point level with an obstacle's
+  face deadlocks under the shield as the centre does (``tests/test_greedy.py``, every
+  shape and dynamics).
 * ``separation`` (m): a robot sharing its goal disc with a robot already aimed (robots
   in index order) aims at least this far from that robot's aim point, so two robots
   bound for one disc do not converge until the collision rows slow both.
@@ -51,6 +53,10 @@ __all__ = ["GreedyController", "GreedyPolicy", "GreedyParallelPolicy", "DEFAULT_
 #: Depth (m) inside a goal literal at which a robot stops: deep enough that the next
 #: step (at most ``max_speed * dt``, 6.6 mm in the case study) does not leave it.
 DEFAULT_MARGIN = 0.02
+
+#: Unit vectors at 1-degree steps: the candidate entry points of ``lookahead``.
+_RING_ANGLES = np.linspace(0.0, 2 * np.pi, 360, endpoint=False)
+_RING = np.stack([np.cos(_RING_ANGLES), np.sin(_RING_ANGLES)], axis=1)
 
 #: The greedy policy names (``--policy``, ``--residual``) and their controller options.
 GREEDY_POLICIES = {
@@ -83,14 +89,13 @@ class GreedyController:
                  margin: float = DEFAULT_MARGIN, lookahead: bool = False,
                  separation: float = 0.0, anticipate: float = 0.0,
                  anticipate_range: float = 0.1):
-        for name, v, ok in (("margin", margin, margin >= 0),
-                            ("separation", separation, separation >= 0),
-                            ("anticipate", anticipate, anticipate >= 0),
-                            ("anticipate_range", anticipate_range, anticipate_range > 0)):
+        for name, v, ok, bound in (("margin", margin, margin >= 0, ">= 0"),
+                                   ("separation", separation, separation >= 0, ">= 0"),
+                                   ("anticipate", anticipate, anticipate >= 0, ">= 0"),
+                                   ("anticipate_range", anticipate_range,
+                                    anticipate_range > 0, "> 0")):
             if not (np.isfinite(v) and ok):
-                raise ValueError(f"{name} must be a finite number "
-                                 f"{'> 0' if name == 'anticipate_range' else '>= 0'}, "
-                                 f"got {v!r}")
+                raise ValueError(f"{name} must be a finite number {bound}, got {v!r}")
         self.sim = sim
         self.preposition = bool(preposition)
         self.margin = float(margin)
@@ -156,8 +161,6 @@ class GreedyController:
 
     def _aim_ahead(self, unit: np.ndarray, P: np.ndarray) -> np.ndarray:
         """``lookahead`` and ``separation`` (module docstring) on the unit directions."""
-        ring = np.linspace(0.0, 2 * np.pi, 360, endpoint=False)
-        ring = np.stack([np.cos(ring), np.sin(ring)], axis=1)
         aims: list[tuple[np.ndarray, str]] = []
         self.aims = {}
         for i in np.flatnonzero(np.abs(unit).sum(axis=1) > 0):
@@ -168,7 +171,7 @@ class GreedyController:
                                 for g in goals)
             if np.linalg.norm(P[i] - c) <= r - self.margin:
                 continue  # already inside (a literal met by less than margin elsewhere)
-            Q = c + max(r - self.margin - 0.003, 0.0) * ring
+            Q = c + max(r - self.margin - 0.003, 0.0) * _RING
             cost = np.linalg.norm(Q - P[i], axis=1) + np.maximum(
                 np.linalg.norm(Q - cn, axis=1) - rn, 0.0)
             for q, name in aims:

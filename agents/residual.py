@@ -31,6 +31,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
+from agents.greedy import GREEDY_POLICIES
 from agents.run_files import run_config_value
 
 __all__ = [
@@ -44,7 +45,7 @@ __all__ = [
 ]
 
 #: Nominal controllers a model can be residual to.
-NOMINALS = ("greedy", "greedy-preposition", "greedy-lookahead", "baseline")
+NOMINALS = (*GREEDY_POLICIES, "baseline")
 
 
 def make_nominal(name: str, env):

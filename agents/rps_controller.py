@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from agents.greedy import GREEDY_POLICIES
 from cbf_envs.sim import Simulation
 from shields.qp import QPSolver
 
@@ -197,13 +198,13 @@ class RpsController:
         ``clip(nominal + mlp(obs), -1, 1)``.
     """
 
-    _NOMINAL = ("baseline", "greedy", "greedy-preposition", "greedy-lookahead")
+    _NOMINAL = ("baseline", *GREEDY_POLICIES)
 
     def __init__(self, scenario, policy: str = "baseline", shield: bool = False,
                  solver=None, mlp: MLP | None = None, residual: str | None = None):
         if policy not in self._NOMINAL + ("mlp",):
-            raise ValueError("policy must be 'baseline', 'greedy', 'greedy-preposition', "
-                             f"'greedy-lookahead' or 'mlp', got {policy!r}")
+            raise ValueError(f"policy must be one of {', '.join(self._NOMINAL)} or 'mlp', "
+                             f"got {policy!r}")
         if policy == "mlp" and mlp is None:
             raise ValueError("policy 'mlp' needs the network (mlp=MLP.load('policy.npz'))")
         if residual is not None and (policy != "mlp" or residual not in self._NOMINAL):
@@ -222,7 +223,7 @@ class RpsController:
             self.obs_builder = ObservationBuilder(self.sim.task, None)
         self.greedy = None
         if self.nominal is not None and self.nominal.startswith("greedy"):
-            from agents.greedy import GREEDY_POLICIES, GreedyController
+            from agents.greedy import GreedyController
 
             self.greedy = GreedyController(self.sim, **GREEDY_POLICIES[self.nominal])
         self._u: np.ndarray | None = None

@@ -206,3 +206,48 @@ def test_greedy_lookahead_with_shield_does_nine_surveillance_cycles_on_the_hard_
     assert res["report"].cycles >= 9
     assert res["cost"] == 0 and res["collisions"] == 0
     assert res["shield_rungs"] == {"hard": 6000}
+
+
+_GOAL_SHAPES = {"disc": {"radius": 0.2}, "ellipse": {"axes": [0.25, 0.18]},
+                "rectangle": {"size": [0.4, 0.3], "angle": 0.3}}
+_UNSAFE_SHAPES = {"disc": {"radius": 0.15}, "ellipse": {"axes": [0.2, 0.12], "angle": 0.5},
+                  "rectangle": {"size": [0.25, 0.25]}}
+
+
+@pytest.mark.parametrize("dynamics", ["single_integrator", "unicycle"])
+@pytest.mark.parametrize("unsafe", list(_UNSAFE_SHAPES))
+@pytest.mark.parametrize("goal", list(_GOAL_SHAPES))
+def test_greedy_lookahead_with_shield_on_every_shape_and_dynamics(goal, unsafe, dynamics):
+    """Each shape as goal and as unsafe set, each dynamics: greedy-lookahead + shield
+    never enters O (which the way to A grazes: the shield acts) and completes suffix
+    cycles; lookahead aims only where both goals are discs, elsewhere its first action
+    is plain greedy-preposition's. (A, and its entry point towards B, lie above O's top,
+    so no face of O has the way there as its normal: a head-on face is a deadlock for
+    every local controller here, Algorithm 2 included. Measured with a rectangle O and
+    disc goals: with B below A the entry point falls level with O's left face and
+    greedy-lookahead deadlocks where greedy does not; with A level with O, greedy and
+    Algorithm 2 deadlock and greedy-lookahead, aiming off-axis, does not.)"""
+    d = _two_robots("G !r1.O & GF r1.A & GF r1.B", start1=(-1.2, 0.1))
+    d["dynamics"], d["max_steps"] = dynamics, 1500
+    d["robots"] = d["robots"][:1]
+    if dynamics == "unicycle":
+        d["robots"][0]["start"] = [-1.2, 0.1, 0.0]
+    d["regions"] = {
+        "O": {"shape": unsafe, "center": [-0.5, 0.1], **_UNSAFE_SHAPES[unsafe]},
+        "A": {"shape": goal, "center": [0.3, 0.35], **_GOAL_SHAPES[goal]},
+        "B": {"shape": goal, "center": [1.1, 0.6], **_GOAL_SHAPES[goal]},
+    }
+    env = ShieldWrapper(LassoEnv(scenario_from_dict(d)))
+    env.reset(seed=0)
+    first = make_policy("greedy-lookahead", env).predict(None)[0]
+    plain = make_policy("greedy-preposition", env).predict(None)[0]
+    assert (np.abs(first - plain).max() > 1e-3) == (goal == "disc")
+    pol, cost, corrected = make_policy("greedy-lookahead", env), 0.0, 0
+    for _ in range(1500):
+        _, _, term, trunc, info = env.step(pol.predict(None)[0])
+        cost += info["cost"]
+        corrected += info["shield"]["intervened"]
+        if term or trunc:
+            break
+    assert cost == 0.0 and corrected > 0
+    assert env.unwrapped.sim.task.cycles >= 1

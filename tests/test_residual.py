@@ -176,3 +176,15 @@ def test_residual_critic_warmup_keeps_the_nominal_until_the_actor_trains(tmp_pat
         obs, *_ = env.step(np.zeros(env.action_space.shape, dtype=np.float32))
     both = train("surveillance", timesteps=256, out=tmp_path / "both", critic_warmup=128, **kw)
     assert torch.count_nonzero(head(both)[0]) > 0
+
+
+def test_cli_residual_choices_are_the_nominals():
+    """The parser lists the nominals literally (it imports nothing heavy); they must be
+    agents.residual.NOMINALS, which is derived from agents.greedy.GREEDY_POLICIES."""
+    from agents.cli_parser import build_parser
+    from agents.greedy import GREEDY_POLICIES
+    from agents.residual import NOMINALS
+
+    train_parser = build_parser()._subparsers._group_actions[0].choices["train"]
+    (residual,) = [a for a in train_parser._actions if a.dest == "residual"]
+    assert tuple(residual.choices) == NOMINALS == (*GREEDY_POLICIES, "baseline")
