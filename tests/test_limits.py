@@ -58,6 +58,13 @@ def boundary_inputs(rng, dyn, x, count):
     lambda: Unicycle(max_speed=0.2, dt=DT),
     lambda: Unicycle(max_speed=0.2, dt=DT, max_angular_speed=2.0),
     lambda: robotarium_unicycle(DT),
+    # odd but valid: the point far ahead (k = L / 2l < 1: step_wheel_rows' Cauchy-Schwarz
+    # branch, the speed octagon kept inscribed), and a speed cap above the wheels' b
+    lambda: robotarium_unicycle(DT, projection_distance=0.12),
+    lambda: Unicycle(max_speed=0.3, dt=DT, max_angular_speed=2.0,
+                     wheel_radius=ROBOTARIUM["wheel_radius"],
+                     base_length=ROBOTARIUM["base_length"],
+                     max_wheel_speed=ROBOTARIUM["max_wheel_velocity"]),
 ])
 def test_every_input_of_the_limit_polytope_keeps_omega_and_wheels_over_the_step(make):
     """Any ``u`` with ``A(theta) u <= b`` keeps ``|omega(t)| <= max_angular_speed`` (and
